@@ -1,0 +1,41 @@
+#!/usr/bin/env bash
+# Build .venv with everything tread-local, its tests and its benchmarks need, on a fresh machine.
+# Idempotent: a stamp records what was installed, so a second run returns at once.
+# Nothing here downloads model weights or datasets; the tiny test model is built locally later.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+PYTHON=${PYTHON:-python3.11}
+VENV=.venv
+stamp="$VENV/.setup-$(cat requirements.txt requirements-nodeps.txt pyproject.toml scripts/setup.sh | sha256sum | cut -c1-16)"
+[ -f "$stamp" ] && exit 0
+
+# Debian's ffmpeg: torchcodec (the video backend of the real lerobot, used by the compatibility
+# tests) loads against it.
+if ! command -v ffmpeg >/dev/null 2>&1; then
+  if [ "$(id -u)" = 0 ]; then
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq ffmpeg >/dev/null
+  else
+    echo "setup: ffmpeg is missing; install it (e.g. sudo apt-get install ffmpeg) and rerun" >&2
+    exit 1
+  fi
+fi
+
+[ -x "$VENV/bin/python" ] || "$PYTHON" -m venv "$VENV"
+pip=("$VENV/bin/python" -m pip --disable-pip-version-check -q)
+# torch==2.13.0 is the CPU build (an unpinned torch would pull a CUDA build of several GB).
+"${pip[@]}" install -r requirements.txt
+# Packages whose own pins conflict with the rest (lerobot 0.4.4 pins torch<2.11 and older hub
+# libraries); what they need at run time is pinned in requirements.txt instead.
+"${pip[@]}" install --no-deps -r requirements-nodeps.txt
+"${pip[@]}" install --no-deps -e .
+
+# PyPI's torchvision is a CUDA build whose C++ ops cannot load beside the CPU torch; this hook
+# registers their schemas before torchvision is first imported (see tread_local/_torchvision_fix.py).
+site=$("$VENV/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
+echo "import tread_local._torchvision_fix" > "$site/tread_torchvision_fix.pth"
+"$VENV/bin/python" -c "import torchvision.transforms.v2, transformers; from transformers import Qwen2_5_VLForConditionalGeneration"
+
+rm -f "$VENV"/.setup-*
+touch "$stamp"
+echo "setup: environment ready in $VENV"

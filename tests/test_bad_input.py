@@ -1,0 +1,119 @@
+"""Bad input: one-line errors naming the file, episode and field; one broken episode never stops
+the others; nothing already written is lost."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+from test_lerobot_v3 import _set_episode_column
+from typer.testing import CliRunner
+
+from tread_local.backends.base import Answer, Backend, BackendError, Request
+from tread_local.backends.registry import create_backend
+from tread_local.cli import app
+from tread_local.config import load_config
+from tread_local.labels import read_labels
+from tread_local.runner import Runner, effective_card
+
+cli = CliRunner()
+
+
+def relabel(*args: str):
+    return cli.invoke(app, ["relabel", *args])
+
+
+def one_line_error(result) -> str:
+    assert result.exit_code == 2, result.output
+    errors = [line for line in result.output.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and result.output.rstrip().endswith(errors[0]), result.output  # one line, no traceback
+    return errors[0]
+
+
+def test_missing_dataset_folder(tmp_path):
+    line = one_line_error(relabel("--dataset", str(tmp_path / "nope")))
+    assert str(tmp_path / "nope") in line
+
+
+def test_folder_that_is_not_a_dataset(tmp_path):
+    (tmp_path / "photos").mkdir()
+    (tmp_path / "photos" / "a.jpg").write_bytes(b"")
+    line = one_line_error(relabel("--dataset", str(tmp_path / "photos")))
+    assert "not a LeRobot v3.0 dataset" in line and "meta/info.json" in line
+
+
+def test_unknown_camera_names_the_field_and_the_choices(sample_dataset, tmp_path):
+    line = one_line_error(relabel("--dataset", str(sample_dataset), "--output", str(tmp_path / "o"), "--set", "camera=top"))
+    assert "'top'" in line and "observation.images.image" in line
+
+
+def test_bad_config_value_names_the_field(sample_dataset, tmp_path):
+    cfg = tmp_path / "run.yaml"
+    cfg.write_text(f"dataset: {sample_dataset}\ndiversify:\n  k: 0\n")
+    line = one_line_error(relabel("--config", str(cfg)))
+    assert str(cfg) in line and "diversify.k" in line
+
+
+def test_unknown_card(sample_dataset, tmp_path):
+    line = one_line_error(relabel("--dataset", str(sample_dataset), "--output", str(tmp_path / "o"), "--card", "gpt-9"))
+    assert "unknown model card 'gpt-9'" in line
+
+
+def test_missing_weights_say_how_to_build_them(sample_dataset, tmp_path, monkeypatch):
+    monkeypatch.setenv("TREAD_HOME", str(tmp_path / "empty_home"))
+    line = one_line_error(relabel("--dataset", str(sample_dataset), "--output", str(tmp_path / "o")))
+    assert "build-tiny" in line
+
+
+@pytest.fixture
+def damaged(sample_dataset, tmp_path) -> Path:
+    """A copy of the sample data where episode 1's agent-view video is gone and episode 2 has no task."""
+    root = Path(shutil.copytree(sample_dataset, tmp_path / "damaged"))
+    (root / "videos" / "observation.images.image" / "chunk-000" / "file-001.mp4").unlink()
+    tasks = [["put the red block on the plate"], ["b"], [], ["d"]]  # the fixture has 4 episodes
+    _set_episode_column(root, "tasks", tasks)
+    return root
+
+
+def test_broken_episodes_fail_alone_and_the_exit_code_says_so(damaged, tiny_model, tmp_path):
+    out = tmp_path / "out"
+    result = relabel("--dataset", str(damaged), "--output", str(out), "--set", "episodes=[0, 1, 2]")
+    assert result.exit_code == 1, result.output
+    labels = read_labels(out / "labels.jsonl")
+    assert labels[0].status == "done"
+    assert labels[1].status == "failed" and labels[1].failed_stage == "decompose"
+    assert "file-001.mp4" in labels[1].error and "episode 1" in labels[1].error and "video file missing" in labels[1].error
+    assert labels[2].status == "failed" and "episode 2" in labels[2].error and "field 'task'" in labels[2].error
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["done"] == 1 and summary["failed"] == 2
+    assert {f["episode"] for f in summary["failures"]} == {1, 2}
+    assert len(list((out / "D_A" / "meta").glob("info.json"))) == 1  # the good episode was exported
+
+
+class DiesOnSecondCall(Backend):
+    name = "dies"
+
+    def __init__(self, inner: Backend) -> None:
+        self.inner, self.calls = inner, 0
+
+    def generate(self, requests: list[Request]) -> list[Answer]:
+        self.calls += 1
+        if self.calls == 2:
+            raise BackendError("engine died")
+        return self.inner.generate(requests)
+
+
+def test_a_dying_backend_keeps_what_was_finished(sample_dataset, tiny_model, tmp_path):
+    cfg = load_config(None, {"dataset": str(sample_dataset), "output": str(tmp_path / "out"), "batch_size": 1, "episodes": [0, 1]})
+    inner = create_backend("transformers", effective_card(cfg))
+    with pytest.raises(BackendError, match="engine died"):
+        Runner(cfg, backend=DiesOnSecondCall(inner)).run()
+    labels = read_labels(cfg.output_dir / "labels.jsonl")
+    assert labels[0].finished("decompose") and not labels[1].finished("decompose")
+    plan0 = labels[0].plan
+    summary = Runner(cfg, backend=inner).run()  # the rerun finishes the job and keeps the stored answer
+    inner.close()
+    labels = read_labels(cfg.output_dir / "labels.jsonl")
+    assert summary.done == 2 and labels[0].plan == plan0

@@ -1,0 +1,81 @@
+from pathlib import Path
+
+import pytest
+
+from tread_local.cards import CardError, all_cards, load_card
+from tread_local.config import ConfigError, load_config, parse_override
+from tread_local.prompts import load_prompt
+
+
+def test_relative_paths_resolve_against_the_config_file(tmp_path):
+    cfg_file = tmp_path / "runs" / "run.yaml"
+    cfg_file.parent.mkdir()
+    cfg_file.write_text("dataset: ../data/libero\nbatch_size: 4\n")
+    cfg = load_config(cfg_file)
+    assert cfg.dataset == tmp_path / "runs" / ".." / "data" / "libero"
+    assert cfg.output_dir == cfg.dataset.with_name("libero.tread")
+    assert cfg.batch_size == 4
+
+
+def test_overrides_use_dotted_keys_and_yaml_values(tmp_path):
+    cfg = load_config(None, dict([parse_override("dataset=/x/y"), parse_override("diversify.k=5"), parse_override("episodes=[1, 3]")]))
+    assert cfg.diversify.k == 5 and cfg.episodes == [1, 3] and cfg.dataset == Path("/x/y")
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("dataset: /x\nbatch_size: 0\n", "field 'batch_size'"),
+        ("dataset: /x\ndiversify: {k: 11}\n", "field 'diversify.k'"),
+        ("dataset: /x\nsegmnt: {}\n", "field 'segmnt': Extra inputs"),
+        ("batch_size: 2\n", "field 'dataset': Field required"),
+        ("- a list\n", "must be a mapping"),
+        ("dataset: [unclosed\n", "not valid YAML"),
+    ],
+)
+def test_config_errors_name_the_file_and_field(tmp_path, text, message):
+    f = tmp_path / "run.yaml"
+    f.write_text(text)
+    with pytest.raises(ConfigError, match=message) as e:
+        load_config(f)
+    assert str(f) in str(e.value)
+
+
+def test_missing_config_file(tmp_path):
+    with pytest.raises(ConfigError, match="config file not found"):
+        load_config(tmp_path / "nope.yaml")
+
+
+def test_bad_override():
+    with pytest.raises(ConfigError, match="KEY=VALUE"):
+        parse_override("diversify.k")
+
+
+def test_shipped_cards_validate():
+    names = {c.name for c in all_cards()}
+    assert {"tiny-qwen2.5-vl", "qwen2.5-vl-3b-instruct", "qwen2.5-vl-7b-instruct", "qwen2.5-vl-32b-instruct", "qwen2.5-vl-72b-instruct"} <= names
+    for c in all_cards():
+        assert c.video.fps == 2.0
+
+
+def test_card_errors(tmp_path):
+    with pytest.raises(CardError, match="unknown model card 'nope'"):
+        load_card("nope")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: x\n")
+    with pytest.raises(CardError, match=str(bad)):
+        load_card(str(bad))
+
+
+def test_tiny_card_weights_follow_tread_home(monkeypatch, tmp_path):
+    monkeypatch.setenv("TREAD_HOME", str(tmp_path))
+    assert load_card("tiny-qwen2.5-vl").weights_path() == str(tmp_path / "models" / "tiny-qwen2.5-vl")
+
+
+def test_prompts_render_and_hash():
+    p = load_prompt("segment")
+    text = p.render_user(duration=3.25, instruction="put the red block on the plate", plan=["grasp the red block", "lift it"])
+    assert "3.25 seconds" in text and "1. grasp the red block" in text and "2. lift it" in text
+    assert len(p.sha256) == 64 and p.sha256 != load_prompt("decompose").sha256
+    with pytest.raises(Exception, match="plan"):
+        p.render_user(duration=1.0, instruction="x")  # StrictUndefined: a missing value is an error

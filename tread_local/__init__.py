@@ -1,0 +1,8 @@
+"""tread-local: relabel robot demonstration datasets with a local vision-language model."""
+
+from importlib.metadata import PackageNotFoundError, version
+
+try:
+    __version__ = version("tread-local")
+except PackageNotFoundError:  # running from a source tree that is not installed
+    __version__ = "0.0.0+unknown"

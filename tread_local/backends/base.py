@@ -1,0 +1,103 @@
+"""The one backend interface: a batch of requests in, one answer per request out.
+
+Stages build `Request`s; engines (transformers, vLLM, an OpenAI-compatible server) turn them
+into text. Each engine lives in its own module and is found through `registry.get_backend`.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class SamplingSettings(BaseModel):
+    """Decoding settings of one request. temperature 0 means greedy."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    temperature: float = Field(0.0, ge=0.0, le=2.0)
+    top_p: float = Field(1.0, gt=0.0, le=1.0)
+    max_tokens: int = Field(512, ge=1, le=32768)
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Image:
+    """One still image, uint8 RGB (H, W, 3)."""
+
+    pixels: np.ndarray = field(repr=False)
+
+
+@dataclass(frozen=True)
+class Video:
+    """Frames sampled from an episode for the VLM.
+
+    `frames` are uint8 RGB (N, H, W, 3); `frame_indices` are their positions in the source
+    episode; `fps` is the sampling rate of `frames` (what the model's time axis uses);
+    `source_fps` and `total_frames` describe the episode they were taken from.
+    """
+
+    frames: np.ndarray = field(repr=False)
+    frame_indices: tuple[int, ...]
+    fps: float
+    source_fps: float
+    total_frames: int
+
+    @property
+    def duration(self) -> float:
+        return self.total_frames / self.source_fps
+
+
+Part = str | Image | Video
+
+
+@dataclass(frozen=True)
+class Message:
+    role: Literal["system", "user", "assistant"]
+    content: tuple[Part, ...]
+
+
+@dataclass(frozen=True)
+class Request:
+    """One VLM query: a chat, the JSON schema the answer must follow, and sampling settings."""
+
+    id: str
+    messages: tuple[Message, ...]
+    schema: dict[str, Any]
+    sampling: SamplingSettings
+
+
+@dataclass(frozen=True)
+class Answer:
+    request_id: str
+    text: str  # the raw answer; stages validate it with the pydantic model the schema came from
+    prompt_tokens: int
+    completion_tokens: int
+    seconds: float  # wall time this answer took (for a batch: the batch's time shared out)
+
+
+class BackendError(RuntimeError):
+    """The engine could not answer (load failure, context overflow, server down...)."""
+
+
+class Backend(ABC):
+    """An engine that answers requests. Subclasses take the model card and backend settings."""
+
+    name: str
+
+    @abstractmethod
+    def generate(self, requests: list[Request]) -> list[Answer]:
+        """Answer every request, in order. Engines may batch or run them concurrently."""
+
+    def close(self) -> None:  # noqa: B027 - engines without resources need nothing here
+        """Release the engine's resources."""
+
+    def __enter__(self) -> Backend:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,99 @@
+"""Model cards: named, complete model settings stored as YAML in model_cards/."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from tread_local.backends.base import SamplingSettings
+from tread_local.paths import MODEL_CARDS_DIR, home
+
+
+class PixelBudget(BaseModel):
+    """Pixels per frame given to the vision tower (Qwen2.5-VL resizes to multiples of 28)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    min_pixels: int = Field(ge=28 * 28)
+    max_pixels: int = Field(ge=28 * 28)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> PixelBudget:
+        if self.min_pixels > self.max_pixels:
+            raise ValueError("min_pixels must not exceed max_pixels")
+        return self
+
+
+class VideoSettings(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    # 2.0 fps: Qwen2.5-VL's training rate; fps > 2 truncates second_per_grid_t (field-notes, lmms-eval #1393)
+    fps: float = Field(2.0, gt=0.0, le=30.0)
+    min_frames: int = Field(4, ge=2)
+    max_frames: int = Field(768, ge=2)  # longer episodes are subsampled uniformly (recorded in the labels)
+    pixels: PixelBudget
+
+
+class StructuredOutputs(BaseModel):
+    """Grammar-constrained decoding settings for the engines that take them."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    backend: Literal["xgrammar", "guidance", "outlines", "lm-format-enforcer"] = "xgrammar"
+    disable_any_whitespace: bool = True  # a random model otherwise loops on whitespace
+
+
+class ModelCard(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    name: str
+    description: str
+    family: Literal["qwen2_5_vl"] = "qwen2_5_vl"
+    weights: str  # a hub id (resolved from the local hub cache only) or a local folder; "~" and $TREAD_HOME expand
+    revision: str | None = None
+    dtype: Literal["bfloat16", "float16", "float32"] = "bfloat16"
+    max_model_len: int = Field(ge=512)
+    image: PixelBudget
+    video: VideoSettings
+    backend: Literal["transformers", "vllm", "openai"] = "vllm"
+    structured_outputs: StructuredOutputs = StructuredOutputs()
+    sampling: SamplingSettings = SamplingSettings()
+
+    def weights_path(self) -> str:
+        """The weights as a local path when they look like one, else the hub id unchanged."""
+        w = self.weights.replace("$TREAD_HOME", str(home()))
+        if w.startswith(("/", "~", ".")):
+            return str(Path(w).expanduser())
+        return w
+
+
+class CardError(ValueError):
+    pass
+
+
+def card_files() -> dict[str, Path]:
+    return {p.stem: p for p in sorted(MODEL_CARDS_DIR.glob("*.yaml"))}
+
+
+def load_card(name_or_path: str) -> ModelCard:
+    """A card by name (a file in model_cards/) or by path to a YAML file."""
+    path = Path(name_or_path)
+    if path.suffix not in (".yaml", ".yml"):
+        files = card_files()
+        if name_or_path not in files:
+            raise CardError(f"unknown model card {name_or_path!r}; known: {', '.join(files)}")
+        path = files[name_or_path]
+    try:
+        data = yaml.safe_load(path.read_text())
+        return ModelCard.model_validate(data)
+    except FileNotFoundError:
+        raise CardError(f"{path}: model card file not found") from None
+    except (yaml.YAMLError, ValidationError) as e:
+        raise CardError(f"{path}: invalid model card: {e}") from None
+
+
+def all_cards() -> list[ModelCard]:
+    return [load_card(str(p)) for p in card_files().values()]

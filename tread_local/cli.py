@@ -1,0 +1,160 @@
+"""The `tread` command line."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from tread_local.backends.base import BackendError
+from tread_local.cards import CardError, all_cards, load_card
+from tread_local.config import ConfigError, RunConfig, load_config, parse_override
+from tread_local.episodes import EpisodeError
+from tread_local.labels import STAGES, LabelsError, Stage, read_labels
+
+app = typer.Typer(help="Relabel robot demonstration datasets with a local vision-language model (TREAD).", no_args_is_help=True)
+model_app = typer.Typer(help="Model cards and the tiny test model.", no_args_is_help=True)
+app.add_typer(model_app, name="model")
+console = Console(stderr=True)
+
+# Errors caused by the user's input: printed as one line, exit code 2, no traceback.
+USER_ERRORS = (ConfigError, CardError, EpisodeError, LabelsError, BackendError, FileNotFoundError, ValueError)
+
+ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", help="Run config YAML.")]
+DatasetOpt = Annotated[Path | None, typer.Option("--dataset", "-d", help="Source dataset folder (overrides the config).")]
+OutputOpt = Annotated[Path | None, typer.Option("--output", "-o", help="Output folder (default: <dataset>.tread).")]
+CardOpt = Annotated[str | None, typer.Option("--card", help="Model card name or YAML path.")]
+SetOpt = Annotated[list[str] | None, typer.Option("--set", "-s", help="Override a setting: KEY=VALUE (dotted keys, YAML values).")]
+RetryOpt = Annotated[bool, typer.Option("--retry-failed", help="Run failed episodes again.")]
+
+
+def _config(config: Path | None, dataset: Path | None, output: Path | None, card: str | None, sets: list[str] | None) -> RunConfig:
+    overrides: dict[str, Any] = dict(parse_override(s) for s in sets or [])
+    for key, value in (("dataset", dataset), ("output", output), ("model.card", card)):
+        if value is not None:
+            overrides[key] = str(value)
+    if config is None and "dataset" not in overrides:
+        raise ConfigError("no dataset: give --dataset or a --config that names one")
+    return load_config(config, overrides)
+
+
+def _fail(e: Exception) -> typer.Exit:
+    console.print(f"[red]error:[/red] {e}", highlight=False, soft_wrap=True)
+    return typer.Exit(2)
+
+
+def _run(cfg: RunConfig, stages: tuple[Stage, ...], export: bool, retry_failed: bool = False) -> None:
+    from tread_local.runner import Runner  # heavy imports only for commands that run stages
+
+    runner = Runner(cfg, console)
+    try:
+        summary = runner.run(stages, export=export, retry_failed=retry_failed)
+    finally:
+        runner.close()
+    console.print(f"labels: {runner.labels_path}")
+    if summary.failed:
+        raise typer.Exit(1)
+
+
+def _stage_command(stages: tuple[Stage, ...], export: bool, doc: str):  # noqa: ANN202 - typer command factory
+    def command(
+        config: ConfigOpt = None,
+        dataset: DatasetOpt = None,
+        output: OutputOpt = None,
+        card: CardOpt = None,
+        set_: SetOpt = None,
+        retry_failed: RetryOpt = False,
+    ) -> None:
+        try:
+            _run(_config(config, dataset, output, card, set_), stages, export, retry_failed)
+        except USER_ERRORS as e:
+            raise _fail(e) from None
+
+    command.__doc__ = doc
+    return command
+
+
+app.command("relabel")(_stage_command(STAGES, True, "Run all three stages and write labels.jsonl, D_A and D_H."))
+app.command("decompose")(_stage_command(("decompose",), False, "Stage 1 only: sub-task plans."))
+app.command("segment")(_stage_command(("segment",), False, "Stage 2 only: sub-task start/end times (needs stage 1)."))
+app.command("diversify")(_stage_command(("diversify",), False, "Stage 3 only: paraphrases (needs stage 2)."))
+
+
+@app.command("export")
+def export_cmd(config: ConfigOpt = None, dataset: DatasetOpt = None, output: OutputOpt = None, set_: SetOpt = None) -> None:
+    """Write D_A and D_H from an existing labels.jsonl (no VLM calls)."""
+    from tread_local.export.datasets import export_datasets
+
+    try:
+        cfg = _config(config, dataset, output, None, set_)
+        records = read_labels(cfg.output_dir / "labels.jsonl")
+        if not records:
+            raise FileNotFoundError(f"{cfg.output_dir / 'labels.jsonl'}: no labels to export")
+        for x in export_datasets(cfg, list(records.values())):
+            console.print(f"{x.name}: {x.path} ({x.episodes} episodes, {x.frames} frames, {x.size_ratio:.1%} of source size)")
+    except USER_ERRORS as e:
+        raise _fail(e) from None
+
+
+@app.command("sample-data")
+def sample_data_cmd(
+    root: Annotated[Path, typer.Argument(help="Folder to write the LeRobot v3.0 sample dataset into.")],
+    episodes: Annotated[int, typer.Option(help="Number of episodes.")] = 8,
+    seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
+) -> None:
+    """Generate the procedural sample dataset (with ground-truth segments)."""
+    from tread_local.sample_data import generate_sample_dataset
+
+    generate_sample_dataset(root, episodes=episodes, seed=seed)
+    console.print(f"sample dataset: {root}")
+
+
+@app.command("demo")
+def demo_cmd(
+    output: Annotated[Path, typer.Option("--output", "-o", help="Folder for the sample data and the results.")] = Path("tread-demo"),
+    episodes: Annotated[int, typer.Option(help="Number of sample episodes.")] = 8,
+) -> None:
+    """Build the tiny model and the sample data (if absent) and relabel it end to end on the CPU."""
+    from tread_local.sample_data import generate_sample_dataset
+    from tread_local.tiny import build_tiny
+
+    card = load_card("tiny-qwen2.5-vl")
+    console.print(f"tiny model: {build_tiny(Path(card.weights_path()))}")
+    dataset = output / "sample"
+    if not (dataset / "meta" / "info.json").exists():
+        generate_sample_dataset(dataset, episodes=episodes)
+    console.print(f"sample dataset: {dataset}")
+    try:
+        _run(load_config(None, {"dataset": str(dataset), "model": {"card": card.name}}), STAGES, True)
+    except USER_ERRORS as e:
+        raise _fail(e) from None
+
+
+@model_app.command("list")
+def model_list() -> None:
+    """Show the model cards in model_cards/."""
+    table = Table("card", "weights", "backend", "dtype", "max len", "video fps", "max frames")
+    try:
+        cards = all_cards()
+    except CardError as e:
+        raise _fail(e) from None
+    for c in cards:
+        table.add_row(c.name, c.weights, c.backend, c.dtype, str(c.max_model_len), str(c.video.fps), str(c.video.max_frames))
+    Console().print(table)
+
+
+@model_app.command("build-tiny")
+def model_build_tiny(
+    out_dir: Annotated[Path | None, typer.Argument(help="Folder for the checkpoint (default: the tiny card's weights path).")] = None,
+    seed: Annotated[int, typer.Option(help="Random seed of the weights.")] = 0,
+) -> None:
+    """Write a tiny random Qwen2.5-VL (real Qwen2 vocabulary and processors); nothing is downloaded."""
+    from tread_local.tiny import build_tiny
+
+    target = out_dir or Path(load_card("tiny-qwen2.5-vl").weights_path())
+    console.print(f"tiny model: {build_tiny(target, seed=seed)}")
+
+

@@ -1,0 +1,125 @@
+"""The run configuration: one YAML file validated by pydantic, plus command-line overrides."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from tread_local.paths import PROMPTS_DIR
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class ModelSection(_Section):
+    card: str = "tiny-qwen2.5-vl"  # a name in model_cards/ or a path to a card YAML
+    weights: str | None = None  # overrides the card's weights (local folder or hub id)
+
+
+class BackendSection(_Section):
+    name: Literal["transformers", "vllm", "openai"] | None = None  # None: the card's backend
+    options: dict[str, Any] = Field(default_factory=dict)  # passed to the engine's constructor
+
+
+class SamplingOverrides(_Section):
+    """Overrides of the card's sampling defaults; unset fields keep the card's value."""
+
+    temperature: float | None = Field(None, ge=0.0, le=2.0)
+    top_p: float | None = Field(None, gt=0.0, le=1.0)
+    max_tokens: int | None = Field(None, ge=1)
+    seed: int | None = None
+
+
+class DecomposeSection(_Section):
+    max_subtasks: int = Field(8, ge=1, le=16)
+
+
+class SegmentSection(_Section):
+    few_shot: Path = PROMPTS_DIR / "fewshot" / "default.yaml"  # examples shown before each query
+    time_resolution_s: float = Field(0.1, gt=0.0, le=5.0)  # grid of the answer's times
+    min_segment_s: float = Field(0.3, ge=0.0)  # shorter sub-tasks are dropped (recorded as a repair)
+
+
+class DiversifySection(_Section):
+    k: int = Field(3, ge=1, le=10)  # paraphrases per sub-task
+    choose: Literal["random", "first"] = "random"  # which paraphrase becomes D_H's task
+    seed: int = 0  # for choose=random; the choice depends only on (seed, episode, sub-task)
+
+
+class ExportSection(_Section):
+    video_mode: Literal["hardlink", "symlink", "copy"] = "hardlink"
+
+
+class RunConfig(_Section):
+    dataset: Path  # the source dataset (LeRobot v3.0 folder)
+    output: Path | None = None  # default: "<dataset>.tread" beside the dataset
+    camera: str | None = None  # video key shown to the VLM; default: the dataset's first camera
+    episodes: list[int] | None = None  # episode indices to relabel; default: all
+    batch_size: int = Field(8, ge=1)  # requests handed to the backend at once
+    model: ModelSection = ModelSection()
+    backend: BackendSection = BackendSection()
+    sampling: SamplingOverrides = SamplingOverrides()
+    decompose: DecomposeSection = DecomposeSection()
+    segment: SegmentSection = SegmentSection()
+    diversify: DiversifySection = DiversifySection()
+    export: ExportSection = ExportSection()
+
+    @field_validator("dataset", "output", mode="after")
+    @classmethod
+    def _expand(cls, v: Path | None) -> Path | None:
+        return None if v is None else v.expanduser()
+
+    @property
+    def output_dir(self) -> Path:
+        return self.output or self.dataset.with_name(self.dataset.name + ".tread")
+
+
+class ConfigError(ValueError):
+    pass
+
+
+def _set_dotted(data: dict[str, Any], key: str, value: Any) -> None:
+    node = data
+    *parents, leaf = key.split(".")
+    for p in parents:
+        node = node.setdefault(p, {})
+        if not isinstance(node, dict):
+            raise ConfigError(f"override {key!r}: {p!r} is not a section")
+    node[leaf] = value
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """'segment.min_segment_s=0.5' -> ('segment.min_segment_s', 0.5); the value is parsed as YAML."""
+    if "=" not in text:
+        raise ConfigError(f"override {text!r} is not KEY=VALUE")
+    key, raw = text.split("=", 1)
+    return key.strip(), yaml.safe_load(raw)
+
+
+def load_config(path: Path | None = None, overrides: dict[str, Any] | None = None) -> RunConfig:
+    """Read a YAML config (relative paths in it resolve against its folder), apply overrides, validate."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        try:
+            data = yaml.safe_load(path.read_text()) or {}
+        except FileNotFoundError:
+            raise ConfigError(f"{path}: config file not found") from None
+        except yaml.YAMLError as e:
+            raise ConfigError(f"{path}: not valid YAML: {e}") from None
+        if not isinstance(data, dict):
+            raise ConfigError(f"{path}: a config must be a mapping of settings")
+        for key in ("dataset", "output"):
+            if isinstance(data.get(key), str) and not Path(data[key]).expanduser().is_absolute():
+                data[key] = str(path.parent / data[key])
+    for key, value in (overrides or {}).items():
+        _set_dotted(data, key, value)
+    try:
+        return RunConfig.model_validate(data)
+    except ValidationError as e:
+        where = str(path) if path else "config"
+        lines = [f"{where}: field '{'.'.join(map(str, err['loc']))}': {err['msg']}" for err in e.errors()]
+        raise ConfigError("\n".join(lines)) from None

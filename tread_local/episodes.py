@@ -1,0 +1,60 @@
+"""The one Episode record that stages and exports see of a source dataset.
+
+Frame indices are 0-based positions inside the episode; ranges are half-open [start, end).
+Times are seconds from the episode's first frame: frame i is at i / fps.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+FrameReader = Callable[[str, Sequence[int]], np.ndarray]
+"""(camera key, frame indices) -> uint8 array (N, H, W, 3), RGB, in the order asked."""
+
+ArrayReader = Callable[[], dict[str, np.ndarray]]
+"""() -> per-frame numeric columns of the episode, e.g. {"observation.state": (T, S), "action": (T, A)}."""
+
+
+class EpisodeError(ValueError):
+    """Bad input in one episode: the message names the file, the episode and the field."""
+
+
+@dataclass(frozen=True)
+class Episode:
+    source: str  # root folder (or file) of the source dataset
+    index: int  # the episode's index in its source (LeRobot: episode_index)
+    instruction: str  # the original language instruction (LeRobot: the episode's task)
+    fps: float  # frames per second at which the episode was recorded and encoded
+    length: int  # number of frames
+    cameras: tuple[str, ...]  # camera keys, e.g. ("observation.images.image", ...)
+    read_frames: FrameReader = field(repr=False, compare=False)
+    read_arrays: ArrayReader = field(repr=False, compare=False)
+
+    @property
+    def key(self) -> str:
+        """Stable id of the episode inside its source, used in labels and file names."""
+        return f"episode_{self.index:06d}"
+
+    @property
+    def duration(self) -> float:
+        """Seconds covered by the episode: length / fps."""
+        return self.length / self.fps
+
+    def frames(self, camera: str, indices: Sequence[int]) -> np.ndarray:
+        if camera not in self.cameras:
+            raise EpisodeError(
+                f"{self.source}: episode {self.index}: unknown camera key {camera!r} "
+                f"(field 'camera'; available: {', '.join(self.cameras)})"
+            )
+        bad = [i for i in indices if not 0 <= i < self.length]
+        if bad:
+            raise EpisodeError(
+                f"{self.source}: episode {self.index}: frame indices {bad[:5]} outside 0..{self.length - 1}"
+            )
+        return self.read_frames(camera, list(indices))
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return self.read_arrays()

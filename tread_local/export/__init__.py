@@ -1,0 +1,1 @@
+"""Exports: datasets built from labels plus the source, never calling the VLM."""

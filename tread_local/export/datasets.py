@@ -1,0 +1,62 @@
+"""D_A (task = sub-task label) and D_H (task = chosen paraphrase) as LeRobot v3.0 datasets."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from tread_local.config import RunConfig
+from tread_local.formats.lerobot_v3 import SubEpisode, write_subepisodes
+from tread_local.labels import EpisodeLabels, Segment
+
+# name -> which text of a segment becomes the sub-episode's task
+VARIANTS: dict[str, Callable[[Segment], str | None]] = {
+    "D_A": lambda seg: seg.label,
+    "D_H": lambda seg: seg.chosen,
+}
+
+
+@dataclass(frozen=True)
+class ExportResult:
+    name: str
+    path: Path
+    episodes: int
+    frames: int
+    bytes: int
+    source_bytes: int
+
+    @property
+    def size_ratio(self) -> float:
+        return self.bytes / self.source_bytes if self.source_bytes else 0.0
+
+    def to_dict(self) -> dict[str, object]:
+        return {**asdict(self), "path": str(self.path), "size_ratio": self.size_ratio}
+
+
+def sub_episodes(records: Sequence[EpisodeLabels], variant: str) -> list[SubEpisode]:
+    task_of = VARIANTS[variant]
+    items = []
+    for rec in sorted(records, key=lambda r: r.episode_index):
+        if rec.status != "done":
+            continue
+        for seg in rec.segments or []:
+            task = task_of(seg)
+            assert task, f"episode {rec.episode_index}: done but segment {seg.label!r} has no {variant} task"
+            items.append(SubEpisode(rec.episode_index, seg.start_frame, seg.end_frame, task))
+    return items
+
+
+def export_datasets(config: RunConfig, records: Sequence[EpisodeLabels], out: Path | None = None) -> list[ExportResult]:
+    """Write D_A and D_H for the finished episodes into the run's output folder (atomically each)."""
+    out = out or config.output_dir
+    results = []
+    for variant in VARIANTS:
+        items = sub_episodes(records, variant)
+        if not items:
+            continue
+        report = write_subepisodes(config.dataset, out / variant, items, video_mode=config.export.video_mode)
+        results.append(
+            ExportResult(variant, out / variant, report.episodes, report.frames, report.output_bytes, report.source_bytes)
+        )
+    return results

@@ -1,0 +1,219 @@
+"""Runs the stages over a dataset: batches requests per stage, stores labels after every batch,
+skips what a previous run on the same output folder finished, then exports the datasets."""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from tread_local import __version__
+from tread_local.backends.base import Backend, BackendError, SamplingSettings
+from tread_local.backends.registry import create_backend
+from tread_local.cards import ModelCard, load_card
+from tread_local.config import RunConfig
+from tread_local.episodes import Episode, EpisodeError
+from tread_local.export.datasets import ExportResult, export_datasets
+from tread_local.labels import STAGES, EpisodeLabels, Provenance, Stage, Usage, dump_json, read_labels, write_labels
+from tread_local.sources.lerobot_v3 import open_lerobot_v3
+from tread_local.stages.base import StageContext, StageError, StageRunner
+from tread_local.stages.decompose import DecomposeStage
+from tread_local.stages.diversify import DiversifyStage
+from tread_local.stages.segment import SegmentStage
+
+STAGE_CLASSES: dict[Stage, type[StageRunner]] = {
+    "decompose": DecomposeStage,
+    "segment": SegmentStage,
+    "diversify": DiversifyStage,
+}
+
+
+@dataclass
+class RunSummary:
+    episodes: int = 0
+    done: int = 0
+    failed: int = 0
+    segments: int = 0
+    repairs: Counter[str] = field(default_factory=Counter)
+    failures: list[tuple[int, str, str]] = field(default_factory=list)  # (episode, stage, error)
+    stage_seconds: dict[str, float] = field(default_factory=dict)  # wall time this run, per stage
+    vlm_seconds: dict[str, float] = field(default_factory=dict)  # backend time this run, per stage
+    tokens: dict[str, tuple[int, int]] = field(default_factory=dict)  # (prompt, completion), all runs
+    exports: list[ExportResult] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, object]:
+        return {
+            "episodes": self.episodes,
+            "done": self.done,
+            "failed": self.failed,
+            "segments": self.segments,
+            "repairs": dict(self.repairs),
+            "failures": [{"episode": e, "stage": s, "error": m} for e, s, m in self.failures],
+            "stage_seconds": self.stage_seconds,
+            "vlm_seconds": self.vlm_seconds,
+            "tokens": {k: {"prompt": p, "completion": c} for k, (p, c) in self.tokens.items()},
+            "exports": [x.to_dict() for x in self.exports],
+        }
+
+
+def effective_card(config: RunConfig) -> ModelCard:
+    card = load_card(config.model.card)
+    return card.model_copy(update={"weights": config.model.weights}) if config.model.weights else card
+
+
+def effective_sampling(card: ModelCard, config: RunConfig) -> SamplingSettings:
+    overrides = config.sampling.model_dump(exclude_none=True)
+    return card.sampling.model_copy(update=overrides)
+
+
+def load_episodes(config: RunConfig) -> list[Episode]:
+    episodes = open_lerobot_v3(config.dataset, config.camera)
+    if config.episodes is not None:
+        by_index = {ep.index: ep for ep in episodes}
+        missing = [i for i in config.episodes if i not in by_index]
+        if missing:
+            raise EpisodeError(f"{config.dataset}: episodes {missing} not in the dataset (field 'episodes')")
+        episodes = [by_index[i] for i in config.episodes]
+    return episodes
+
+
+def _chunks(items: Sequence[Episode], n: int) -> Iterator[Sequence[Episode]]:
+    for i in range(0, len(items), n):
+        yield items[i : i + n]
+
+
+class Runner:
+    def __init__(self, config: RunConfig, console: Console | None = None, backend: Backend | None = None) -> None:
+        self.config = config
+        self.console = console or Console(stderr=True)
+        self.card = effective_card(config)
+        self.backend_name = config.backend.name or self.card.backend
+        self._backend = backend
+        self.out = config.output_dir
+        self.labels_path = self.out / "labels.jsonl"
+
+    @property
+    def backend(self) -> Backend:
+        if self._backend is None:  # started only when a stage has work, so resumes that are done cost nothing
+            self._backend = create_backend(self.backend_name, self.card, self.config.backend.options)
+        return self._backend
+
+    def close(self) -> None:
+        if self._backend is not None:
+            self._backend.close()
+
+    def run(self, stages: Sequence[Stage] = STAGES, export: bool = True, retry_failed: bool = False) -> RunSummary:
+        episodes = load_episodes(self.config)
+        camera = self.config.camera or episodes[0].cameras[0] if episodes else ""
+        ctx = StageContext(self.config, self.card, camera, effective_sampling(self.card, self.config))
+        records = read_labels(self.labels_path)
+        for ep in episodes:
+            rec = records.get(ep.index)
+            if rec is None or (retry_failed and rec.status == "failed"):
+                records[ep.index] = EpisodeLabels(episode_index=ep.index, instruction=ep.instruction, fps=ep.fps, length=ep.length)
+        self.out.mkdir(parents=True, exist_ok=True)
+        summary = RunSummary()
+        for name in stages:
+            stage = STAGE_CLASSES[name](ctx)
+            t0 = time.perf_counter()
+            summary.vlm_seconds[name] = self._run_stage(stage, episodes, records)
+            summary.stage_seconds[name] = time.perf_counter() - t0
+        for rec in records.values():
+            if rec.status == "pending" and all(rec.finished(s) for s in STAGES):
+                rec.status = "done"
+        write_labels(self.labels_path, records)
+        if export:
+            summary.exports = export_datasets(self.config, [records[ep.index] for ep in episodes])
+        self._summarise(summary, [records[ep.index] for ep in episodes])
+        dump_json(self.out / "summary.json", summary.to_dict())
+        return summary
+
+    def _run_stage(self, stage: StageRunner, episodes: list[Episode], records: dict[int, EpisodeLabels]) -> float:
+        todo = [
+            ep
+            for ep in episodes
+            if records[ep.index].status == "pending" and not records[ep.index].finished(stage.name) and stage.ready(records[ep.index])
+        ]
+        vlm_seconds = 0.0
+        columns = (TextColumn(f"[bold]{stage.name:<9}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+        with Progress(*columns, console=self.console, transient=False) as progress:
+            bar = progress.add_task(stage.name, total=len(todo))
+            for batch in _chunks(todo, self.config.batch_size):
+                planned: list[tuple[Episode, int, int]] = []  # (episode, first request, request count)
+                requests = []
+                for ep in batch:
+                    try:
+                        reqs = stage.requests(ep, records[ep.index])
+                    except (EpisodeError, OSError) as e:
+                        records[ep.index].fail(stage.name, str(e))
+                        continue
+                    planned.append((ep, len(requests), len(reqs)))
+                    requests.extend(reqs)
+                answers = self.backend.generate(requests) if requests else []
+                for ep, first, count in planned:
+                    rec, mine = records[ep.index], answers[first : first + count]
+                    try:
+                        stage.apply(ep, rec, mine)
+                    except (StageError, EpisodeError) as e:
+                        rec.fail(stage.name, str(e))
+                        continue
+                    rec.usage[stage.name] = Usage(
+                        requests=count,
+                        prompt_tokens=sum(a.prompt_tokens for a in mine),
+                        completion_tokens=sum(a.completion_tokens for a in mine),
+                        seconds=sum(a.seconds for a in mine),
+                    )
+                    rec.provenance[stage.name] = self._provenance(stage)
+                vlm_seconds += sum(a.seconds for a in answers)
+                write_labels(self.labels_path, records)
+                progress.advance(bar, len(batch))
+        return vlm_seconds
+
+    def _provenance(self, stage: StageRunner) -> Provenance:
+        return Provenance(
+            card=self.card.name,
+            weights=self.card.weights_path(),
+            backend=self.backend_name,
+            prompt_sha256=stage.prompt_sha256,
+            sampling=stage.ctx.sampling,
+            tread_version=__version__,
+            finished_at=datetime.now(UTC).isoformat(timespec="seconds"),
+        )
+
+    def _summarise(self, summary: RunSummary, records: list[EpisodeLabels]) -> None:
+        summary.episodes = len(records)
+        for rec in records:
+            summary.done += rec.status == "done"
+            if rec.status == "failed":
+                summary.failed += 1
+                summary.failures.append((rec.episode_index, rec.failed_stage or "", rec.error or ""))
+            summary.segments += len(rec.segments or []) if rec.status == "done" else 0
+            summary.repairs.update(r.rule for r in rec.repairs)
+        for name in STAGES:
+            used = [r.usage[name] for r in records if name in r.usage]
+            summary.tokens[name] = (sum(u.prompt_tokens for u in used), sum(u.completion_tokens for u in used))
+        self.console.print(summary_table(summary))
+        for ep, stage, err in summary.failures:
+            self.console.print(f"[red]failed[/red] episode {ep} ({stage}): {err}")
+
+
+def summary_table(summary: RunSummary) -> Table:
+    table = Table(title="tread relabel", show_header=False)
+    table.add_row("episodes", f"{summary.episodes} ({summary.done} done, {summary.failed} failed)")
+    table.add_row("segments", str(summary.segments))
+    table.add_row("repairs", ", ".join(f"{k} {v}" for k, v in sorted(summary.repairs.items())) or "none")
+    for name, secs in summary.stage_seconds.items():
+        p, c = summary.tokens.get(name, (0, 0))
+        table.add_row(name, f"{secs:.1f} s (VLM {summary.vlm_seconds.get(name, 0):.1f} s), tokens {p} in / {c} out")
+    for x in summary.exports:
+        table.add_row(x.name, f"{x.path}: {x.episodes} episodes, {x.frames} frames, {x.size_ratio:.1%} of source size")
+    return table
+
+
+__all__ = ["BackendError", "RunSummary", "Runner", "effective_card", "load_episodes"]

@@ -1,0 +1,90 @@
+"""Pydantic models of every VLM answer; the decoder's JSON schema is generated from them.
+
+Every field is bounded so that grammar-constrained decoding terminates even with a random
+model: strings by a pattern whose quantifier caps the length (lm-format-enforcer cannot combine
+a pattern with maxLength), list lengths by minItems/maxItems, and times by an enum of the
+allowed values (lm-format-enforcer ignores minimum/maximum, and an unbounded number never ends).
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, create_model
+
+# A sub-task label or paraphrase: starts with a letter, at most 80 characters, no control
+# characters or quotes, so that the text is safe as a LeRobot task string and a prompt.
+LABEL_PATTERN = r"^[A-Za-z][A-Za-z0-9 ,'()/-]{1,79}$"
+Label = Annotated[str, Field(pattern=LABEL_PATTERN)]
+
+
+class _Answer(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+def json_schema(model: type[BaseModel]) -> dict[str, Any]:
+    """The JSON schema handed to the decoder for answers validated by `model`."""
+    return model.model_json_schema()
+
+
+def plan_model(max_subtasks: int) -> type[_Answer]:
+    """Stage 1 (decompose): the ordered sub-task list, 1..max_subtasks items."""
+    return create_model(
+        "Plan",
+        __base__=_Answer,
+        subtasks=(list[Label], Field(min_length=1, max_length=max_subtasks)),
+    )
+
+
+def time_grid(duration_s: float, resolution_s: float) -> list[float]:
+    """Allowed answer times in seconds: 0, r, 2r, ... up to the episode's duration (inclusive)."""
+    n = int(duration_s / resolution_s + 1e-9)
+    grid = [round(i * resolution_s, 6) for i in range(n + 1)]
+    if grid[-1] < round(duration_s, 6):
+        grid.append(round(duration_s, 6))
+    return grid
+
+
+def segmentation_model(plan: list[str], duration_s: float, resolution_s: float) -> type[_Answer]:
+    """Stage 2 (segment): start/end seconds for each sub-task of `plan`, in plan order.
+
+    The number and order of the sub-tasks are fixed by the schema: one required key per
+    sub-task (`subtask_1`, `subtask_2`, ...), each holding the sub-task's label as a constant,
+    and times drawn from `time_grid(duration_s, resolution_s)`.
+    """
+    Time = Literal[tuple(time_grid(duration_s, resolution_s))]  # type: ignore[valid-type]
+    fields: dict[str, Any] = {}
+    for i, label in enumerate(plan, start=1):
+        segment = create_model(
+            f"Segment{i}",
+            __base__=_Answer,
+            subtask=(Literal[label], ...),  # type: ignore[valid-type]
+            start=(Time, ...),
+            end=(Time, ...),
+        )
+        fields[f"subtask_{i}"] = (segment, ...)
+    return create_model("Segmentation", __base__=_Answer, **fields)
+
+
+def segmentation_times(answer: BaseModel) -> list[tuple[float, float]]:
+    """(start, end) seconds per sub-task, in plan order, from a validated segmentation answer."""
+    return [(float(s.start), float(s.end)) for s in (getattr(answer, k) for k in type(answer).model_fields)]
+
+
+def segmentation_json(plan: list[str], times: list[tuple[float, float]]) -> str:
+    """A segmentation answer as the model should write it (the few-shot examples' model turns)."""
+    answer = {
+        f"subtask_{i}": {"subtask": label, "start": round(s, 6), "end": round(e, 6)}
+        for i, (label, (s, e)) in enumerate(zip(plan, times, strict=True), start=1)
+    }
+    return json.dumps(answer, separators=(",", ":"))  # no whitespace, as the decoder is constrained
+
+
+def paraphrases_model(k: int) -> type[_Answer]:
+    """Stage 3 (diversify): exactly k paraphrases of one sub-task label."""
+    return create_model(
+        "Paraphrases",
+        __base__=_Answer,
+        paraphrases=(list[Label], Field(min_length=k, max_length=k)),
+    )

@@ -1,0 +1,1 @@
+"""Adapters that turn a source dataset on disk into tread_local.episodes.Episode records."""

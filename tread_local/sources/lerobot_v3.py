@@ -1,0 +1,40 @@
+"""Episodes of a local LeRobot v3.0 dataset, read lazily through formats.lerobot_v3."""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+from tread_local.episodes import Episode
+from tread_local.formats.lerobot_v3 import DatasetError, LeRobotV3Dataset
+
+
+def open_lerobot_v3(root: str | Path, camera: str | None = None) -> list[Episode]:
+    """One Episode per dataset episode, in meta/episodes order.
+
+    `camera` is the configured camera key (default: the first video feature). It comes first in
+    every Episode.cameras, followed by the dataset's other video keys. The instruction is the
+    episode's first task, or "" when it has none. Frames and arrays are read only when an Episode asks for them.
+    """
+    dataset = LeRobotV3Dataset(root)
+    if not dataset.video_keys:
+        raise DatasetError(f"{dataset.root}: no video features, so no camera to read")
+    chosen = dataset.video_keys[0] if camera is None else camera
+    dataset.check_camera(chosen)
+    cameras = (chosen, *(k for k in dataset.video_keys if k != chosen))
+    episodes = []
+    for meta in dataset.episodes:
+        # An episode without a task is kept (instruction ""), so that only that episode fails.
+        episodes.append(
+            Episode(
+                source=str(dataset.root),
+                index=meta.index,
+                instruction=meta.tasks[0] if meta.tasks else "",
+                fps=dataset.fps,
+                length=meta.length,
+                cameras=cameras,
+                read_frames=functools.partial(dataset.decode_frames, meta.index),
+                read_arrays=functools.partial(dataset.read_arrays, meta.index),
+            )
+        )
+    return episodes

@@ -1,0 +1,36 @@
+"""Stage 1: instruction + first frame -> ordered sub-task labels."""
+
+from __future__ import annotations
+
+from tread_local.backends.base import Answer, Image, Message, Request
+from tread_local.episodes import Episode, EpisodeError
+from tread_local.labels import EpisodeLabels
+from tread_local.prompts import load_prompt
+from tread_local.schemas import json_schema, plan_model
+from tread_local.stages.base import StageContext, StageRunner, validate
+
+
+class DecomposeStage(StageRunner):
+    name = "decompose"
+
+    def __init__(self, ctx: StageContext) -> None:
+        super().__init__(ctx)
+        self.prompt = load_prompt("decompose")
+        self.prompt_sha256 = self.prompt.sha256
+        self.model = plan_model(ctx.config.decompose.max_subtasks)
+        self.schema = json_schema(self.model)
+
+    def requests(self, episode: Episode, labels: EpisodeLabels) -> list[Request]:
+        if not episode.instruction.strip():
+            raise EpisodeError(f"{episode.source}: episode {episode.index}: field 'task': no instruction to decompose")
+        first = episode.frames(self.ctx.camera, [0])[0]
+        text = self.prompt.render_user(instruction=episode.instruction, max_subtasks=self.ctx.config.decompose.max_subtasks)
+        messages = (
+            Message("system", (self.prompt.render_system(),)),
+            Message("user", (Image(first), text)),
+        )
+        return [Request(self.request_id(episode), messages, self.schema, self.ctx.sampling)]
+
+    def apply(self, episode: Episode, labels: EpisodeLabels, answers: list[Answer]) -> None:
+        plan = validate(self.model, answers[0], episode, self.name)
+        labels.plan = [s.strip() for s in plan.subtasks]

@@ -1,0 +1,119 @@
+"""Stage 2: episode video + the stage-1 plan, after few-shot examples -> start/end seconds per sub-task."""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from pathlib import Path
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from tread_local.backends.base import Answer, Message, Request
+from tread_local.episodes import Episode
+from tread_local.labels import EpisodeLabels, Segment
+from tread_local.prompts import load_prompt
+from tread_local.repair import RepairRejected, frame_to_seconds, repair_segments
+from tread_local.schemas import json_schema, segmentation_json, segmentation_model, segmentation_times
+from tread_local.sources.lerobot_v3 import open_lerobot_v3
+from tread_local.stages.base import StageContext, StageError, StageRunner, validate
+from tread_local.video import episode_video
+
+
+class FewShotExample(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    episode: int  # episode index in the few-shot dataset
+    plan: list[str] = Field(min_length=1)
+    segments: list[tuple[float, float]]  # start/end seconds per sub-task, plan order
+
+    @model_validator(mode="after")
+    def _same_length(self) -> FewShotExample:
+        if len(self.plan) != len(self.segments):
+            raise ValueError(f"plan has {len(self.plan)} sub-tasks but segments has {len(self.segments)}")
+        return self
+
+
+class FewShotSet(BaseModel):
+    """A YAML file of worked examples: episodes of a LeRobot dataset with known segments."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    dataset: Path  # relative paths resolve against the YAML file's folder
+    camera: str | None = None
+    examples: list[FewShotExample]
+
+
+def load_few_shot(path: Path) -> tuple[FewShotSet, str]:
+    """The parsed few-shot set and the sha256 of its file."""
+    try:
+        raw = path.read_bytes()
+        fs = FewShotSet.model_validate(yaml.safe_load(raw))
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: few-shot file not found (field 'segment.few_shot')") from None
+    except ValidationError as e:
+        err = e.errors()[0]
+        raise ValueError(f"{path}: field '{'.'.join(map(str, err['loc']))}': {err['msg']}") from None
+    if not fs.dataset.is_absolute():
+        fs.dataset = path.parent / fs.dataset
+    return fs, hashlib.sha256(raw).hexdigest()
+
+
+class SegmentStage(StageRunner):
+    name = "segment"
+
+    def __init__(self, ctx: StageContext) -> None:
+        super().__init__(ctx)
+        self.prompt = load_prompt("segment")
+        few_shot, few_shot_sha = load_few_shot(ctx.config.segment.few_shot)
+        self.prompt_sha256 = hashlib.sha256((self.prompt.sha256 + few_shot_sha).encode()).hexdigest()
+        # Fixed instructions and worked examples come first, identical for every episode, so
+        # engines with prefix caching reuse them; the episode's own video and text come last.
+        self.prefix: tuple[Message, ...] = (Message("system", (self.prompt.render_system(),)),)
+        if few_shot.examples:
+            by_index = {ep.index: ep for ep in open_lerobot_v3(few_shot.dataset, few_shot.camera)}
+            for ex in few_shot.examples:
+                if ex.episode not in by_index:
+                    raise ValueError(f"{ctx.config.segment.few_shot}: example episode {ex.episode} not in {few_shot.dataset}")
+                ep = by_index[ex.episode]
+                self.prefix += (
+                    self._user_turn(ep, ex.plan, ep.cameras[0] if few_shot.camera is None else few_shot.camera),
+                    Message("assistant", (segmentation_json(ex.plan, ex.segments),)),
+                )
+
+    def ready(self, labels: EpisodeLabels) -> bool:
+        return labels.finished("decompose")
+
+    def _user_turn(self, episode: Episode, plan: list[str], camera: str) -> Message:
+        video, _ = episode_video(episode, camera, self.ctx.card.video)
+        text = self.prompt.render_user(duration=episode.duration, instruction=episode.instruction, plan=plan)
+        return Message("user", (video, text))
+
+    def requests(self, episode: Episode, labels: EpisodeLabels) -> list[Request]:
+        assert labels.plan is not None
+        _, labels.video = episode_video(episode, self.ctx.camera, self.ctx.card.video)
+        model = segmentation_model(labels.plan, episode.duration, self.ctx.config.segment.time_resolution_s)
+        messages = self.prefix + (self._user_turn(episode, labels.plan, self.ctx.camera),)
+        return [Request(self.request_id(episode), messages, json_schema(model), self.ctx.sampling)]
+
+    def apply(self, episode: Episode, labels: EpisodeLabels, answers: list[Answer]) -> None:
+        assert labels.plan is not None
+        model = segmentation_model(labels.plan, episode.duration, self.ctx.config.segment.time_resolution_s)
+        times = segmentation_times(validate(model, answers[0], episode, self.name))
+        min_frames = max(1, math.ceil(self.ctx.config.segment.min_segment_s * episode.fps - 1e-9))
+        try:
+            ranges, repairs = repair_segments(times, fps=episode.fps, length=episode.length, min_frames=min_frames)
+        except RepairRejected as e:
+            raise StageError(f"{episode.source}: episode {episode.index}: segments rejected: {e}") from None
+        labels.answered_times = times
+        labels.repairs = repairs
+        labels.segments = [
+            Segment(
+                label=labels.plan[r.subtask],
+                start_s=frame_to_seconds(r.start, episode.fps),
+                end_s=frame_to_seconds(r.end, episode.fps),
+                start_frame=r.start,
+                end_frame=r.end,
+            )
+            for r in ranges
+        ]
