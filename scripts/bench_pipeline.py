@@ -60,6 +60,7 @@ def main() -> None:
             f"{sum(u.completion_tokens for u in used) / n:.0f}",
         )
     console.print(table)
+    console.print(f"backend start (model, processor, grammar index): {summary.backend_load_seconds:.2f} s")
     vlm_total = sum(summary.vlm_seconds.values())
     console.print(f"whole run {total:.2f} s (incl. model load and export): per episode {total / n:.2f} s, "
                   f"of which VLM {vlm_total / n:.2f} s and everything else {(total - vlm_total) / n:.2f} s")

@@ -22,13 +22,15 @@ if ! command -v ffmpeg >/dev/null 2>&1; then
 fi
 
 [ -x "$VENV/bin/python" ] || "$PYTHON" -m venv "$VENV"
-pip=("$VENV/bin/python" -m pip --disable-pip-version-check -q)
+pip() {  # quiet, minus the warnings this machine's pip configuration prints for every package
+  "$VENV/bin/python" -m pip --disable-pip-version-check -q "$@" 2>&1 | { grep -v "is ignored: it is neither a file nor a directory" || true; }
+}
 # torch==2.13.0 is the CPU build (an unpinned torch would pull a CUDA build of several GB).
-"${pip[@]}" install -r requirements.txt
+pip install -r requirements.txt
 # Packages whose own pins conflict with the rest (lerobot 0.4.4 pins torch<2.11 and older hub
 # libraries); what they need at run time is pinned in requirements.txt instead.
-"${pip[@]}" install --no-deps -r requirements-nodeps.txt
-"${pip[@]}" install --no-deps -e .
+pip install --no-deps -r requirements-nodeps.txt
+pip install --no-deps -e .
 
 # PyPI's torchvision is a CUDA build whose C++ ops cannot load beside the CPU torch; this hook
 # registers their schemas before torchvision is first imported (see tread_local/_torchvision_fix.py).

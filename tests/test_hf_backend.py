@@ -234,6 +234,8 @@ def test_bad_requests_are_refused_clearly(backend: TransformersBackend) -> None:
         backend.generate([request(Both)])
     with pytest.raises(BackendError, match="uint8"):
         backend.generate([request(Timing, (Image(IMAGE.astype(np.float32)),))])
+    with pytest.raises(BackendError, match="processor refused.*aspect ratio"):
+        backend.generate([request(Timing, (Image(np.zeros((2, 600, 3), dtype=np.uint8)),))])
 
 
 @pytest.mark.parametrize(

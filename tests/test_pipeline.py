@@ -36,7 +36,10 @@ class CountingBackend(Backend):
 @pytest.fixture(scope="module")
 def config(tiny_model, sample_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("run") / "out"
-    return load_config(None, {"dataset": str(sample_dataset), "output": str(out), "batch_size": 3})
+    # Seeded sampling: greedy decoding of the random model plans one sub-task per episode, and
+    # sub-episodes that start inside their source episode are what this test is about.
+    overrides = {"dataset": str(sample_dataset), "output": str(out), "batch_size": 3, "sampling": {"temperature": 1.0, "seed": 0}}
+    return load_config(None, overrides)
 
 
 @pytest.fixture(scope="module")
@@ -70,6 +73,7 @@ def test_every_episode_is_relabelled(run, config, backend):
         for seg in rec.segments:
             assert len(seg.paraphrases) == k and seg.chosen in seg.paraphrases
             assert seg.label in rec.plan
+    assert any(seg.start_frame > 0 for rec in labels.values() for seg in rec.segments)
     # one decompose and one segment request per episode, one diversify request per segment
     n_segments = sum(len(r.segments) for r in labels.values())
     assert len(backend.requests) == 2 * len(episodes) + n_segments
@@ -139,7 +143,7 @@ def test_a_killed_run_continues_from_the_last_batch(run, config, backend, tmp_pa
     new = backend.requests[asked:]
     assert summary.done == len(labels) and not any(r.id.startswith("decompose/") for r in new)
     resumed = read_labels(out / "labels.jsonl")
-    for i, rec in labels.items():  # greedy decoding: the same answers as the uninterrupted run
+    for i, rec in labels.items():  # seeded decoding: the same answers as the uninterrupted run
         assert resumed[i].segments == rec.segments and resumed[i].plan == rec.plan
 
 

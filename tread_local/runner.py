@@ -42,7 +42,8 @@ class RunSummary:
     segments: int = 0
     repairs: Counter[str] = field(default_factory=Counter)
     failures: list[tuple[int, str, str]] = field(default_factory=list)  # (episode, stage, error)
-    stage_seconds: dict[str, float] = field(default_factory=dict)  # wall time this run, per stage
+    backend_load_seconds: float = 0.0  # starting the engine (model, processor, grammar), this run
+    stage_seconds: dict[str, float] = field(default_factory=dict)  # wall time this run, per stage, load excluded
     vlm_seconds: dict[str, float] = field(default_factory=dict)  # backend time this run, per stage
     tokens: dict[str, tuple[int, int]] = field(default_factory=dict)  # (prompt, completion), all runs
     exports: list[ExportResult] = field(default_factory=list)
@@ -55,6 +56,7 @@ class RunSummary:
             "segments": self.segments,
             "repairs": dict(self.repairs),
             "failures": [{"episode": e, "stage": s, "error": m} for e, s, m in self.failures],
+            "backend_load_seconds": self.backend_load_seconds,
             "stage_seconds": self.stage_seconds,
             "vlm_seconds": self.vlm_seconds,
             "tokens": {k: {"prompt": p, "completion": c} for k, (p, c) in self.tokens.items()},
@@ -95,13 +97,16 @@ class Runner:
         self.card = effective_card(config)
         self.backend_name = config.backend.name or self.card.backend
         self._backend = backend
+        self._load_seconds = 0.0
         self.out = config.output_dir
         self.labels_path = self.out / "labels.jsonl"
 
     @property
     def backend(self) -> Backend:
         if self._backend is None:  # started only when a stage has work, so resumes that are done cost nothing
+            t0 = time.perf_counter()
             self._backend = create_backend(self.backend_name, self.card, self.config.backend.options)
+            self._load_seconds = time.perf_counter() - t0
         return self._backend
 
     def close(self) -> None:
@@ -121,9 +126,10 @@ class Runner:
         summary = RunSummary()
         for name in stages:
             stage = STAGE_CLASSES[name](ctx)
-            t0 = time.perf_counter()
+            t0, loaded_before = time.perf_counter(), self._load_seconds
             summary.vlm_seconds[name] = self._run_stage(stage, episodes, records)
-            summary.stage_seconds[name] = time.perf_counter() - t0
+            summary.stage_seconds[name] = time.perf_counter() - t0 - (self._load_seconds - loaded_before)
+        summary.backend_load_seconds = self._load_seconds
         for rec in records.values():
             if rec.status == "pending" and all(rec.finished(s) for s in STAGES):
                 rec.status = "done"
@@ -208,6 +214,7 @@ def summary_table(summary: RunSummary) -> Table:
     table.add_row("episodes", f"{summary.episodes} ({summary.done} done, {summary.failed} failed)")
     table.add_row("segments", str(summary.segments))
     table.add_row("repairs", ", ".join(f"{k} {v}" for k, v in sorted(summary.repairs.items())) or "none")
+    table.add_row("backend start", f"{summary.backend_load_seconds:.1f} s")
     for name, secs in summary.stage_seconds.items():
         p, c = summary.tokens.get(name, (0, 0))
         table.add_row(name, f"{secs:.1f} s (VLM {summary.vlm_seconds.get(name, 0):.1f} s), tokens {p} in / {c} out")

@@ -71,7 +71,10 @@ class TransformersBackend(Backend):
 
     def _generate_batch(self, batch: list[Request]) -> list[Answer]:
         started = time.perf_counter()
-        inputs = self._inputs(batch)
+        try:
+            inputs = self._inputs(batch)
+        except ValueError as e:  # e.g. an image narrower than 1:200
+            raise BackendError(f"requests {', '.join(r.id for r in batch)}: the processor refused the input: {e}") from e
         prompt_tokens = inputs["attention_mask"].sum(dim=1).tolist()
         for request, n in zip(batch, prompt_tokens, strict=True):
             if n >= self.card.max_model_len:
