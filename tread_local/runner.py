@@ -14,7 +14,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from tread_local import __version__
-from tread_local.backends.base import Backend, BackendError, SamplingSettings
+from tread_local.backends.base import Backend, SamplingSettings
 from tread_local.backends.registry import create_backend
 from tread_local.cards import ModelCard, load_card
 from tread_local.config import RunConfig
@@ -222,5 +222,3 @@ def summary_table(summary: RunSummary) -> Table:
         table.add_row(x.name, f"{x.path}: {x.episodes} episodes, {x.frames} frames, {x.size_ratio:.1%} of source size")
     return table
 
-
-__all__ = ["BackendError", "RunSummary", "Runner", "effective_card", "load_episodes"]
