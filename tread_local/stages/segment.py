@@ -17,7 +17,7 @@ from tread_local.repair import RepairRejected, frame_to_seconds, repair_segments
 from tread_local.schemas import json_schema, segmentation_json, segmentation_model, segmentation_times
 from tread_local.sources.lerobot_v3 import open_lerobot_v3
 from tread_local.stages.base import StageContext, StageError, StageRunner, validate
-from tread_local.video import episode_video
+from tread_local.video import VideoSampling, episode_video
 
 
 class FewShotExample(BaseModel):
@@ -76,24 +76,22 @@ class SegmentStage(StageRunner):
                 if ex.episode not in by_index:
                     raise ValueError(f"{ctx.config.segment.few_shot}: example episode {ex.episode} not in {few_shot.dataset}")
                 ep = by_index[ex.episode]
-                self.prefix += (
-                    self._user_turn(ep, ex.plan, ep.cameras[0] if few_shot.camera is None else few_shot.camera),
-                    Message("assistant", (segmentation_json(ex.plan, ex.segments),)),
-                )
+                turn, _ = self._user_turn(ep, ex.plan, ep.cameras[0] if few_shot.camera is None else few_shot.camera)
+                self.prefix += (turn, Message("assistant", (segmentation_json(ex.plan, ex.segments),)))
 
     def ready(self, labels: EpisodeLabels) -> bool:
         return labels.finished("decompose")
 
-    def _user_turn(self, episode: Episode, plan: list[str], camera: str) -> Message:
-        video, _ = episode_video(episode, camera, self.ctx.card.video)
+    def _user_turn(self, episode: Episode, plan: list[str], camera: str) -> tuple[Message, VideoSampling]:
+        video, sampling = episode_video(episode, camera, self.ctx.card.video)
         text = self.prompt.render_user(duration=episode.duration, instruction=episode.instruction, plan=plan)
-        return Message("user", (video, text))
+        return Message("user", (video, text)), sampling
 
     def requests(self, episode: Episode, labels: EpisodeLabels) -> list[Request]:
         assert labels.plan is not None
-        _, labels.video = episode_video(episode, self.ctx.camera, self.ctx.card.video)
         model = segmentation_model(labels.plan, episode.duration, self.ctx.config.segment.time_resolution_s)
-        messages = self.prefix + (self._user_turn(episode, labels.plan, self.ctx.camera),)
+        turn, labels.video = self._user_turn(episode, labels.plan, self.ctx.camera)
+        messages = self.prefix + (turn,)
         return [Request(self.request_id(episode), messages, json_schema(model), self.ctx.sampling)]
 
     def apply(self, episode: Episode, labels: EpisodeLabels, answers: list[Answer]) -> None:
