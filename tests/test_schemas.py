@@ -13,7 +13,7 @@ from tread_local.schemas import (
     time_grid,
 )
 
-PLAN = ["grasp the red block", "lift the red block", "place the red block on the plate"]
+PLAN = ("grasp the red block", "lift the red block", "place the red block on the plate")
 
 
 def walk(node):
@@ -65,11 +65,11 @@ def test_segmentation_fixes_count_order_and_times():
     model = segmentation_model(PLAN, 3.0, 0.5)
     schema = json_schema(model)
     assert schema["required"] == ["subtask_1", "subtask_2", "subtask_3"]
-    good = segmentation_json(PLAN, [(0.0, 1.0), (1.0, 2.0), (2.0, 3.0)])
+    good = segmentation_json(list(PLAN), [(0.0, 1.0), (1.0, 2.0), (2.0, 3.0)])
     assert segmentation_times(model.model_validate_json(good)) == [(0.0, 1.0), (1.0, 2.0), (2.0, 3.0)]
     wrong_label = good.replace("lift the red block", "lift the blue block")
-    beyond = segmentation_json(PLAN, [(0.0, 1.0), (1.0, 2.0), (2.0, 3.5)])
-    off_grid = segmentation_json(PLAN, [(0.0, 1.0), (1.0, 2.2), (2.2, 3.0)])
+    beyond = segmentation_json(list(PLAN), [(0.0, 1.0), (1.0, 2.0), (2.0, 3.5)])
+    off_grid = segmentation_json(list(PLAN), [(0.0, 1.0), (1.0, 2.2), (2.2, 3.0)])
     missing = json.dumps({k: v for k, v in json.loads(good).items() if k != "subtask_3"})
     for bad in (wrong_label, beyond, off_grid, missing):
         with pytest.raises(ValidationError):

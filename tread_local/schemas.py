@@ -8,6 +8,7 @@ allowed values (lm-format-enforcer ignores minimum/maximum, and an unbounded num
 
 from __future__ import annotations
 
+import functools
 import json
 from typing import Annotated, Any, Literal
 
@@ -46,7 +47,8 @@ def time_grid(duration_s: float, resolution_s: float) -> list[float]:
     return grid
 
 
-def segmentation_model(plan: list[str], duration_s: float, resolution_s: float) -> type[_Answer]:
+@functools.lru_cache(maxsize=4096)  # the segment stage asks for the same model when it sends and when it validates
+def segmentation_model(plan: tuple[str, ...], duration_s: float, resolution_s: float) -> type[_Answer]:
     """Stage 2 (segment): start/end seconds for each sub-task of `plan`, in plan order.
 
     The number and order of the sub-tasks are fixed by the schema: one required key per

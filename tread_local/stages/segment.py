@@ -76,7 +76,7 @@ class SegmentStage(StageRunner):
                 if ex.episode not in by_index:
                     raise ValueError(f"{ctx.config.segment.few_shot}: example episode {ex.episode} not in {few_shot.dataset}")
                 ep = by_index[ex.episode]
-                turn, _ = self._user_turn(ep, ex.plan, ep.cameras[0] if few_shot.camera is None else few_shot.camera)
+                turn, _ = self._user_turn(ep, ex.plan, ep.cameras[0])  # cameras[0]: few_shot.camera or the first
                 self.prefix += (turn, Message("assistant", (segmentation_json(ex.plan, ex.segments),)))
 
     def ready(self, labels: EpisodeLabels) -> bool:
@@ -87,16 +87,19 @@ class SegmentStage(StageRunner):
         text = self.prompt.render_user(duration=episode.duration, instruction=episode.instruction, plan=plan)
         return Message("user", (video, text)), sampling
 
+    def _answer_model(self, episode: Episode, plan: list[str]) -> type[BaseModel]:
+        return segmentation_model(tuple(plan), episode.duration, self.ctx.config.segment.time_resolution_s)
+
     def requests(self, episode: Episode, labels: EpisodeLabels) -> list[Request]:
         assert labels.plan is not None
-        model = segmentation_model(labels.plan, episode.duration, self.ctx.config.segment.time_resolution_s)
+        model = self._answer_model(episode, labels.plan)
         turn, labels.video = self._user_turn(episode, labels.plan, self.ctx.camera)
         messages = self.prefix + (turn,)
         return [Request(self.request_id(episode), messages, json_schema(model), self.ctx.sampling)]
 
     def apply(self, episode: Episode, labels: EpisodeLabels, answers: list[Answer]) -> None:
         assert labels.plan is not None
-        model = segmentation_model(labels.plan, episode.duration, self.ctx.config.segment.time_resolution_s)
+        model = self._answer_model(episode, labels.plan)
         times = segmentation_times(validate(model, answers[0], episode, self.name))
         min_frames = max(1, math.ceil(self.ctx.config.segment.min_segment_s * episode.fps - 1e-9))
         try:
