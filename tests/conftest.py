@@ -34,3 +34,40 @@ def sample_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from tread_local.sample_data import generate_sample_dataset
 
     return generate_sample_dataset(tmp_path_factory.mktemp("sample") / "sample", episodes=4, seed=0)
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# vLLM on this CPU: eager mode, the worker in the server process, 1 GiB of KV cache.
+VLLM_TEST_ARGS = ["--enforce-eager", "--distributed-executor-backend", "uni"]
+os.environ.setdefault("VLLM_CPU_KVCACHE_SPACE", "1")
+
+
+@pytest.fixture(scope="session")
+def vllm_server(tiny_model: Path, tmp_path_factory: pytest.TempPathFactory):
+    """A real vLLM OpenAI server for the tiny card, started once per session, stopped by PID."""
+    from tread_local.cards import load_card
+    from tread_local.serve import start_server
+
+    log = tmp_path_factory.mktemp("vllm_server") / "server.log"
+    server = start_server(load_card("tiny-qwen2.5-vl"), port=free_port(), extra_args=VLLM_TEST_ARGS, log=log)
+    yield server
+    server.stop()
+    assert server.process.poll() is not None, f"vLLM server PID {server.pid} still running"
+
+
+@pytest.fixture(scope="session")
+def vllm_engine(tiny_model: Path):
+    """The in-process vLLM engine for the tiny card (its engine core in this process too)."""
+    from tread_local.backends.vllm_engine import VllmBackend
+    from tread_local.cards import load_card
+
+    engine = VllmBackend(load_card("tiny-qwen2.5-vl"), separate_engine_process=False, enforce_eager=True, distributed_executor_backend="uni")
+    yield engine
+    engine.close()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from decimal import Decimal
 from enum import Enum
 from pathlib import Path
@@ -213,12 +214,16 @@ def test_missing_weights_say_how_to_get_them(tmp_path: Path) -> None:
         TransformersBackend(real)
 
 
-def test_prompt_longer_than_max_model_len_is_refused(backend: TransformersBackend, monkeypatch) -> None:
+def test_prompt_longer_than_max_model_len_fails_alone(backend: TransformersBackend, monkeypatch) -> None:
     monkeypatch.setattr(backend, "card", backend.card.model_copy(update={"max_model_len": 512}))
+    monkeypatch.setattr(backend, "batch_size", 3)
     text = "pick up the bowl " * 200
     long = Request("long", (Message("user", (text,)),), Timing.model_json_schema(), SamplingSettings())
-    with pytest.raises(BackendError, match="max_model_len 512"):
-        backend.generate([long])
+    short = request(Timing)
+    answers = backend.generate([short, long, short])
+    assert [a.request_id for a in answers] == [short.id, "long", short.id]
+    assert "max_model_len 512" in answers[1].error and answers[1].prompt_tokens > 512
+    assert answers[0].error is None and answers[0].text == answers[2].text and Timing.model_validate_json(answers[0].text)
 
 
 def test_bad_requests_are_refused_clearly(backend: TransformersBackend) -> None:
@@ -234,8 +239,10 @@ def test_bad_requests_are_refused_clearly(backend: TransformersBackend) -> None:
         backend.generate([request(Both)])
     with pytest.raises(BackendError, match="uint8"):
         backend.generate([request(Timing, (Image(IMAGE.astype(np.float32)),))])
-    with pytest.raises(BackendError, match="processor refused.*aspect ratio"):
-        backend.generate([request(Timing, (Image(np.zeros((2, 600, 3), dtype=np.uint8)),))])
+    # an image the processor cannot take is data, not a bug: that request fails, the others are answered
+    thin = request(Timing, (Image(np.zeros((2, 600, 3), dtype=np.uint8)),), rid="thin")
+    refused, fine = backend.generate([thin, request(Timing)])
+    assert re.search("processor refused.*aspect ratio", refused.error) and fine.error is None
 
 
 @pytest.mark.parametrize(

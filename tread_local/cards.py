@@ -37,6 +37,16 @@ class VideoSettings(BaseModel):
     pixels: PixelBudget
 
 
+class MediaPerPrompt(BaseModel):
+    """The most images and videos one prompt may hold (vLLM reserves memory for that many).
+    Stage 2 sends one video per few-shot example plus the query's; stages 1 and 3 one image."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    images: int = Field(1, ge=1)
+    videos: int = Field(4, ge=1)
+
+
 class StructuredOutputs(BaseModel):
     """Grammar-constrained decoding settings for the engines that take them."""
 
@@ -58,6 +68,7 @@ class ModelCard(BaseModel):
     max_model_len: int = Field(ge=512)
     image: PixelBudget
     video: VideoSettings
+    media_per_prompt: MediaPerPrompt = MediaPerPrompt()
     backend: Literal["transformers", "vllm", "openai"] = "vllm"
     structured_outputs: StructuredOutputs = StructuredOutputs()
     sampling: SamplingSettings = SamplingSettings()
@@ -68,6 +79,9 @@ class ModelCard(BaseModel):
         if w.startswith(("/", "~", ".")):
             return str(Path(w).expanduser())
         return w
+
+
+TINY_CARD = "tiny-qwen2.5-vl"
 
 
 class CardError(ValueError):
@@ -97,3 +111,21 @@ def load_card(name_or_path: str) -> ModelCard:
 
 def all_cards() -> list[ModelCard]:
     return [load_card(str(p)) for p in card_files().values()]
+
+
+def weights_error(card: ModelCard, error: Exception) -> str:
+    """Why an engine could not load the card's weights, and how to get them (nothing is downloaded)."""
+    weights = card.weights_path()
+    if Path(weights).exists():
+        problem = f"cannot load the model in {weights} ({type(error).__name__}: {error})"
+    else:  # the engines' own messages talk about repo ids and connections here
+        problem = f"no model at {weights}"
+    if card.name == TINY_CARD:
+        hint = f"(re)build it with `tread model build-tiny {weights}` (seconds, offline)"
+    else:
+        hint = (
+            "put a Qwen2.5-VL checkpoint (config.json, *.safetensors, tokenizer and processor files) there or "
+            "point the card's `weights` at one; a hub id must already be in the local Hugging Face cache "
+            "($HF_HOME/hub), as nothing is downloaded"
+        )
+    return f"card {card.name!r}: {problem}; {hint}"

@@ -133,6 +133,42 @@ def demo_cmd(
         raise _fail(e) from None
 
 
+@app.command("serve", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+def serve_cmd(
+    ctx: typer.Context,
+    card: Annotated[str, typer.Option("--card", help="Model card name or YAML path.")] = "tiny-qwen2.5-vl",
+    weights: Annotated[str | None, typer.Option(help="Overrides the card's weights (local folder or cached hub id).")] = None,
+    host: Annotated[str, typer.Option(help="Address to listen on.")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="Port to listen on.")] = 8000,
+    ready_timeout: Annotated[float, typer.Option(help="Seconds to wait for the server to be ready.")] = 900.0,
+) -> None:
+    """Start vLLM's OpenAI-compatible server with the card's settings; arguments after `--` go to vLLM."""
+    import signal
+
+    from tread_local.serve import ServerError, server_command, start_server
+
+    try:
+        c = load_card(card)
+        if weights:
+            c = c.model_copy(update={"weights": weights})
+        console.print(" ".join(server_command(c, host, port, ctx.args)), highlight=False, soft_wrap=True)
+        server = start_server(c, host, port, ctx.args, ready_timeout_s=ready_timeout)
+    except (CardError, ServerError) as e:
+        raise _fail(e) from None
+    console.print(
+        f"serving card {c.name!r} at {server.url} (PID {server.pid}); relabel through it with "
+        f"--set backend.name=openai --set backend.options.url={server.url}",
+        highlight=False,
+        soft_wrap=True,
+    )
+    signal.signal(signal.SIGTERM, lambda *_: server.stop())
+    try:
+        server.process.wait()
+    except KeyboardInterrupt:
+        server.stop()
+    raise typer.Exit(0 if server.process.returncode in (0, -signal.SIGTERM) else 1)
+
+
 @model_app.command("list")
 def model_list() -> None:
     """Show the model cards in model_cards/."""

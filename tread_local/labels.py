@@ -42,6 +42,7 @@ class Provenance(_Record):
 class Usage(_Record):
     requests: int = 0
     prompt_tokens: int = 0
+    cached_tokens: int = 0  # of the prompt tokens, those the engine's prefix cache served (vLLM reports it)
     completion_tokens: int = 0
     seconds: float = 0.0  # VLM time
 

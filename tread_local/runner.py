@@ -45,7 +45,7 @@ class RunSummary:
     backend_load_seconds: float = 0.0  # starting the engine (model, processor, grammar), this run
     stage_seconds: dict[str, float] = field(default_factory=dict)  # wall time this run, per stage, load excluded
     vlm_seconds: dict[str, float] = field(default_factory=dict)  # backend time this run, per stage
-    tokens: dict[str, tuple[int, int]] = field(default_factory=dict)  # (prompt, completion), all runs
+    tokens: dict[str, tuple[int, int, int]] = field(default_factory=dict)  # (prompt, cached, completion), all runs
     exports: list[ExportResult] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, object]:
@@ -59,7 +59,7 @@ class RunSummary:
             "backend_load_seconds": self.backend_load_seconds,
             "stage_seconds": self.stage_seconds,
             "vlm_seconds": self.vlm_seconds,
-            "tokens": {k: {"prompt": p, "completion": c} for k, (p, c) in self.tokens.items()},
+            "tokens": {k: {"prompt": p, "cached": h, "completion": c} for k, (p, h, c) in self.tokens.items()},
             "exports": [x.to_dict() for x in self.exports],
         }
 
@@ -164,6 +164,10 @@ class Runner:
                 answers = self.backend.generate(requests) if requests else []
                 for ep, first, count in planned:
                     rec, mine = records[ep.index], answers[first : first + count]
+                    refused = next((a for a in mine if a.error), None)
+                    if refused:
+                        rec.fail(stage.name, f"{ep.source}: episode {ep.index}: request {refused.request_id}: {refused.error}")
+                        continue
                     try:
                         stage.apply(ep, rec, mine)
                     except (StageError, EpisodeError) as e:
@@ -172,6 +176,7 @@ class Runner:
                     rec.usage[stage.name] = Usage(
                         requests=count,
                         prompt_tokens=sum(a.prompt_tokens for a in mine),
+                        cached_tokens=sum(a.cached_tokens for a in mine),
                         completion_tokens=sum(a.completion_tokens for a in mine),
                         seconds=sum(a.seconds for a in mine),
                     )
@@ -203,7 +208,11 @@ class Runner:
             summary.repairs.update(r.rule for r in rec.repairs)
         for name in STAGES:
             used = [r.usage[name] for r in records if name in r.usage]
-            summary.tokens[name] = (sum(u.prompt_tokens for u in used), sum(u.completion_tokens for u in used))
+            summary.tokens[name] = (
+                sum(u.prompt_tokens for u in used),
+                sum(u.cached_tokens for u in used),
+                sum(u.completion_tokens for u in used),
+            )
         self.console.print(summary_table(summary))
         for ep, stage, err in summary.failures:
             self.console.print(f"[red]failed[/red] episode {ep} ({stage}): {err}")
@@ -216,8 +225,9 @@ def summary_table(summary: RunSummary) -> Table:
     table.add_row("repairs", ", ".join(f"{k} {v}" for k, v in sorted(summary.repairs.items())) or "none")
     table.add_row("backend start", f"{summary.backend_load_seconds:.1f} s")
     for name, secs in summary.stage_seconds.items():
-        p, c = summary.tokens.get(name, (0, 0))
-        table.add_row(name, f"{secs:.1f} s (VLM {summary.vlm_seconds.get(name, 0):.1f} s), tokens {p} in / {c} out")
+        p, h, c = summary.tokens.get(name, (0, 0, 0))
+        cached = f" ({h} cached)" if h else ""
+        table.add_row(name, f"{secs:.1f} s (VLM {summary.vlm_seconds.get(name, 0):.1f} s), tokens {p} in{cached} / {c} out")
     for x in summary.exports:
         table.add_row(x.name, f"{x.path}: {x.episodes} episodes, {x.frames} frames, {x.size_ratio:.1%} of source size")
     return table

@@ -73,15 +73,24 @@ class Request:
 
 @dataclass(frozen=True)
 class Answer:
+    """An engine's answer to one request, or why that one request could not be answered
+    (`error`, e.g. a prompt longer than the context): its episode fails, the others go on."""
+
     request_id: str
     text: str  # the raw answer; stages validate it with the pydantic model the schema came from
     prompt_tokens: int
     completion_tokens: int
     seconds: float  # wall time this answer took (for a batch: the batch's time shared out)
+    cached_tokens: int = 0  # prompt tokens served from the engine's prefix cache, where it reports them
+    error: str | None = None
+
+    @classmethod
+    def refused(cls, request_id: str, error: str, prompt_tokens: int = 0) -> Answer:
+        return cls(request_id, "", prompt_tokens, 0, 0.0, error=error)
 
 
 class BackendError(RuntimeError):
-    """The engine could not answer (load failure, context overflow, server down...)."""
+    """The engine cannot answer at all (load failure, server down, a malformed request...)."""
 
 
 class Backend(ABC):

@@ -10,21 +10,17 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from transformers import AutoProcessor, GenerationConfig, Qwen2_5_VLForConditionalGeneration
 
-from tread_local.backends.base import Answer, Backend, BackendError, Image, Message, Request, Video
+from tread_local.backends.base import Answer, Backend, BackendError, Request
 from tread_local.backends.grammar import AllowedTokens, GrammarError, JsonGrammar
-from tread_local.cards import ModelCard, PixelBudget
+from tread_local.backends.qwen_inputs import conversation, processor_kwargs, video_metadata
+from tread_local.cards import ModelCard, weights_error
 
 log = logging.getLogger(__name__)
-
-TINY_CARD = "tiny-qwen2.5-vl"
-FPS_TOLERANCE = 1e-3  # relative; Video.fps may be rounded (to 6 decimals by tread_local.video)
 
 
 class TransformersBackend(Backend):
@@ -51,7 +47,7 @@ class TransformersBackend(Backend):
                 weights, revision=card.revision, dtype=getattr(torch, card.dtype), local_files_only=True
             )
         except (OSError, ValueError) as e:
-            raise BackendError(_load_error(card, e)) from e
+            raise BackendError(weights_error(card, e)) from e
         self._tokenizer = self._processor.tokenizer
         self._tokenizer.padding_side = "left"  # batched prompts must end where generation starts
         # The grammar ends answers with the tokenizer's end of turn (<|im_end|>) and generation
@@ -73,16 +69,18 @@ class TransformersBackend(Backend):
         started = time.perf_counter()
         try:
             inputs = self._inputs(batch)
-        except ValueError as e:  # e.g. an image narrower than 1:200
-            raise BackendError(f"requests {', '.join(r.id for r in batch)}: the processor refused the input: {e}") from e
+        except ValueError as e:  # e.g. an image narrower than 1:200: find which request, answer the others
+            if len(batch) > 1:
+                return [answer for request in batch for answer in self._generate_batch([request])]
+            return [Answer.refused(batch[0].id, f"the processor refused the input: {e}")]
         prompt_tokens = inputs["attention_mask"].sum(dim=1).tolist()
-        for request, n in zip(batch, prompt_tokens, strict=True):
-            if n >= self.card.max_model_len:
-                raise BackendError(
-                    f"request {request.id}: the prompt has {n} tokens, which leaves no room for an answer "
-                    f"within max_model_len {self.card.max_model_len} of card {self.card.name!r}; "
-                    "send fewer or smaller images/frames or less text"
-                )
+        too_long = {i: n for i, n in enumerate(prompt_tokens) if n >= self.card.max_model_len}
+        if too_long:  # those fail alone; the others are answered
+            fitting = iter(self._generate_batch([r for i, r in enumerate(batch) if i not in too_long]) if len(too_long) < len(batch) else [])
+            return [
+                Answer.refused(r.id, _context_error(self.card, too_long[i]), too_long[i]) if i in too_long else next(fitting)
+                for i, r in enumerate(batch)
+            ]
         constraints = [self._constraint(request) for request in batch]
         sampling = batch[0].sampling  # a batch shares its settings (see _batches)
         max_new_tokens = min(sampling.max_tokens, self.card.max_model_len - max(prompt_tokens))
@@ -113,29 +111,19 @@ class TransformersBackend(Backend):
 
     def _inputs(self, batch: list[Request]) -> Any:
         """Token ids, pixels and grids of a batch of requests, as the model's forward takes them."""
-        texts: list[str] = []
-        images: list[np.ndarray] = []
-        videos: list[Video] = []
-        for request in batch:
-            conversation = [_chat_message(request.id, message, images, videos) for message in request.messages]
-            texts.append(self._processor.apply_chat_template(conversation, tokenize=False, add_generation_prompt=True))
+        chats = [conversation(request) for request in batch]
+        texts = [self._processor.apply_chat_template(c.messages, tokenize=False, add_generation_prompt=True) for c in chats]
+        images = [image for c in chats for image in c.images]
+        videos = [video for c in chats for video in c.videos]
+        kwargs = processor_kwargs(self.card)
         return self._processor(
             text=texts,
             images=images or None,
             videos=[video.frames for video in videos] or None,
             padding=True,
             return_tensors="pt",
-            images_kwargs={"size": _size(self.card.image)},
-            videos_kwargs={
-                "size": _size(self.card.video.pixels),
-                # The caller sampled the frames already; the metadata says from where, so that
-                # the processor's fps (frames / duration) sets Qwen's temporal position ids.
-                "do_sample_frames": False,
-                "video_metadata": [_video_metadata(video) for video in videos],
-                # The card's video budget is per frame; the reference's extra cap on the whole
-                # video only bites beyond max_model_len anyway.
-                "cap_pixels_per_frame": False,
-            },
+            images_kwargs=kwargs["images_kwargs"],
+            videos_kwargs=kwargs["videos_kwargs"] | {"video_metadata": [video_metadata(v) for v in videos]},
         )
 
     def _constraint(self, request: Request) -> AllowedTokens:
@@ -165,77 +153,8 @@ def _batches(requests: list[Request], size: int) -> Iterator[list[Request]]:
         yield batch
 
 
-def _chat_message(request_id: str, message: Message, images: list[np.ndarray], videos: list[Video]) -> dict[str, Any]:
-    """One message in the chat template's format; its images and videos are appended in prompt order."""
-    content: list[dict[str, str]] = []
-    for part in message.content:
-        if isinstance(part, str):
-            content.append({"type": "text", "text": part})
-        elif isinstance(part, Image):
-            _check_frames(request_id, "image", part.pixels, ndim=3)
-            images.append(part.pixels)
-            content.append({"type": "image"})
-        elif isinstance(part, Video):
-            _check_frames(request_id, "video", part.frames, ndim=4)
-            _check_timing(request_id, part)
-            videos.append(part)
-            content.append({"type": "video"})
-        else:
-            raise BackendError(f"request {request_id}: unsupported message part {type(part).__name__}")
-    return {"role": message.role, "content": content}
-
-
-def _check_frames(request_id: str, kind: str, pixels: np.ndarray, ndim: int) -> None:
-    if pixels.dtype != np.uint8 or pixels.ndim != ndim or pixels.shape[-1] != 3 or 0 in pixels.shape:
-        shape = "(H, W, 3)" if ndim == 3 else "(N, H, W, 3)"
-        raise BackendError(f"request {request_id}: {kind} must be uint8 RGB {shape}, got {pixels.dtype} {pixels.shape}")
-
-
-def _check_timing(request_id: str, video: Video) -> None:
-    if len(video.frame_indices) != len(video.frames):
-        raise BackendError(
-            f"request {request_id}: video has {len(video.frames)} frames but {len(video.frame_indices)} frame_indices"
-        )
-    # The processor takes the clip's rate to be frames / duration (as qwen-vl-utils does), and
-    # Qwen's temporal position ids follow it; Video.fps must say the same.
-    rate = len(video.frames) / video.duration
-    if abs(rate - video.fps) > FPS_TOLERANCE * video.fps:
-        raise BackendError(
-            f"request {request_id}: video fps {video.fps} disagrees with its {len(video.frames)} frames over "
-            f"{video.duration:.3f} s of episode ({rate:.6f} fps); frames must be sampled over the whole episode"
-        )
-
-
-def _size(budget: PixelBudget) -> dict[str, int]:
-    """A pixel budget in the Qwen2-VL processors' terms (pixels per image or frame)."""
-    return {"shortest_edge": budget.min_pixels, "longest_edge": budget.max_pixels}
-
-
-def _video_metadata(video: Video) -> dict[str, Any]:
-    """transformers' VideoMetadata for frames the caller sampled from an episode."""
-    height, width = video.frames.shape[1:3]
-    return {
-        "total_num_frames": video.total_frames,
-        "fps": video.source_fps,
-        "duration": video.duration,
-        "frames_indices": list(video.frame_indices),
-        "height": height,
-        "width": width,
-    }
-
-
-def _load_error(card: ModelCard, error: Exception) -> str:
-    weights = card.weights_path()
-    if Path(weights).exists():
-        problem = f"cannot load the model in {weights} ({type(error).__name__}: {error})"
-    else:  # transformers' own message talks about repo ids and connections here
-        problem = f"no model at {weights}"
-    if card.name == TINY_CARD:
-        hint = f"(re)build it with `tread model build-tiny {weights}` (seconds, offline)"
-    else:
-        hint = (
-            "put a Qwen2.5-VL checkpoint (config.json, *.safetensors, tokenizer and processor files) there or "
-            "point the card's `weights` at one; a hub id must already be in the local Hugging Face cache "
-            "($HF_HOME/hub), as nothing is downloaded"
-        )
-    return f"card {card.name!r}: {problem}; {hint}"
+def _context_error(card: ModelCard, prompt_tokens: int) -> str:
+    return (
+        f"the prompt has {prompt_tokens} tokens, which leaves no room for an answer within max_model_len "
+        f"{card.max_model_len} of card {card.name!r}; send fewer or smaller images/frames or less text"
+    )

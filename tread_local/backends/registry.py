@@ -10,6 +10,8 @@ from tread_local.cards import ModelCard
 
 BACKENDS: dict[str, str] = {
     "transformers": "tread_local.backends.hf:TransformersBackend",
+    "vllm": "tread_local.backends.vllm_engine:VllmBackend",
+    "openai": "tread_local.backends.openai_server:OpenAIServerBackend",
 }
 
 

@@ -66,6 +66,12 @@ class SegmentStage(StageRunner):
         super().__init__(ctx)
         self.prompt = load_prompt("segment")
         few_shot, few_shot_sha = load_few_shot(ctx.config.segment.few_shot)
+        if len(few_shot.examples) + 1 > ctx.card.media_per_prompt.videos:
+            raise ValueError(
+                f"{ctx.config.segment.few_shot}: {len(few_shot.examples)} examples and the query make "
+                f"{len(few_shot.examples) + 1} videos per prompt, but card {ctx.card.name!r} allows "
+                f"{ctx.card.media_per_prompt.videos} (field 'media_per_prompt.videos' of the card)"
+            )
         self.prompt_sha256 = hashlib.sha256((self.prompt.sha256 + few_shot_sha).encode()).hexdigest()
         # Fixed instructions and worked examples come first, identical for every episode, so
         # engines with prefix caching reuse them; the episode's own video and text come last.

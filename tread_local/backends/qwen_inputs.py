@@ -1,0 +1,105 @@
+"""A Request as Qwen2.5-VL takes it: the chat conversation, its images and videos, pixel budgets
+and video metadata. Shared by the engines, so that every backend sees the same inputs."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from tread_local.backends.base import BackendError, Image, Request, Video
+from tread_local.cards import ModelCard, PixelBudget
+
+FPS_TOLERANCE = 1e-3  # relative; Video.fps may be rounded (to 6 decimals by tread_local.video)
+
+
+@dataclass(frozen=True)
+class Conversation:
+    """A request's messages in the chat template's format; images and videos in prompt order."""
+
+    messages: list[dict[str, Any]]
+    images: list[np.ndarray]
+    videos: list[Video]
+
+
+def conversation(request: Request) -> Conversation:
+    """The request as chat-template messages with `{"type": "image"}` / `{"type": "video"}`
+    placeholders, after checking every image and video (uint8 RGB, consistent timing)."""
+    images: list[np.ndarray] = []
+    videos: list[Video] = []
+    messages: list[dict[str, Any]] = []
+    for message in request.messages:
+        content: list[dict[str, str]] = []
+        for part in message.content:
+            if isinstance(part, str):
+                content.append({"type": "text", "text": part})
+            elif isinstance(part, Image):
+                _check_image(request.id, part)
+                images.append(part.pixels)
+                content.append({"type": "image"})
+            elif isinstance(part, Video):
+                _check_video(request.id, part)
+                videos.append(part)
+                content.append({"type": "video"})
+            else:
+                raise BackendError(f"request {request.id}: unsupported message part {type(part).__name__}")
+        messages.append({"role": message.role, "content": content})
+    return Conversation(messages, images, videos)
+
+
+def _check_image(request_id: str, image: Image) -> None:
+    _check_pixels(request_id, "image", image.pixels, ndim=3)
+
+
+def _check_video(request_id: str, video: Video) -> None:
+    _check_pixels(request_id, "video", video.frames, ndim=4)
+    if len(video.frame_indices) != len(video.frames):
+        raise BackendError(
+            f"request {request_id}: video has {len(video.frames)} frames but {len(video.frame_indices)} frame_indices"
+        )
+    # The processors take the clip's rate to be frames / duration (as qwen-vl-utils does), and
+    # Qwen's temporal position ids follow it; Video.fps must say the same.
+    rate = len(video.frames) / video.duration
+    if abs(rate - video.fps) > FPS_TOLERANCE * video.fps:
+        raise BackendError(
+            f"request {request_id}: video fps {video.fps} disagrees with its {len(video.frames)} frames over "
+            f"{video.duration:.3f} s of episode ({rate:.6f} fps); frames must be sampled over the whole episode"
+        )
+
+
+def _check_pixels(request_id: str, kind: str, pixels: np.ndarray, ndim: int) -> None:
+    if pixels.dtype != np.uint8 or pixels.ndim != ndim or pixels.shape[-1] != 3 or 0 in pixels.shape:
+        shape = "(H, W, 3)" if ndim == 3 else "(N, H, W, 3)"
+        raise BackendError(f"request {request_id}: {kind} must be uint8 RGB {shape}, got {pixels.dtype} {pixels.shape}")
+
+
+def pixel_size(budget: PixelBudget) -> dict[str, int]:
+    """A pixel budget in the Qwen2-VL processors' terms (pixels per image or frame)."""
+    return {"shortest_edge": budget.min_pixels, "longest_edge": budget.max_pixels}
+
+
+def processor_kwargs(card: ModelCard) -> dict[str, dict[str, Any]]:
+    """The card's pixel budgets as the Qwen2.5-VL processor's images/videos kwargs.
+
+    Frames are sampled by tread-local (see tread_local.video), never again by the processor; the
+    card's video budget is per frame (the reference's extra cap on the whole clip only bites
+    beyond max_model_len anyway)."""
+    return {
+        "images_kwargs": {"size": pixel_size(card.image)},
+        "videos_kwargs": {"size": pixel_size(card.video.pixels), "do_sample_frames": False, "cap_pixels_per_frame": False},
+    }
+
+
+def video_metadata(video: Video) -> dict[str, Any]:
+    """transformers' VideoMetadata for frames the caller sampled from an episode: the processor's
+    fps (frames / duration) then sets Qwen's temporal position ids."""
+    height, width = video.frames.shape[1:3]
+    return {
+        "total_num_frames": video.total_frames,
+        "fps": video.source_fps,
+        "duration": video.duration,
+        "frames_indices": list(video.frame_indices),
+        "height": height,
+        "width": width,
+    }

@@ -1,0 +1,103 @@
+"""Start vLLM's OpenAI-compatible server with the settings a model card implies, and wait until
+it answers `/health`. Used by `tread serve` and by the tests (one server per test session)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+from tread_local.backends.vllm_engine import engine_settings
+from tread_local.cards import ModelCard, weights_error
+
+
+MAX_CLIP_FPS = 30  # vLLM's cap; a clip sampled faster (an episode under min_frames/30 s) is thinned by the server
+
+
+class ServerError(RuntimeError):
+    pass
+
+
+def server_command(card: ModelCard, host: str = "127.0.0.1", port: int = 8000, extra_args: list[str] | None = None) -> list[str]:
+    """The vLLM server's command line: the card's engine settings as flags; it serves the card's
+    name and its weights' name (what `vllm serve <weights>` would), and reports cached tokens."""
+    settings = engine_settings(card)
+    argv = [sys.executable, "-m", "vllm.entrypoints.openai.api_server", "--host", host, "--port", str(port)]
+    argv += ["--served-model-name", card.name, *([card.weights] if card.weights != card.name else [])]
+    for key, value in settings.items():
+        if value is not None:
+            argv += [f"--{key.replace('_', '-')}", json.dumps(value) if isinstance(value, dict) else str(value)]
+    # Keep every frame of a video: tread-local has sampled them. vLLM's Qwen2-VL loader resamples
+    # at `fps` (default 2) and ignores num_frames; other loaders take num_frames. Usage then also
+    # says how many prompt tokens the prefix cache served.
+    argv += ["--media-io-kwargs", json.dumps({"video": {"fps": MAX_CLIP_FPS, "num_frames": -1}}), "--enable-prompt-tokens-details"]
+    return argv + list(extra_args or [])
+
+
+@dataclass
+class Server:
+    process: subprocess.Popen[bytes]
+    url: str  # the OpenAI API root, ending in /v1
+
+    @property
+    def pid(self) -> int:
+        return self.process.pid
+
+    def stop(self, timeout_s: float = 30.0) -> None:
+        """Terminate the server (SIGTERM, then SIGKILL) and wait for it."""
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+            try:
+                self.process.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+
+
+def start_server(
+    card: ModelCard,
+    host: str = "127.0.0.1",
+    port: int = 8000,
+    extra_args: list[str] | None = None,
+    log: IO[bytes] | Path | None = None,
+    ready_timeout_s: float = 600.0,
+) -> Server:
+    """Start the server and return once `/health` answers 200 (or raise ServerError, with the
+    end of its log when `log` is a file). `log`: where its output goes (default: inherited)."""
+    weights = card.weights_path()
+    if weights.startswith("/") and not Path(weights).exists():
+        raise ServerError(weights_error(card, FileNotFoundError(weights)))
+    env = os.environ | {"HF_HUB_OFFLINE": "1"}  # never download weights
+    out: Any = log.open("ab") if isinstance(log, Path) else log
+    process = subprocess.Popen(
+        server_command(card, host, port, extra_args), env=env, stdout=out, stderr=subprocess.STDOUT if out else None
+    )
+    server = Server(process, f"http://{host}:{port}/v1")
+    deadline = time.monotonic() + ready_timeout_s
+    while time.monotonic() < deadline:
+        if process.poll() is not None:
+            raise ServerError(f"the vLLM server for card {card.name!r} exited with code {process.returncode}{_tail(log)}")
+        try:
+            with urllib.request.urlopen(f"http://{host}:{port}/health", timeout=5) as response:
+                if response.status == 200:
+                    return server
+        except (urllib.error.URLError, OSError):
+            pass
+        time.sleep(0.5)
+    server.stop()
+    raise ServerError(f"the vLLM server for card {card.name!r} was not ready within {ready_timeout_s:.0f} s{_tail(log)}")
+
+
+def _tail(log: IO[bytes] | Path | None, lines: int = 15) -> str:
+    if not isinstance(log, Path) or not log.exists():
+        return ""
+    text = log.read_text(errors="replace").splitlines()[-lines:]
+    return f"; end of its log ({log}):\n" + "\n".join(text)
