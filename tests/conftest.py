@@ -7,6 +7,8 @@ from pathlib import Path
 
 import pytest
 
+from tread_local.backends.base import Answer, Backend, Request
+
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # tests must never reach a hub
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
@@ -71,3 +73,19 @@ def vllm_engine(tiny_model: Path):
     engine = VllmBackend(load_card("tiny-qwen2.5-vl"), separate_engine_process=False, enforce_eager=True, distributed_executor_backend="uni")
     yield engine
     engine.close()
+
+
+class CountingBackend(Backend):
+    """Wraps a real backend and records every request it is asked to answer."""
+
+    name = "counting"
+
+    def __init__(self, inner: Backend) -> None:
+        self.inner, self.requests = inner, []
+
+    def generate(self, requests: list[Request]) -> list[Answer]:
+        self.requests.extend(requests)
+        return self.inner.generate(requests)
+
+    def close(self) -> None:
+        self.inner.close()

@@ -9,27 +9,14 @@ import shutil
 
 import numpy as np
 import pytest
+from conftest import CountingBackend
 
-from tread_local.backends.base import Answer, Backend, Request
 from tread_local.backends.registry import create_backend
 from tread_local.config import load_config
 from tread_local.labels import STAGES, read_labels
 from tread_local.repair import repair_segments
 from tread_local.runner import Runner, effective_card
 from tread_local.sources.lerobot_v3 import open_lerobot_v3
-
-
-class CountingBackend(Backend):
-    """Wraps a real backend and records every request it is asked to answer."""
-
-    name = "counting"
-
-    def __init__(self, inner: Backend) -> None:
-        self.inner, self.requests = inner, []
-
-    def generate(self, requests: list[Request]) -> list[Answer]:
-        self.requests.extend(requests)
-        return self.inner.generate(requests)
 
 
 @pytest.fixture(scope="module")

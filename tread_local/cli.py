@@ -18,6 +18,8 @@ from tread_local.labels import STAGES, LabelsError, Stage, read_labels
 app = typer.Typer(help="Relabel robot demonstration datasets with a local vision-language model (TREAD).", no_args_is_help=True)
 model_app = typer.Typer(help="Model cards and the tiny test model.", no_args_is_help=True)
 app.add_typer(model_app, name="model")
+cache_app = typer.Typer(help="The request cache of an output folder.", no_args_is_help=True)
+app.add_typer(cache_app, name="cache")
 console = Console(stderr=True)
 
 # Errors caused by the user's input: printed as one line, exit code 2, no traceback.
@@ -167,6 +169,27 @@ def serve_cmd(
     except KeyboardInterrupt:
         server.stop()
     raise typer.Exit(0 if server.process.returncode in (0, -signal.SIGTERM) else 1)
+
+
+@cache_app.command("stats")
+def cache_stats(config: ConfigOpt = None, dataset: DatasetOpt = None, output: OutputOpt = None, set_: SetOpt = None) -> None:
+    """Stored answers and each run's hits (answered from the cache) and misses (sent to the model)."""
+    from tread_local.cache import CACHE_FILE, RequestCache
+
+    try:
+        cfg = _config(config, dataset, output, None, set_)
+    except USER_ERRORS as e:
+        raise _fail(e) from None
+    path = cfg.output_dir / CACHE_FILE
+    if not path.exists():
+        raise _fail(FileNotFoundError(f"{path}: no request cache (nothing was relabelled into {cfg.output_dir} yet)"))
+    cache = RequestCache(path)
+    stats = cache.stats()
+    cache.close()
+    table = Table("run started", "hits", "misses", title=f"{path}: {stats.entries} stored answers, {path.stat().st_size} B")
+    for started, hits, misses in stats.runs:
+        table.add_row(started, str(hits), str(misses))
+    Console().print(table)
 
 
 @model_app.command("list")

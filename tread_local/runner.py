@@ -16,6 +16,7 @@ from rich.table import Table
 from tread_local import __version__
 from tread_local.backends.base import Backend, SamplingSettings
 from tread_local.backends.registry import create_backend
+from tread_local.cache import CACHE_FILE, CachedBackend, RequestCache
 from tread_local.cards import ModelCard, load_card
 from tread_local.config import RunConfig
 from tread_local.episodes import Episode, EpisodeError
@@ -43,6 +44,8 @@ class RunSummary:
     repairs: Counter[str] = field(default_factory=Counter)
     failures: list[tuple[int, str, str]] = field(default_factory=list)  # (episode, stage, error)
     backend_load_seconds: float = 0.0  # starting the engine (model, processor, grammar), this run
+    cache_hits: int = 0  # requests answered from the output folder's request cache, this run
+    cache_misses: int = 0  # requests sent to the backend, this run
     stage_seconds: dict[str, float] = field(default_factory=dict)  # wall time this run, per stage, load excluded
     vlm_seconds: dict[str, float] = field(default_factory=dict)  # backend time this run, per stage
     tokens: dict[str, tuple[int, int, int]] = field(default_factory=dict)  # (prompt, cached, completion), all runs
@@ -57,6 +60,7 @@ class RunSummary:
             "repairs": dict(self.repairs),
             "failures": [{"episode": e, "stage": s, "error": m} for e, s, m in self.failures],
             "backend_load_seconds": self.backend_load_seconds,
+            "cache": {"hits": self.cache_hits, "misses": self.cache_misses},
             "stage_seconds": self.stage_seconds,
             "vlm_seconds": self.vlm_seconds,
             "tokens": {k: {"prompt": p, "cached": h, "completion": c} for k, (p, h, c) in self.tokens.items()},
@@ -100,6 +104,7 @@ class Runner:
         self._load_seconds = 0.0
         self.out = config.output_dir
         self.labels_path = self.out / "labels.jsonl"
+        self._cache: RequestCache | None = None
 
     @property
     def backend(self) -> Backend:
@@ -112,6 +117,8 @@ class Runner:
     def close(self) -> None:
         if self._backend is not None:
             self._backend.close()
+        if self._cache is not None:
+            self._cache.close()
 
     def run(self, stages: Sequence[Stage] = STAGES, export: bool = True, retry_failed: bool = False) -> RunSummary:
         episodes = load_episodes(self.config)
@@ -123,13 +130,19 @@ class Runner:
             if rec is None or (retry_failed and rec.status == "failed"):
                 records[ep.index] = EpisodeLabels(episode_index=ep.index, instruction=ep.instruction, fps=ep.fps, length=ep.length)
         self.out.mkdir(parents=True, exist_ok=True)
+        if self._cache is None:
+            self._cache = RequestCache(self.out / CACHE_FILE)
+        # The backend starts only if some request has no stored answer.
+        answerer = CachedBackend(lambda: self.backend, self._cache, self.card)
+        hits, misses = self._cache.hits, self._cache.misses
         summary = RunSummary()
         for name in stages:
             stage = STAGE_CLASSES[name](ctx)
             t0, loaded_before = time.perf_counter(), self._load_seconds
-            summary.vlm_seconds[name] = self._run_stage(stage, episodes, records)
+            summary.vlm_seconds[name] = self._run_stage(stage, episodes, records, answerer)
             summary.stage_seconds[name] = time.perf_counter() - t0 - (self._load_seconds - loaded_before)
         summary.backend_load_seconds = self._load_seconds
+        summary.cache_hits, summary.cache_misses = self._cache.hits - hits, self._cache.misses - misses
         for rec in records.values():
             if rec.status == "pending" and all(rec.finished(s) for s in STAGES):
                 rec.status = "done"
@@ -140,7 +153,7 @@ class Runner:
         dump_json(self.out / "summary.json", summary.to_dict())
         return summary
 
-    def _run_stage(self, stage: StageRunner, episodes: list[Episode], records: dict[int, EpisodeLabels]) -> float:
+    def _run_stage(self, stage: StageRunner, episodes: list[Episode], records: dict[int, EpisodeLabels], answerer: Backend) -> float:
         todo = [
             ep
             for ep in episodes
@@ -161,7 +174,7 @@ class Runner:
                         continue
                     planned.append((ep, len(requests), len(reqs)))
                     requests.extend(reqs)
-                answers = self.backend.generate(requests) if requests else []
+                answers = answerer.generate(requests) if requests else []
                 for ep, first, count in planned:
                     rec, mine = records[ep.index], answers[first : first + count]
                     refused = next((a for a in mine if a.error), None)
@@ -224,6 +237,7 @@ def summary_table(summary: RunSummary) -> Table:
     table.add_row("segments", str(summary.segments))
     table.add_row("repairs", ", ".join(f"{k} {v}" for k, v in sorted(summary.repairs.items())) or "none")
     table.add_row("backend start", f"{summary.backend_load_seconds:.1f} s")
+    table.add_row("request cache", f"{summary.cache_hits} answered from cache, {summary.cache_misses} sent")
     for name, secs in summary.stage_seconds.items():
         p, h, c = summary.tokens.get(name, (0, 0, 0))
         cached = f" ({h} cached)" if h else ""

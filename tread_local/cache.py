@@ -1,0 +1,143 @@
+"""The request cache: every answer a model gave, by a stable key of what it was asked, in
+`<output>/cache.sqlite`. A rerun, or a later run on the same output folder with some settings
+changed, never sends a request whose answer is stored.
+
+The key hashes the model's identity (the card's settings and the weights' files, not the
+backend: an answer does not depend on which engine computed it), the prompt (text parts, digests
+of the pixels of every image and frame, the frames' positions and rates), the JSON schema and the
+sampling settings. Changing a prompt template, a few-shot example, a card or the weights changes
+the keys of exactly the requests they enter.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sqlite3
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from tread_local.backends.base import Answer, Backend, Image, Part, Request, Video
+from tread_local.cards import ModelCard
+
+CACHE_FILE = "cache.sqlite"
+
+
+def model_identity(card: ModelCard) -> dict[str, Any]:
+    """What decides a model's answers: the card's settings (minus its name, description and default
+    backend) and, for local weights, each weight and config file's name, size and mtime."""
+    identity: dict[str, Any] = card.model_dump(mode="json", exclude={"name", "description", "backend"})
+    weights = Path(card.weights_path())
+    if weights.is_dir():
+        identity["files"] = sorted(
+            (p.name, p.stat().st_size, p.stat().st_mtime_ns) for p in weights.iterdir() if p.suffix in (".json", ".safetensors", ".bin")
+        )
+    return identity
+
+
+def _part(part: Part) -> Any:
+    if isinstance(part, str):
+        return part
+    if isinstance(part, Image):
+        return {"image": hashlib.sha256(part.pixels.tobytes()).hexdigest(), "shape": part.pixels.shape}
+    if isinstance(part, Video):
+        return {
+            "video": hashlib.sha256(part.frames.tobytes()).hexdigest(),
+            "shape": part.frames.shape,
+            "frame_indices": part.frame_indices,
+            "fps": part.fps,
+            "source_fps": part.source_fps,
+            "total_frames": part.total_frames,
+        }
+    raise TypeError(f"unsupported message part {type(part).__name__}")
+
+
+def request_key(request: Request, identity: dict[str, Any]) -> str:
+    """A stable sha256 of everything that decides the answer (not the request id)."""
+    payload = {
+        "model": identity,
+        "messages": [[m.role, [_part(p) for p in m.content]] for m in request.messages],
+        "schema": request.schema,
+        "sampling": request.sampling.model_dump(mode="json"),
+    }
+    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=list).encode()).hexdigest()
+
+
+@dataclass
+class CacheStats:
+    entries: int
+    runs: list[tuple[str, int, int]]  # (started, hits, misses) per run, oldest first
+
+
+class RequestCache:
+    """Stored answers in one sqlite file; each answer is committed as soon as it is put."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._db = sqlite3.connect(path, isolation_level=None)  # autocommit: a kill loses nothing stored
+        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.execute(
+            "CREATE TABLE IF NOT EXISTS answers (key TEXT PRIMARY KEY, text TEXT NOT NULL, prompt_tokens INTEGER, "
+            "cached_tokens INTEGER, completion_tokens INTEGER, seconds REAL, stored_at TEXT)"
+        )
+        self._db.execute("CREATE TABLE IF NOT EXISTS runs (started TEXT PRIMARY KEY, hits INTEGER, misses INTEGER)")
+        self._run: str | None = None  # this run's row in `runs`, made at the first lookup
+        self.hits = self.misses = 0
+
+    def get(self, key: str, request_id: str) -> Answer | None:
+        """The stored answer (with seconds 0: it cost no model time now), counted as a hit or a miss."""
+        row = self._db.execute("SELECT text, prompt_tokens, cached_tokens, completion_tokens FROM answers WHERE key = ?", (key,)).fetchone()
+        if self._run is None:
+            self._run = datetime.now(UTC).isoformat(timespec="microseconds")
+            self._db.execute("INSERT INTO runs VALUES (?, 0, 0)", (self._run,))
+        column = "hits" if row else "misses"
+        self._db.execute(f"UPDATE runs SET {column} = {column} + 1 WHERE started = ?", (self._run,))
+        if row is None:
+            self.misses += 1
+            return None
+        self.hits += 1
+        text, prompt, cached, completion = row
+        return Answer(request_id, text, prompt, completion, 0.0, cached_tokens=cached)
+
+    def put(self, key: str, answer: Answer) -> None:
+        if answer.error is not None:  # refusals are not answers: asked again next time
+            return
+        self._db.execute(
+            "INSERT OR REPLACE INTO answers VALUES (?, ?, ?, ?, ?, ?, ?)",
+            (key, answer.text, answer.prompt_tokens, answer.cached_tokens, answer.completion_tokens, answer.seconds,
+             datetime.now(UTC).isoformat(timespec="seconds")),
+        )
+
+    def stats(self) -> CacheStats:
+        (entries,) = self._db.execute("SELECT COUNT(*) FROM answers").fetchone()
+        runs = self._db.execute("SELECT started, hits, misses FROM runs ORDER BY started").fetchall()
+        return CacheStats(entries, [tuple(r) for r in runs])
+
+    def close(self) -> None:
+        self._db.close()
+
+
+class CachedBackend(Backend):
+    """A backend behind the cache: only requests without a stored answer reach it, and it is
+    started (`start()`) only when there are such requests."""
+
+    name = "cached"
+
+    def __init__(self, start: Callable[[], Backend], cache: RequestCache, card: ModelCard) -> None:
+        self._start, self.cache = start, cache
+        self._identity = model_identity(card)
+
+    def generate(self, requests: list[Request]) -> list[Answer]:
+        keys = [request_key(r, self._identity) for r in requests]
+        answers: list[Answer | None] = [self.cache.get(k, r.id) for k, r in zip(keys, requests, strict=True)]
+        missing = [i for i, a in enumerate(answers) if a is None]
+        if missing:
+            fresh = self._start().generate([requests[i] for i in missing])
+            for i, answer in zip(missing, fresh, strict=True):
+                self.cache.put(keys[i], answer)
+                answers[i] = answer
+        return answers  # type: ignore[return-value]
