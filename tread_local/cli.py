@@ -14,6 +14,7 @@ from tread_local.cards import CardError, all_cards, load_card
 from tread_local.config import ConfigError, RunConfig, load_config, parse_override
 from tread_local.episodes import EpisodeError
 from tread_local.labels import STAGES, LabelsError, Stage, read_labels
+from tread_local.lock import OutputLocked, output_lock
 
 app = typer.Typer(help="Relabel robot demonstration datasets with a local vision-language model (TREAD).", no_args_is_help=True)
 model_app = typer.Typer(help="Model cards and the tiny test model.", no_args_is_help=True)
@@ -23,7 +24,7 @@ app.add_typer(cache_app, name="cache")
 console = Console(stderr=True)
 
 # Errors caused by the user's input: printed as one line, exit code 2, no traceback.
-USER_ERRORS = (ConfigError, CardError, EpisodeError, LabelsError, BackendError, FileNotFoundError, ValueError)
+USER_ERRORS = (ConfigError, CardError, EpisodeError, LabelsError, BackendError, OutputLocked, FileNotFoundError, ValueError)
 
 ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", help="Run config YAML.")]
 DatasetOpt = Annotated[Path | None, typer.Option("--dataset", "-d", help="Source dataset folder (overrides the config).")]
@@ -95,7 +96,9 @@ def export_cmd(config: ConfigOpt = None, dataset: DatasetOpt = None, output: Out
         records = read_labels(cfg.output_dir / "labels.jsonl")
         if not records:
             raise FileNotFoundError(f"{cfg.output_dir / 'labels.jsonl'}: no labels to export")
-        for x in export_datasets(cfg, list(records.values())):
+        with output_lock(cfg.output_dir):
+            results = export_datasets(cfg, list(records.values()))
+        for x in results:
             console.print(f"{x.name}: {x.path} ({x.episodes} episodes, {x.frames} frames, {x.size_ratio:.1%} of source size)")
     except USER_ERRORS as e:
         raise _fail(e) from None

@@ -22,6 +22,7 @@ from tread_local.config import RunConfig
 from tread_local.episodes import Episode, EpisodeError
 from tread_local.export.datasets import ExportResult, export_datasets
 from tread_local.labels import STAGES, EpisodeLabels, Provenance, Stage, Usage, dump_json, read_labels, write_labels
+from tread_local.lock import output_lock
 from tread_local.sources.lerobot_v3 import open_lerobot_v3
 from tread_local.stages.base import StageContext, StageError, StageRunner
 from tread_local.stages.decompose import DecomposeStage
@@ -121,6 +122,11 @@ class Runner:
             self._cache.close()
 
     def run(self, stages: Sequence[Stage] = STAGES, export: bool = True, retry_failed: bool = False) -> RunSummary:
+        """Run the stages, holding the output folder's lock (a second run on it is refused)."""
+        with output_lock(self.out):
+            return self._run(stages, export, retry_failed)
+
+    def _run(self, stages: Sequence[Stage], export: bool, retry_failed: bool) -> RunSummary:
         episodes = load_episodes(self.config)
         camera = self.config.camera or episodes[0].cameras[0] if episodes else ""
         ctx = StageContext(self.config, self.card, camera, effective_sampling(self.card, self.config))
