@@ -168,7 +168,7 @@ def test_objects_move_only_with_the_gripper_and_end_at_their_goal(episode: Sampl
     ee_step = np.diff(traj.ee, axis=0)
     for body in range(len(episode.scene.bodies)):
         step = np.diff(traj.body_positions[:, body], axis=0)
-        moving = np.linalg.norm(step, axis=1) > 0
+        moving = np.linalg.norm(step, axis=1) > 1e-12  # not float noise from recomputing a resting body
         np.testing.assert_allclose(step[moving], ee_step[moving], atol=1e-9)
     for plan_step in episode.scene.plan:
         final = traj.body_positions[-1, plan_step.body]
