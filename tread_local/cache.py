@@ -20,7 +20,10 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from tread_local.backends.base import Answer, Backend, Image, Part, Request, Video
+import numpy as np
+
+from tread_local.backends.base import Answer, Backend, Request
+from tread_local.backends.qwen_inputs import conversation
 from tread_local.cards import ModelCard
 
 CACHE_FILE = "cache.sqlite"
@@ -38,32 +41,28 @@ def model_identity(card: ModelCard) -> dict[str, Any]:
     return identity
 
 
-def _part(part: Part) -> Any:
-    if isinstance(part, str):
-        return part
-    if isinstance(part, Image):
-        return {"image": hashlib.sha256(part.pixels.tobytes()).hexdigest(), "shape": part.pixels.shape}
-    if isinstance(part, Video):
-        return {
-            "video": hashlib.sha256(part.frames.tobytes()).hexdigest(),
-            "shape": part.frames.shape,
-            "frame_indices": part.frame_indices,
-            "fps": part.fps,
-            "source_fps": part.source_fps,
-            "total_frames": part.total_frames,
-        }
-    raise TypeError(f"unsupported message part {type(part).__name__}")
+def _digest(pixels: np.ndarray, memo: dict[int, str]) -> str:
+    if id(pixels) not in memo:
+        memo[id(pixels)] = f"{hashlib.sha256(pixels.tobytes()).hexdigest()}:{pixels.shape}"
+    return memo[id(pixels)]
 
 
-def request_key(request: Request, identity: dict[str, Any]) -> str:
-    """A stable sha256 of everything that decides the answer (not the request id)."""
+def request_key(request: Request, identity: dict[str, Any], digests: dict[int, str] | None = None) -> str:
+    """A stable sha256 of everything that decides the answer (not the request id). `digests`:
+    pixel digests already made, by id() of the array, for requests that share images or clips."""
+    chat = conversation(request)  # the messages with image/video placeholders, media in prompt order
+    digests = {} if digests is None else digests
     payload = {
         "model": identity,
-        "messages": [[m.role, [_part(p) for p in m.content]] for m in request.messages],
+        "messages": chat.messages,
+        "images": [_digest(pixels, digests) for pixels in chat.images],
+        "videos": [
+            [_digest(v.frames, digests), v.frame_indices, v.fps, v.source_fps, v.total_frames] for v in chat.videos
+        ],
         "schema": request.schema,
         "sampling": request.sampling.model_dump(mode="json"),
     }
-    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=list).encode()).hexdigest()
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
 
 
 @dataclass
@@ -132,7 +131,8 @@ class CachedBackend(Backend):
         self._identity = model_identity(card)
 
     def generate(self, requests: list[Request]) -> list[Answer]:
-        keys = [request_key(r, self._identity) for r in requests]
+        digests: dict[int, str] = {}  # few-shot clips recur in every stage-2 request: hashed once per call
+        keys = [request_key(r, self._identity, digests) for r in requests]
         answers: list[Answer | None] = [self.cache.get(k, r.id) for k, r in zip(keys, requests, strict=True)]
         missing = [i for i, a in enumerate(answers) if a is None]
         if missing:

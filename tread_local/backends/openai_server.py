@@ -85,15 +85,17 @@ class OpenAIServerBackend(Backend):
     def generate(self, requests: list[Request]) -> list[Answer]:
         if not requests:
             return []
+        encoded: dict[int, str] = {}  # few-shot clips recur in every stage-2 request: encoded once per call
+        messages = [chat_messages(request, encoded) for request in requests]
         with ThreadPoolExecutor(max_workers=min(self.concurrency, len(requests))) as pool:
-            return list(pool.map(self._one, requests))
+            return list(pool.map(self._one, requests, messages))
 
-    def _one(self, request: Request) -> Answer:
+    def _one(self, request: Request, messages: list[dict[str, Any]]) -> Answer:
         started = time.perf_counter()
         try:
             response = self._client.chat.completions.create(
                 model=self.model,
-                messages=chat_messages(request),
+                messages=messages,
                 temperature=request.sampling.temperature,
                 top_p=request.sampling.top_p,
                 max_tokens=request.sampling.max_tokens,
@@ -126,13 +128,15 @@ def _why(error: openai.APIError) -> str:
     return f"{error.message} ({error.__cause__})" if error.__cause__ else error.message
 
 
-def chat_messages(request: Request) -> list[dict[str, Any]]:
-    """The request in the OpenAI chat format, images and videos inlined as data URLs."""
+def chat_messages(request: Request, encoded: dict[int, str] | None = None) -> list[dict[str, Any]]:
+    """The request in the OpenAI chat format, images and videos inlined as data URLs.
+    `encoded`: data URLs already made, by id() of the pixels or video, for requests that share them."""
     chat = conversation(request)  # checks every image and video
+    encoded = {} if encoded is None else encoded
     images, videos = iter(chat.images), iter(chat.videos)
     messages: list[dict[str, Any]] = []
     for message in chat.messages:
-        content = [_inline(part, images, videos) for part in message["content"]]
+        content = [_inline(part, images, videos, encoded) for part in message["content"]]
         if all(part["type"] == "text" for part in content):
             messages.append({"role": message["role"], "content": "".join(part["text"] for part in content)})
         else:
@@ -140,12 +144,18 @@ def chat_messages(request: Request) -> list[dict[str, Any]]:
     return messages
 
 
-def _inline(part: dict[str, Any], images: Iterator[np.ndarray], videos: Iterator[Video]) -> dict[str, Any]:
+def _inline(part: dict[str, Any], images: Iterator[np.ndarray], videos: Iterator[Video], encoded: dict[int, str]) -> dict[str, Any]:
     """A chat-template placeholder part with its image or video as a data URL."""
     if part["type"] == "image":
-        return {"type": "image_url", "image_url": {"url": _data_url("image/png", _png(next(images)))}}
+        pixels = next(images)
+        if id(pixels) not in encoded:
+            encoded[id(pixels)] = _data_url("image/png", _png(pixels))
+        return {"type": "image_url", "image_url": {"url": encoded[id(pixels)]}}
     if part["type"] == "video":
-        return {"type": "video_url", "video_url": {"url": _data_url("video/mp4", lossless_mp4(next(videos)))}}
+        video = next(videos)
+        if id(video) not in encoded:
+            encoded[id(video)] = _data_url("video/mp4", lossless_mp4(video))
+        return {"type": "video_url", "video_url": {"url": encoded[id(video)]}}
     return part
 
 
