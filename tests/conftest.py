@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import itertools
+import json
 import os
 from pathlib import Path
 
 import pytest
 
-from tread_local.backends.base import Answer, Backend, Request
+from tread_local.backends.base import Answer, AnswerCallback, Backend, Request
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # tests must never reach a hub
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
@@ -83,9 +85,43 @@ class CountingBackend(Backend):
     def __init__(self, inner: Backend) -> None:
         self.inner, self.requests = inner, []
 
-    def generate(self, requests: list[Request]) -> list[Answer]:
+    def generate(self, requests: list[Request], *, on_answer: AnswerCallback | None = None) -> list[Answer]:
         self.requests.extend(requests)
-        return self.inner.generate(requests)
+        return self.inner.generate(requests, on_answer=on_answer)
 
     def close(self) -> None:
         self.inner.close()
+
+
+class SchemaAnswers(Backend):
+    """Answers every request at once with the simplest answer its JSON schema allows (distinct
+    strings, the first and last allowed time): for tests about data and runs, not about a model."""
+
+    name = "schema-answers"
+
+    def __init__(self) -> None:
+        self.requests: list[Request] = []
+
+    def generate(self, requests: list[Request], *, on_answer: AnswerCallback | None = None) -> list[Answer]:
+        self.requests.extend(requests)
+        answers = [Answer(r.id, json.dumps(_fill(r.schema, r.schema, itertools.count())), 1, 1, 0.0) for r in requests]
+        for i, answer in enumerate(answers):
+            if on_answer:
+                on_answer(i, answer)
+        return answers
+
+
+def _fill(node: dict, root: dict, names: itertools.count) -> object:
+    if "$ref" in node:
+        return _fill(root["$defs"][node["$ref"].rsplit("/", 1)[1]], root, names)
+    if "const" in node:
+        return node["const"]
+    if "enum" in node:
+        return node["enum"][-1] if next(names) % 2 else node["enum"][0]  # a start, then an end
+    if node.get("type") == "object":
+        return {key: _fill(sub, root, names) for key, sub in node["properties"].items()}
+    if node.get("type") == "array":
+        return [_fill(node["items"], root, names) for _ in range(max(node.get("minItems", 1), 1))]
+    if node.get("type") == "string":
+        return f"variant {next(names)} of the answer"
+    raise ValueError(f"no simple answer for schema {node}")

@@ -11,7 +11,13 @@ import pytest
 from test_lerobot_v3 import _set_episode_column
 from typer.testing import CliRunner
 
-from tread_local.backends.base import Answer, Backend, BackendError, Request
+from tread_local.backends.base import (
+    Answer,
+    AnswerCallback,
+    Backend,
+    BackendError,
+    Request,
+)
 from tread_local.backends.registry import create_backend
 from tread_local.cli import app
 from tread_local.config import load_config
@@ -98,11 +104,11 @@ class DiesOnSecondCall(Backend):
     def __init__(self, inner: Backend) -> None:
         self.inner, self.calls = inner, 0
 
-    def generate(self, requests: list[Request]) -> list[Answer]:
+    def generate(self, requests: list[Request], *, on_answer: AnswerCallback | None = None) -> list[Answer]:
         self.calls += 1
         if self.calls == 2:
             raise BackendError("engine died")
-        return self.inner.generate(requests)
+        return self.inner.generate(requests, on_answer=on_answer)
 
 
 def test_a_dying_backend_keeps_what_was_finished(sample_dataset, tiny_model, tmp_path):

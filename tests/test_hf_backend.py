@@ -146,6 +146,10 @@ def test_greedy_is_deterministic_and_batching_does_not_change_answers(backend, m
     requests = [request(Timing, INPUTS[media], rid=media) for media in ("text", "image", "video")]
     alone = [backend.generate([r])[0] for r in requests]
     assert backend.generate(requests[:1])[0].text == alone[0].text
+    monkeypatch.setattr(backend, "batch_size", 2)
+    reported = []
+    together = backend.generate(requests, on_answer=lambda i, a: reported.append((i, a)))
+    assert reported == list(enumerate(together))  # each answer reported with its position, batch by batch
     monkeypatch.setattr(backend, "batch_size", 3)
     together = backend.generate(requests)
     assert [a.request_id for a in together] == ["text", "image", "video"]

@@ -11,7 +11,7 @@ import sys
 import pytest
 from typer.testing import CliRunner
 
-from tread_local.backends.base import Answer, Backend, Request
+from tread_local.backends.base import Answer, AnswerCallback, Backend, Request
 from tread_local.cli import app
 from tread_local.config import load_config
 from tread_local.lock import LOCK_FILE, OutputLocked, output_lock
@@ -21,7 +21,7 @@ from tread_local.runner import Runner
 class Untouchable(Backend):
     name = "untouchable"
 
-    def generate(self, requests: list[Request]) -> list[Answer]:
+    def generate(self, requests: list[Request], *, on_answer: AnswerCallback | None = None) -> list[Answer]:
         raise AssertionError("a refused run must not ask the model anything")
 
 

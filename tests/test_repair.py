@@ -53,10 +53,17 @@ def test_a_leading_sliver_goes_to_the_next_segment():
     assert [(r.subtask, r.start, r.end) for r in ranges] == [(1, 0, 40)]
 
 
-def test_all_boundaries_equal_keeps_the_extended_first_and_last_segments():
-    ranges, repairs = repair_segments([(1.0, 1.0)] * 4, fps=10, length=40, min_frames=3)
-    assert [(r.subtask, r.start, r.end) for r in ranges] == [(0, 0, 10), (3, 10, 40)]
-    assert rules(repairs).count("dropped_sliver") == 2
+@pytest.mark.parametrize("times", [[(1.0, 1.0)] * 4, [(0.0, 4.0)] * 3, [(-2.0, -1.0), (-5.0, 0.0)], [(9.0, 7.0), (7.0, 9.0)]])
+def test_every_subtask_given_the_same_interval_is_rejected_not_repaired(times):
+    # No boundary is placed by such an answer (after clamping and swapping), so no rule can repair it.
+    with pytest.raises(RepairRejected, match="same interval"):
+        repair_segments(times, fps=10, length=40, min_frames=3)
+
+
+def test_one_subtask_with_an_empty_interval_is_extended_to_the_whole_episode():
+    ranges, repairs = repair_segments([(1.0, 1.0)], fps=10, length=40, min_frames=3)
+    assert [(r.subtask, r.start, r.end) for r in ranges] == [(0, 0, 40)]
+    assert rules(repairs) == ["extended", "extended"]
 
 
 @pytest.mark.parametrize(
@@ -89,7 +96,9 @@ def test_any_answer_gives_tiling_ranges_or_an_explicit_rejection(times, length, 
     try:
         ranges, repairs = repair_segments(times, fps=fps, length=length, min_frames=min_frames)
     except RepairRejected:
-        assert not times or length < min_frames
+        duration = length / fps
+        spans = {tuple(sorted(min(max(t, 0.0), duration) for t in se)) for se in times}
+        assert not times or length < min_frames or (len(times) > 1 and len(spans) == 1)
         return
     assert ranges, "at least one segment survives"
     assert ranges[0].start == 0 and ranges[-1].end == length

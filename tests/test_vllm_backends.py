@@ -3,7 +3,9 @@ tiny model on the CPU; relabel runs go through each, faults are caused for real.
 
 from __future__ import annotations
 
+import hashlib
 import json
+import logging
 import os
 import signal
 import subprocess
@@ -11,6 +13,7 @@ import sys
 import threading
 import time
 import urllib.request
+from collections import Counter
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
@@ -18,11 +21,14 @@ import numpy as np
 import pytest
 import yaml
 from conftest import VLLM_TEST_ARGS, free_port
+from typer.testing import CliRunner
 
-from tread_local.backends.base import Answer, BackendError, Image, Message, Request, SamplingSettings
+from tread_local.backends.base import Answer, BackendError, BackendStopped, Image, Message, Request, SamplingSettings
 from tread_local.backends.hf import TransformersBackend
-from tread_local.backends.openai_server import OpenAIServerBackend
+from tread_local.backends.openai_server import OpenAIServerBackend, chat_messages
+from tread_local.cache import CACHE_FILE, CachedBackend, RequestCache, model_identity, request_key
 from tread_local.cards import card_files, load_card
+from tread_local.cli import app
 from tread_local.config import load_config
 from tread_local.labels import read_labels
 from tread_local.runner import Runner
@@ -149,15 +155,20 @@ def _short_request(pixels: np.ndarray) -> Request:
 def test_a_prompt_longer_than_the_context_fails_alone(which, vllm_server, vllm_engine, sample_dataset):
     ep = open_lerobot_v3(sample_dataset)[0]
     backend = OpenAIServerBackend(load_card(CARD), url=vllm_server.url) if which == "server" else vllm_engine
-    long, short = backend.generate([_long_request(), _short_request(ep.frames(ep.cameras[0], [0])[0])])
+    reported = {}
+    long, short = backend.generate([_long_request(), _short_request(ep.frames(ep.cameras[0], [0])[0])], on_answer=reported.__setitem__)
     assert long.error and ("context length" in long.error or "maximum model length" in long.error), long.error
     assert short.error is None and json.loads(short.text)
+    assert reported == {0: long, 1: short}  # each answer reported once, with its request's position
 
 
 def test_the_runner_fails_only_the_episode_whose_prompt_is_too_long(vllm_server, sample_dataset, tmp_path):
     class Overflowing(OpenAIServerBackend):
-        def generate(self, requests):
-            return [Answer.refused(r.id, "too long") if r.id == "decompose/1/0" else a for r, a in zip(requests, super().generate(requests), strict=True)]
+        def generate(self, requests, *, on_answer=None):
+            answers = [Answer.refused(r.id, "too long") if r.id == "decompose/1/0" else a for r, a in zip(requests, super().generate(requests), strict=True)]
+            for i, answer in enumerate(answers if on_answer else []):
+                on_answer(i, answer)
+            return answers
 
     cfg = run_config(sample_dataset, tmp_path / "out", server_backend(vllm_server), episodes=[0, 1])
     summary = Runner(cfg, backend=Overflowing(load_card(CARD), url=vllm_server.url)).run()
@@ -234,67 +245,274 @@ def test_5xx_answers_and_timeouts_are_retried_with_backoff():
         assert answer.error is None and json.loads(answer.text) == {"subtasks": ["grasp the cup"]}
         assert FlakyServer.posts == 3  # two retries, then the answer
         FlakyServer.posts, FlakyServer.failures = 0, 10
-        with pytest.raises(BackendError, match="HTTP 503"):
-            OpenAIServerBackend(load_card(CARD), url=f"http://127.0.0.1:{http.server_port}/v1", retries=1).generate([_long_request()])
+        with pytest.raises(BackendError, match="HTTP 503"):  # server_wait_s=0: no waiting after the client's retries
+            OpenAIServerBackend(load_card(CARD), url=f"http://127.0.0.1:{http.server_port}/v1", retries=1, server_wait_s=0).generate([_long_request()])
         assert FlakyServer.posts == 2
         FlakyServer.posts, FlakyServer.failures, FlakyServer.delay_s = 0, 0, 3.0
-        slow = OpenAIServerBackend(load_card(CARD), url=f"http://127.0.0.1:{http.server_port}/v1", retries=1, timeout_s=0.5)
+        slow = OpenAIServerBackend(load_card(CARD), url=f"http://127.0.0.1:{http.server_port}/v1", retries=1, timeout_s=0.5, server_wait_s=0)
         with pytest.raises(BackendError, match="timed out"):
             slow.generate([_long_request()])
         assert FlakyServer.posts == 2
     finally:
         http.shutdown()
+        FlakyServer.posts, FlakyServer.failures, FlakyServer.delay_s = 0, 2, 0.0
 
 
-def test_tread_serve_then_a_server_killed_mid_run(vllm_server, tiny_model, sample_dataset, tmp_path):
-    """`tread serve` starts a server; it is SIGKILLed (with its engine) as the run's third batch starts.
-    The run stops with a clear error, the finished episodes stay finished, and a rerun (through
-    another server) resumes without asking for them again."""
+class FakeServer:
+    """An OpenAI-compatible server on one port that answers every completion with a one-step plan
+    and records what it answered (a digest of each request's messages). After `answers` answers it
+    dies as a killed server does: the requests in flight get no answer, later ones are refused; after
+    `down_s` it is back on the same port (never, if None). `fail`: (text, status, after): the request
+    whose last message contains `text` gets that HTTP status once `after` others were answered."""
+
+    def __init__(self, answers: int | None = None, down_s: float | None = None, fail: tuple[str, int, int] | None = None, port: int = 0):
+        self.answers, self.down_s, self.fail = answers, down_s, fail
+        self.answered: list[str] = []
+        self.posts = self.deaths = 0
+        self.changed = threading.Condition()  # guards the counts; notified at each answer
+        self.dead = False
+        self.port = port
+        self._serve()
+        self.url = f"http://127.0.0.1:{self.port}/v1"
+
+    def _serve(self) -> None:
+        self.http = ThreadingHTTPServer(("127.0.0.1", self.port), FakeHandler)
+        self.http.fake, self.port, self.dead = self, self.http.server_port, False
+        threading.Thread(target=self.http.serve_forever, daemon=True).start()
+
+    def die(self) -> None:  # from a thread of its own: server_close() joins the handlers' threads
+        self.http.shutdown()
+        self.http.server_close()
+        if self.down_s is not None:
+            time.sleep(self.down_s)
+            self.answers = None  # it dies once
+            self._serve()
+
+    def stop(self) -> None:
+        if not self.dead:
+            self.dead = True
+            self.http.shutdown()
+            self.http.server_close()
+
+
+class FakeHandler(FlakyServer):
+    def do_POST(self):
+        fake: FakeServer = self.server.fake
+        body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
+        last = body["messages"][-1]["content"]
+        text = last if isinstance(last, str) else "".join(part.get("text", "") for part in last)
+        with fake.changed:
+            fake.posts += 1
+            if fake.fail and fake.fail[0] in text:
+                fake.changed.wait_for(lambda: len(fake.answered) >= fake.fail[2], timeout=30)
+                self._send(fake.fail[1], {"error": {"message": f"failed on purpose: {text}", "type": "test"}})
+                return
+            if fake.dead or (fake.answers is not None and len(fake.answered) >= fake.answers):
+                if not fake.dead:  # killed now: this request and every one in flight get no answer
+                    fake.dead, fake.deaths = True, fake.deaths + 1
+                    threading.Thread(target=fake.die, daemon=True).start()
+                self.close_connection = True
+                return
+            fake.answered.append(_digest(body["messages"]))
+            fake.changed.notify_all()
+        message = {"role": "assistant", "content": '{"subtasks":["grasp the cup"]}'}
+        usage = {"prompt_tokens": 12, "completion_tokens": 9, "total_tokens": 21}
+        self._send(200, {"id": "x", "object": "chat.completion", "created": 0, "model": CARD, "usage": usage,
+                         "choices": [{"index": 0, "message": message, "finish_reason": "stop"}]})
+
+
+def _digest(messages: list) -> str:
+    return hashlib.sha256(json.dumps(messages, sort_keys=True).encode()).hexdigest()
+
+
+def _sent(request: Request) -> str:
+    """The digest FakeServer records for a request it answered."""
+    return _digest(chat_messages(request))
+
+
+def _plan_request(i: int) -> Request:
+    return Request(f"decompose/{i}/0", (Message("user", (f"task {i}: list the sub-tasks.",)),), plan_model(2).model_json_schema(), SamplingSettings(max_tokens=32))
+
+
+def test_answers_are_stored_as_they_arrive(tmp_path):
+    """One request fails (a BackendError) after the other three were answered: their answers are in
+    the cache already when generate raises, as a killed run would find them; a rerun sends only it."""
+    card = load_card(CARD)
+    fake = FakeServer(fail=("task 3", 500, 3))
+    requests = [_plan_request(i) for i in range(4)]
+    try:
+        cached = CachedBackend(
+            lambda: OpenAIServerBackend(card, url=fake.url, concurrency=4, retries=0, server_wait_s=0), RequestCache(tmp_path / CACHE_FILE), card
+        )
+        reported = []
+        with pytest.raises(BackendError, match="decompose/3/0.*HTTP 500"):
+            cached.generate(requests, on_answer=lambda i, a: reported.append((i, a.request_id)))
+        assert sorted(reported) == [(0, "decompose/0/0"), (1, "decompose/1/0"), (2, "decompose/2/0")]
+        stored = RequestCache(tmp_path / CACHE_FILE)  # another connection, as a new process would open it
+        assert stored.stats().entries == 3
+        identity = model_identity(card)
+        assert [stored.get(request_key(r, identity), r.id) is not None for r in requests] == [True, True, True, False]
+        stored.close()
+
+        fake.fail, reported = None, []
+        answers = cached.generate(requests, on_answer=lambda i, a: reported.append((i, a.request_id)))
+        assert [a.request_id for a in answers] == [r.id for r in requests] and all(a.error is None for a in answers)
+        assert sorted(reported[:3]) == [(0, "decompose/0/0"), (1, "decompose/1/0"), (2, "decompose/2/0")]  # hits, at once
+        assert reported[3:] == [(3, "decompose/3/0")]  # the one sent
+        assert sorted(fake.answered[:3]) == sorted(_sent(r) for r in requests[:3]) and fake.answered[3:] == [_sent(requests[3])]
+        assert fake.posts == 5  # 4 in the first call (none sent twice), 1 in the second
+    finally:
+        fake.stop()
+
+
+def test_a_server_restarted_mid_call_is_waited_for(caplog):
+    """The server dies after two answers and is back on the same port 3 s later: generate waits and
+    returns every answer; each request was answered exactly once, the first two by the first server."""
+    fake = FakeServer(answers=2, down_s=3.0)
+    requests = [_plan_request(i) for i in range(8)]
+    try:
+        backend = OpenAIServerBackend(load_card(CARD), url=fake.url, concurrency=2, retries=1, server_wait_s=60)
+        with caplog.at_level(logging.WARNING, logger="tread_local.backends.openai_server"):
+            answers = backend.generate(requests)
+        assert [a.request_id for a in answers] == [r.id for r in requests] and all(a.error is None for a in answers)
+        assert fake.deaths == 1 and sorted(fake.answered) == sorted(_sent(r) for r in requests)
+        assert set(fake.answered[:2]) == {_sent(requests[0]), _sent(requests[1])}  # by the first server
+        messages = [r.getMessage() for r in caplog.records]
+        assert sum(f"the server at {fake.url} does not answer" in m for m in messages) == 1, messages
+        assert sum(f"the server at {fake.url} answers again" in m for m in messages) == 1, messages
+    finally:
+        fake.stop()
+
+
+def test_a_server_that_stays_down_stops_the_call_naming_it(caplog):
+    fake = FakeServer(answers=1)
+    try:
+        backend = OpenAIServerBackend(load_card(CARD), url=fake.url, concurrency=1, retries=0, server_wait_s=2)
+        reported = []
+        with pytest.raises(BackendStopped, match=rf"the server at {fake.url} has been unreachable for [0-9]+ s .*server_wait_s = 2"):
+            backend.generate([_plan_request(i) for i in range(3)], on_answer=lambda i, a: reported.append(i))
+        assert reported == [0] and len(fake.answered) == 1
+        assert any(f"the server at {fake.url} does not answer" in r.getMessage() for r in caplog.records)
+    finally:
+        fake.stop()
+
+
+def test_4xx_stops_at_once_and_400_fails_its_request_alone():
+    fake = FakeServer(fail=("task 1", 404, 0))
+    try:
+        backend = OpenAIServerBackend(load_card(CARD), url=fake.url, concurrency=1, retries=2, server_wait_s=60)
+        with pytest.raises(BackendError, match="decompose/1/0.*HTTP 404") as stopped:
+            backend.generate([_plan_request(1)])
+        assert stopped.type is BackendError  # not BackendStopped: a rerun would not help
+        assert fake.posts == 1  # neither the client nor the wait sends it again
+        fake.fail = ("task 1", 400, 0)
+        refused, fine = backend.generate([_plan_request(1), _plan_request(2)])
+        assert "the server refused the request" in refused.error and fine.error is None and fake.posts == 3
+    finally:
+        fake.stop()
+
+
+def test_a_server_that_stays_down_stops_the_run_resumably(sample_dataset, tmp_path):
+    """`tread decompose` through a server that dies after one answer and stays down past server_wait_s:
+    exit code 3, the error and how to resume; the finished episode's labels and answer are kept, and
+    the same command through a server back on that port asks only for the others."""
+    fake = FakeServer(answers=1)
+    out = tmp_path / "out"
+    command = ["decompose", "--dataset", str(sample_dataset), "--output", str(out), "--set", "batch_size=1", "--set", "episodes=[0, 1, 2]",
+               "--set", "backend.name=openai", "--set", f"backend.options.url={fake.url}", "--set", "backend.options.retries=0",
+               "--set", "backend.options.server_wait_s=2"]
+    try:
+        result = CliRunner().invoke(app, command)
+    finally:
+        fake.stop()
+    assert result.exit_code == 3, result.output
+    output = " ".join(result.output.split())
+    assert f"error: request decompose/1/0: the server at {fake.url} has been unreachable for" in output, output
+    assert f"everything finished so far is kept in {out / 'labels.jsonl'} and the request cache {out / CACHE_FILE}" in output
+    assert "run the same command again to resume" in output
+    labels = read_labels(out / "labels.jsonl")
+    assert labels[0].finished("decompose") and not labels[1].finished("decompose") and not labels[2].finished("decompose")
+    cache = RequestCache(out / CACHE_FILE)
+    assert cache.stats().entries == 1
+    cache.close()
+    first = fake.answered
+
+    back = FakeServer(port=fake.port)
+    try:
+        result = CliRunner().invoke(app, command)
+    finally:
+        back.stop()
+    assert result.exit_code == 0, result.output
+    labels = read_labels(out / "labels.jsonl")
+    assert all(labels[i].finished("decompose") for i in (0, 1, 2))
+    assert len(back.answered) == 2 and not set(back.answered) & set(first)  # episode 0 was not asked again
+
+
+def test_tread_serve_then_a_server_killed_mid_run_and_restarted(tiny_model, sample_dataset, tmp_path, caplog):
+    """`tread serve` starts a server; it is SIGKILLed (with its engine) as the run's third batch starts,
+    and a new `tread serve` is started on the same port. The same run waits for it (no rerun) and
+    finishes every episode; no request answered before the kill is sent again. (A server that stays
+    down: test_a_server_that_stays_down_stops_the_run_resumably.)"""
     port = free_port()
-    log = (tmp_path / "serve.log").open("wb")
-    serve = subprocess.Popen([str(Path(sys.executable).parent / "tread"), "serve", "--card", CARD, "--port", str(port), "--", *VLLM_TEST_ARGS],
-                             stdout=log, stderr=subprocess.STDOUT, env=os.environ | {"COLUMNS": "400"}, start_new_session=True)
+    url = f"http://127.0.0.1:{port}/v1"
+    serve = _tread_serve(port, tmp_path / "serve.log")
+    backend = None
     try:
         _wait_healthy(port, serve, tmp_path / "serve.log")
-        assert f"serving card '{CARD}' at http://127.0.0.1:{port}/v1" in (tmp_path / "serve.log").read_text()
-        cfg = run_config(sample_dataset, tmp_path / "out", server_backend(vllm_server), batch_size=1)
-        killer = KillsOnCall(load_card(CARD), url=f"http://127.0.0.1:{port}/v1", retries=1, victim=serve)
-        with pytest.raises(BackendError, match=f"127.0.0.1:{port}"):
-            Runner(cfg, backend=killer).run()
-        assert serve.returncode == -signal.SIGKILL
+        assert f"serving card '{CARD}' at {url}" in (tmp_path / "serve.log").read_text()
+        cfg = run_config(sample_dataset, tmp_path / "out", {"name": "openai", "options": {"url": url}}, batch_size=1)
+        backend = RestartsServer(load_card(CARD), url=url, retries=1, victim=serve, restart=lambda: _tread_serve(port, tmp_path / "serve2.log"))
+        with caplog.at_level(logging.WARNING, logger="tread_local.backends.openai_server"):
+            summary = Runner(cfg, backend=backend).run()
+        assert serve.returncode == -signal.SIGKILL and backend.replacement.poll() is None
     finally:
         _kill_group(serve)
+        if backend is not None and backend.replacement is not None:
+            _kill_group(backend.replacement)
     labels = read_labels(cfg.output_dir / "labels.jsonl")
-    finished = {i for i, r in labels.items() if r.finished("decompose")}
-    assert finished == {0, 1}, finished
-    stamps = {i: labels[i].provenance["decompose"].finished_at for i in finished}
-    rerun = CountingServer(load_card(CARD), url=vllm_server.url)
-    summary = Runner(cfg, backend=rerun).run()
-    assert summary.done == len(labels) and not any(r.id in ("decompose/0/0", "decompose/1/0") for r in rerun.requests)
-    after = read_labels(cfg.output_dir / "labels.jsonl")
-    assert {i: after[i].provenance["decompose"].finished_at for i in finished} == stamps
+    assert summary.failed == 0 and summary.done == summary.episodes == len(labels) == len(open_lerobot_v3(sample_dataset))
+    assert all(rec.status == "done" for rec in labels.values())
+    assert {"decompose/0/0", "decompose/1/0"} <= set(backend.before_kill) and "decompose/2/0" not in backend.before_kill
+    sent = Counter(r.id for r in backend.requests)
+    assert sent and max(sent.values()) == 1, sent  # nothing answered before the kill was asked again
+    cache = RequestCache(cfg.output_dir / CACHE_FILE)
+    stats = cache.stats()
+    cache.close()
+    assert stats.entries == len(sent) and stats.resent == 0  # every answer stored once
+    assert {x.name for x in summary.exports} == {"D_A", "D_H"}
+    assert all((cfg.output_dir / name / "meta" / "info.json").exists() for name in ("D_A", "D_H"))
+    messages = [r.getMessage() for r in caplog.records]
+    assert sum(f"the server at {url} does not answer" in m for m in messages) == 1, messages
+    assert sum(f"the server at {url} answers again" in m for m in messages) == 1, messages
 
 
-class KillsOnCall(OpenAIServerBackend):
-    def __init__(self, *args, victim: subprocess.Popen, **kwargs):
+def _tread_serve(port: int, log: Path) -> subprocess.Popen:
+    return subprocess.Popen(
+        [str(Path(sys.executable).parent / "tread"), "serve", "--card", CARD, "--port", str(port), "--", *VLLM_TEST_ARGS],
+        stdout=log.open("wb"), stderr=subprocess.STDOUT, env=os.environ | {"COLUMNS": "400"}, start_new_session=True,
+    )
+
+
+class RestartsServer(OpenAIServerBackend):
+    """Records every request sent; as the request of episode 2's decomposition is about to be sent,
+    SIGKILLs the whole server (its engine process too) and starts another on the same port."""
+
+    backoff_max_s = 4.0  # poll the restarting server often: the test waits less after it is up
+
+    def __init__(self, *args, victim: subprocess.Popen, restart, **kwargs):
         super().__init__(*args, **kwargs)
-        self.victim, self.calls = victim, 0
-
-    def generate(self, requests):
-        self.calls += 1
-        if self.calls == 3:  # SIGKILL the whole server, its engine process too
-            _kill_group(self.victim)
-        return super().generate(requests)
-
-
-class CountingServer(OpenAIServerBackend):
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, **kwargs)
+        self.victim, self.restart = victim, restart
+        self.replacement: subprocess.Popen | None = None
         self.requests: list[Request] = []
+        self.before_kill: list[str] = []
 
-    def generate(self, requests):
+    def generate(self, requests, *, on_answer=None):
+        if self.replacement is None and any(r.id == "decompose/2/0" for r in requests):
+            self.before_kill = [r.id for r in self.requests]
+            _kill_group(self.victim)
+            self.replacement = self.restart()
         self.requests.extend(requests)
-        return super().generate(requests)
+        return super().generate(requests, on_answer=on_answer)
 
 
 def _wait_healthy(port: int, process: subprocess.Popen, log: Path, timeout_s: float = 600) -> None:

@@ -68,6 +68,7 @@ def request_key(request: Request, identity: dict[str, Any], digests: dict[int, s
 @dataclass
 class CacheStats:
     entries: int
+    resent: int  # answers whose request reached a backend more than once
     runs: list[tuple[str, int, int]]  # (started, hits, misses) per run, oldest first
 
 
@@ -81,7 +82,7 @@ class RequestCache:
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute(
             "CREATE TABLE IF NOT EXISTS answers (key TEXT PRIMARY KEY, text TEXT NOT NULL, prompt_tokens INTEGER, "
-            "cached_tokens INTEGER, completion_tokens INTEGER, seconds REAL, stored_at TEXT)"
+            "cached_tokens INTEGER, completion_tokens INTEGER, seconds REAL, stored_at TEXT, sent INTEGER NOT NULL DEFAULT 1)"
         )
         self._db.execute("CREATE TABLE IF NOT EXISTS runs (started TEXT PRIMARY KEY, hits INTEGER, misses INTEGER)")
         self._run: str | None = None  # this run's row in `runs`, made at the first lookup
@@ -105,16 +106,20 @@ class RequestCache:
     def put(self, key: str, answer: Answer) -> None:
         if answer.error is not None:  # refusals are not answers: asked again next time
             return
+        # `sent` counts how often the request reached a backend: more than 1 means an answer was paid twice.
         self._db.execute(
-            "INSERT OR REPLACE INTO answers VALUES (?, ?, ?, ?, ?, ?, ?)",
+            "INSERT INTO answers VALUES (?, ?, ?, ?, ?, ?, ?, 1) ON CONFLICT(key) DO UPDATE SET text = excluded.text, "
+            "prompt_tokens = excluded.prompt_tokens, cached_tokens = excluded.cached_tokens, "
+            "completion_tokens = excluded.completion_tokens, seconds = excluded.seconds, stored_at = excluded.stored_at, "
+            "sent = sent + 1",
             (key, answer.text, answer.prompt_tokens, answer.cached_tokens, answer.completion_tokens, answer.seconds,
              datetime.now(UTC).isoformat(timespec="seconds")),
         )
 
     def stats(self) -> CacheStats:
-        (entries,) = self._db.execute("SELECT COUNT(*) FROM answers").fetchone()
+        entries, resent = self._db.execute("SELECT COUNT(*), COUNT(*) FILTER (WHERE sent > 1) FROM answers").fetchone()
         runs = self._db.execute("SELECT started, hits, misses FROM runs ORDER BY started").fetchall()
-        return CacheStats(entries, [tuple(r) for r in runs])
+        return CacheStats(entries, resent, [tuple(r) for r in runs])
 
     def close(self) -> None:
         self._db.close()
@@ -122,7 +127,9 @@ class RequestCache:
 
 class CachedBackend(Backend):
     """A backend behind the cache: only requests without a stored answer reach it, and it is
-    started (`start()`) only when there are such requests."""
+    started (`start()`) only when there are such requests. Each fresh answer is stored as the
+    backend hands it over (`on_answer`), so a call that fails or is killed half-way keeps the
+    answers that arrived before."""
 
     name = "cached"
 
@@ -130,14 +137,29 @@ class CachedBackend(Backend):
         self._start, self.cache = start, cache
         self._identity = model_identity(card)
 
-    def generate(self, requests: list[Request]) -> list[Answer]:
+    def generate(self, requests: list[Request], *, on_answer: Callable[[int, Answer], None] | None = None) -> list[Answer]:
+        """Stored answers are reported to `on_answer` at once, fresh ones as they arrive."""
         digests: dict[int, str] = {}  # few-shot clips recur in every stage-2 request: hashed once per call
         keys = [request_key(r, self._identity, digests) for r in requests]
         answers: list[Answer | None] = [self.cache.get(k, r.id) for k, r in zip(keys, requests, strict=True)]
+        if on_answer is not None:
+            for i, answer in enumerate(answers):
+                if answer is not None:
+                    on_answer(i, answer)
         missing = [i for i, a in enumerate(answers) if a is None]
-        if missing:
-            fresh = self._start().generate([requests[i] for i in missing])
-            for i, answer in zip(missing, fresh, strict=True):
-                self.cache.put(keys[i], answer)
-                answers[i] = answer
+        if not missing:
+            return answers  # type: ignore[return-value]
+
+        def arrived(j: int, answer: Answer) -> None:  # engines call it in this thread (Backend.generate)
+            i = missing[j]
+            if answers[i] is not None:
+                return  # reported twice: stored once
+            self.cache.put(keys[i], answer)  # refusals are not stored
+            answers[i] = answer
+            if on_answer is not None:
+                on_answer(i, answer)
+
+        fresh = self._start().generate([requests[i] for i in missing], on_answer=arrived)
+        for j, (_, answer) in enumerate(zip(missing, fresh, strict=True)):  # whatever an engine did not report as it went
+            arrived(j, answer)
         return answers  # type: ignore[return-value]

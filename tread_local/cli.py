@@ -9,11 +9,11 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from tread_local.backends.base import BackendError
+from tread_local.backends.base import BackendError, BackendStopped
 from tread_local.cards import CardError, all_cards, load_card
 from tread_local.config import ConfigError, RunConfig, load_config, parse_override
 from tread_local.episodes import EpisodeError
-from tread_local.labels import STAGES, LabelsError, Stage, read_labels
+from tread_local.labels import STAGES, EpisodeLabels, LabelsError, Stage, read_labels
 from tread_local.lock import OutputLocked, output_lock
 
 app = typer.Typer(help="Relabel robot demonstration datasets with a local vision-language model (TREAD).", no_args_is_help=True)
@@ -21,6 +21,8 @@ model_app = typer.Typer(help="Model cards and the tiny test model.", no_args_is_
 app.add_typer(model_app, name="model")
 cache_app = typer.Typer(help="The request cache of an output folder.", no_args_is_help=True)
 app.add_typer(cache_app, name="cache")
+convert_app = typer.Typer(help="Convert other dataset formats to LeRobot v3.0.", no_args_is_help=True)
+app.add_typer(convert_app, name="convert")
 console = Console(stderr=True)
 
 # Errors caused by the user's input: printed as one line, exit code 2, no traceback.
@@ -44,20 +46,36 @@ def _config(config: Path | None, dataset: Path | None, output: Path | None, card
     return load_config(config, overrides)
 
 
+def _say(text: str) -> None:
+    """Print a message as it is: paths and numbers not recoloured, long lines not broken."""
+    console.print(text, highlight=False, soft_wrap=True)
+
+
 def _fail(e: Exception) -> typer.Exit:
-    console.print(f"[red]error:[/red] {e}", highlight=False, soft_wrap=True)
+    _say(f"[red]error:[/red] {e}")
     return typer.Exit(2)
 
 
+# A run that stopped because its backend stopped answering (BackendStopped: a server down for longer
+# than backend.options.server_wait_s, a dead engine): what was finished is kept, the same command resumes.
+EXIT_STOPPED = 3
+
+
 def _run(cfg: RunConfig, stages: tuple[Stage, ...], export: bool, retry_failed: bool = False) -> None:
+    from tread_local.cache import CACHE_FILE
     from tread_local.runner import Runner  # heavy imports only for commands that run stages
 
     runner = Runner(cfg, console)
     try:
         summary = runner.run(stages, export=export, retry_failed=retry_failed)
+    except BackendStopped as e:  # other BackendErrors (no weights, wrong model...) are bad configuration: exit 2
+        _say(f"[red]error:[/red] {e}")
+        _say(f"stopped: everything finished so far is kept in {runner.labels_path} and the request cache "
+            f"{cfg.output_dir / CACHE_FILE}; run the same command again to resume")
+        raise typer.Exit(EXIT_STOPPED) from None
     finally:
         runner.close()
-    console.print(f"labels: {runner.labels_path}")
+    _say(f"labels: {runner.labels_path}")
     if summary.failed:
         raise typer.Exit(1)
 
@@ -86,16 +104,22 @@ app.command("segment")(_stage_command(("segment",), False, "Stage 2 only: sub-ta
 app.command("diversify")(_stage_command(("diversify",), False, "Stage 3 only: paraphrases (needs stage 2)."))
 
 
+def _labelled(config: Path | None, dataset: Path | None, output: Path | None, set_: list[str] | None, what: str) -> tuple[RunConfig, dict[int, EpisodeLabels]]:
+    """The run's config and its labels.jsonl records, for commands that work from finished labels."""
+    cfg = _config(config, dataset, output, None, set_)
+    records = read_labels(cfg.output_dir / "labels.jsonl")
+    if not records:
+        raise FileNotFoundError(f"{cfg.output_dir / 'labels.jsonl'}: no labels to {what}")
+    return cfg, records
+
+
 @app.command("export")
 def export_cmd(config: ConfigOpt = None, dataset: DatasetOpt = None, output: OutputOpt = None, set_: SetOpt = None) -> None:
     """Write D_A and D_H from an existing labels.jsonl (no VLM calls)."""
     from tread_local.export.datasets import export_datasets
 
     try:
-        cfg = _config(config, dataset, output, None, set_)
-        records = read_labels(cfg.output_dir / "labels.jsonl")
-        if not records:
-            raise FileNotFoundError(f"{cfg.output_dir / 'labels.jsonl'}: no labels to export")
+        cfg, records = _labelled(config, dataset, output, set_, "export")
         with output_lock(cfg.output_dir):
             results = export_datasets(cfg, list(records.values()))
         for x in results:
@@ -103,6 +127,43 @@ def export_cmd(config: ConfigOpt = None, dataset: DatasetOpt = None, output: Out
     except USER_ERRORS as e:
         raise _fail(e) from None
 
+
+@app.command("mix")
+def mix_cmd(
+    config: ConfigOpt = None,
+    dataset: DatasetOpt = None,
+    output: OutputOpt = None,
+    set_: SetOpt = None,
+    with_: Annotated[str, typer.Option("--with", help="D_A or D_H: the relabelled dataset mixed with D.")] = "D_A",
+    ratio: Annotated[str, typer.Option(help="D:D_X as a proportion of frames, e.g. 1:2, 1:1.5 or 1:1.1.")] = "1:2",
+    materialise: Annotated[
+        bool, typer.Option("--materialise/--no-materialise", help="Also write the mixture as one LeRobot v3.0 dataset.")
+    ] = True,
+    losses: Annotated[
+        Path | None, typer.Option(help="Per-domain reference/proxy losses (JSON) for a Re-Mix update of the weights.")
+    ] = None,
+    step: Annotated[float, typer.Option(help="Re-Mix step size.")] = 0.2,
+    smoothing: Annotated[float, typer.Option(help="Re-Mix smoothing toward the initial weights.")] = 0.05,
+) -> None:
+    """Build the training mixture of D with D_A or D_H: weights (mixture.json) and one dataset (no VLM calls)."""
+    from tread_local.export.mix import build_mixture
+
+    try:
+        cfg, records = _labelled(config, dataset, output, set_, "mix")
+        with output_lock(cfg.output_dir):
+            result = build_mixture(
+                cfg, list(records.values()), with_, ratio, materialise=materialise, losses=losses, step=step, smoothing=smoothing
+            )
+    except USER_ERRORS as e:
+        raise _fail(e) from None
+    mixture = result.mixture
+    weights = ", ".join(f"{k} {v:.4f}" for k, v in mixture["weights"].items())
+    _say(f"mixture: {result.mixture_file} (ratio {mixture['ratio']} of frames; weights {weights})")
+    if not (cfg.output_dir / with_ / "meta" / "info.json").is_file():
+        _say(f"note: {cfg.output_dir / with_} is not written yet; run `tread export` for the weights' datasets")
+    if (m := mixture["materialised"]) is not None:
+        _say(f"dataset: {m['path']} ({m['episodes']} episodes, {m['frames']} frames; effective ratio {m['effective_ratio']} "
+            f"vs requested {m['requested_ratio']}, share error {m['share_error']:.4f} <= bound {m['share_error_bound']:.4f})")
 
 @app.command("sample-data")
 def sample_data_cmd(
@@ -114,7 +175,7 @@ def sample_data_cmd(
     from tread_local.sample_data import generate_sample_dataset
 
     generate_sample_dataset(root, episodes=episodes, seed=seed)
-    console.print(f"sample dataset: {root}")
+    _say(f"sample dataset: {root}")
 
 
 @app.command("demo")
@@ -156,16 +217,12 @@ def serve_cmd(
         c = load_card(card)
         if weights:
             c = c.model_copy(update={"weights": weights})
-        console.print(" ".join(server_command(c, host, port, ctx.args)), highlight=False, soft_wrap=True)
+        _say(" ".join(server_command(c, host, port, ctx.args)))
         server = start_server(c, host, port, ctx.args, ready_timeout_s=ready_timeout)
     except (CardError, ServerError) as e:
         raise _fail(e) from None
-    console.print(
-        f"serving card {c.name!r} at {server.url} (PID {server.pid}); relabel through it with "
-        f"--set backend.name=openai --set backend.options.url={server.url}",
-        highlight=False,
-        soft_wrap=True,
-    )
+    _say(f"serving card {c.name!r} at {server.url} (PID {server.pid}); relabel through it with "
+        f"--set backend.name=openai --set backend.options.url={server.url}")
     signal.signal(signal.SIGTERM, lambda *_: server.stop())
     try:
         server.process.wait()
@@ -189,10 +246,33 @@ def cache_stats(config: ConfigOpt = None, dataset: DatasetOpt = None, output: Ou
     cache = RequestCache(path)
     stats = cache.stats()
     cache.close()
-    table = Table("run started", "hits", "misses", title=f"{path}: {stats.entries} stored answers, {path.stat().st_size} B")
+    title = f"{path}: {stats.entries} stored answers ({stats.resent} sent more than once), {path.stat().st_size} B"
+    table = Table("run started", "hits", "misses", title=title)
     for started, hits, misses in stats.runs:
         table.add_row(started, str(hits), str(misses))
     Console().print(table)
+
+
+@convert_app.command("libero")
+def convert_libero_cmd(
+    source: Annotated[Path, typer.Argument(help="A LIBERO / robomimic HDF5 demo file, or a folder of them.")],
+    output: Annotated[Path, typer.Option("--output", "-o", help="Folder for the LeRobot v3.0 dataset.")],
+    fps: Annotated[int | None, typer.Option(help="Frames per second (default: the files' control rate, 20 in LIBERO).")] = None,
+    unflip: Annotated[bool, typer.Option(help="Rotate LIBERO's upside-down images 180 degrees, as openvla and lerobot/libero.")] = True,
+) -> None:
+    """Write LIBERO HDF5 demos as a LeRobot v3.0 dataset (two cameras, state, action; task = instruction)."""
+    from tread_local.export.convert import SOURCE_MAP_PATH, convert_libero
+
+    try:
+        result = convert_libero(source, output, fps=fps, unflip=unflip)
+    except USER_ERRORS as e:
+        raise _fail(e) from None
+    for _, error in result.skipped:
+        _say(f"[red]skipped[/red] {error}")
+    _say(f"LeRobot v3.0 dataset: {result.root} ({len(result.source_episodes)} episodes, {result.frames} frames, "
+        f"{len(result.skipped)} skipped; which demo each episode is: {result.root / SOURCE_MAP_PATH})")
+    if result.skipped:
+        raise typer.Exit(1)
 
 
 @model_app.command("list")

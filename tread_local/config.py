@@ -50,12 +50,19 @@ class DiversifySection(_Section):
     seed: int = 0  # for choose=random; the choice depends only on (seed, episode, sub-task)
 
 
+class RetrySection(_Section):
+    """An answer a written rule rejects is asked for once more, sampled: greedy decoding would
+    repeat it. The retry uses the run's seed + 1 and at least this temperature."""
+
+    temperature: float = Field(0.7, gt=0.0, le=2.0)
+
+
 class ExportSection(_Section):
     video_mode: Literal["hardlink", "symlink", "copy"] = "hardlink"
 
 
 class RunConfig(_Section):
-    dataset: Path  # the source dataset (LeRobot v3.0 folder)
+    dataset: Path  # the source dataset: a LeRobot v3.0 folder, or LIBERO HDF5 file(s) (a file or a folder)
     output: Path | None = None  # default: "<dataset>.tread" beside the dataset
     camera: str | None = None  # video key shown to the VLM; default: the dataset's first camera
     episodes: list[int] | None = None  # episode indices to relabel; default: all
@@ -66,6 +73,7 @@ class RunConfig(_Section):
     decompose: DecomposeSection = DecomposeSection()
     segment: SegmentSection = SegmentSection()
     diversify: DiversifySection = DiversifySection()
+    retry: RetrySection = RetrySection()
     export: ExportSection = ExportSection()
 
     @field_validator("dataset", "output", mode="after")

@@ -58,3 +58,22 @@ class Episode:
 
     def arrays(self) -> dict[str, np.ndarray]:
         return self.read_arrays()
+
+    def check(self, min_frames: int) -> None:
+        """What the stages and the exports rely on, checked before an episode's first request:
+        at least one minimum segment of frames, finite numeric columns, and every camera's video
+        decodable at its first and last frame (a truncated file fails here, not half-way)."""
+        if self.length < min_frames:
+            raise EpisodeError(
+                f"{self.source}: episode {self.index}: field 'length': {self.length} frame{'s' * (self.length != 1)}, fewer than one "
+                f"minimum segment ({min_frames} frames at {self.fps:g} fps, segment.min_segment_s)"
+            )
+        for key, values in self.arrays().items():
+            if values.dtype.kind == "f" and not np.isfinite(values).all():
+                rows = np.flatnonzero(~np.isfinite(values.reshape(len(values), -1)).all(axis=1))
+                raise EpisodeError(
+                    f"{self.source}: episode {self.index}: field {key!r}: NaN or infinite values in "
+                    f"{len(rows)} frames, the first at frame {rows[0]}"
+                )
+        for camera in self.cameras:
+            self.frames(camera, [0, self.length - 1])

@@ -1,6 +1,8 @@
 """labels.jsonl: the single source of truth of a run, one EpisodeLabels record per line.
 
-Datasets are exported from these records plus the source; the file is rewritten atomically
+The records hold only what decides the outputs (no clock times: those are in summary.json and
+the request cache), so an interrupted and resumed run writes the same bytes as an uninterrupted
+one. Datasets are exported from these records plus the source; the file is rewritten atomically
 (temp file + rename) after every batch, so a killed run leaves the last complete version and a
 rerun continues from it.
 """
@@ -36,7 +38,6 @@ class Provenance(_Record):
     prompt_sha256: str  # of the stage's template files (and few-shot set for segment)
     sampling: SamplingSettings
     tread_version: str
-    finished_at: str  # ISO 8601, UTC
 
 
 class Usage(_Record):
@@ -44,7 +45,6 @@ class Usage(_Record):
     prompt_tokens: int = 0
     cached_tokens: int = 0  # of the prompt tokens, those the engine's prefix cache served (vLLM reports it)
     completion_tokens: int = 0
-    seconds: float = 0.0  # VLM time
 
 
 class Segment(_Record):
@@ -70,6 +70,7 @@ class EpisodeLabels(_Record):
     video: VideoSampling | None = None  # what stage 2 was shown
     segments: list[Segment] | None = None  # stage 2 after repair, + stage 3
     repairs: list[Repair] = Field(default_factory=list)
+    retried: dict[Stage, str] = Field(default_factory=dict)  # why a stage's first answer was rejected
     provenance: dict[Stage, Provenance] = Field(default_factory=dict)
     usage: dict[Stage, Usage] = Field(default_factory=dict)
 

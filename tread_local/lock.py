@@ -1,12 +1,15 @@
 """One run at a time per output folder: an exclusive lock on `<output>/.tread.lock`.
 
 The lock is an flock, so the kernel releases it when its holder dies (SIGKILL included): a
-killed run never leaves a stale lock behind."""
+killed run never leaves a stale lock behind. What a killed holder leaves is removed when the
+lock is next taken: its temporaries, which are hidden (".name") and end in ".tmp" (files written
+atomically) or hold ".tmp-" / ".old-" (datasets being built or swapped in)."""
 
 from __future__ import annotations
 
 import fcntl
 import os
+import shutil
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -35,7 +38,19 @@ def output_lock(out: Path) -> Iterator[None]:
         f.truncate()
         f.write(f"{os.getpid()}\n")
         f.flush()
+        remove_stale_temporaries(out)
         try:
             yield
         finally:
             fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def remove_stale_temporaries(out: Path) -> list[Path]:
+    """Delete the temporaries a killed run left in `out` (only safe while holding the lock)."""
+    stale = sorted(p for p in out.glob(".*") if p.name.endswith(".tmp") or ".tmp-" in p.name or ".old-" in p.name)
+    for p in stale:
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        else:
+            p.unlink()
+    return stale

@@ -6,15 +6,14 @@ from __future__ import annotations
 import time
 from collections import Counter
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field
-from datetime import UTC, datetime
+from dataclasses import dataclass, field, replace
 
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from tread_local import __version__
-from tread_local.backends.base import Backend, SamplingSettings
+from tread_local.backends.base import Backend, Request, SamplingSettings
 from tread_local.backends.registry import create_backend
 from tread_local.cache import CACHE_FILE, CachedBackend, RequestCache
 from tread_local.cards import ModelCard, load_card
@@ -23,8 +22,8 @@ from tread_local.episodes import Episode, EpisodeError
 from tread_local.export.datasets import ExportResult, export_datasets
 from tread_local.labels import STAGES, EpisodeLabels, Provenance, Stage, Usage, dump_json, read_labels, write_labels
 from tread_local.lock import output_lock
-from tread_local.sources.lerobot_v3 import open_lerobot_v3
-from tread_local.stages.base import StageContext, StageError, StageRunner
+from tread_local.sources import open_source
+from tread_local.stages.base import AnswerRejected, StageContext, StageError, StageRunner
 from tread_local.stages.decompose import DecomposeStage
 from tread_local.stages.diversify import DiversifyStage
 from tread_local.stages.segment import SegmentStage
@@ -43,6 +42,7 @@ class RunSummary:
     failed: int = 0
     segments: int = 0
     repairs: Counter[str] = field(default_factory=Counter)
+    retried: Counter[str] = field(default_factory=Counter)  # episodes asked once more, per stage
     failures: list[tuple[int, str, str]] = field(default_factory=list)  # (episode, stage, error)
     backend_load_seconds: float = 0.0  # starting the engine (model, processor, grammar), this run
     cache_hits: int = 0  # requests answered from the output folder's request cache, this run
@@ -59,6 +59,7 @@ class RunSummary:
             "failed": self.failed,
             "segments": self.segments,
             "repairs": dict(self.repairs),
+            "retried": dict(self.retried),
             "failures": [{"episode": e, "stage": s, "error": m} for e, s, m in self.failures],
             "backend_load_seconds": self.backend_load_seconds,
             "cache": {"hits": self.cache_hits, "misses": self.cache_misses},
@@ -80,7 +81,7 @@ def effective_sampling(card: ModelCard, config: RunConfig) -> SamplingSettings:
 
 
 def load_episodes(config: RunConfig) -> list[Episode]:
-    episodes = open_lerobot_v3(config.dataset, config.camera)
+    episodes = open_source(config.dataset, config.camera)  # LeRobot v3.0 or LIBERO HDF5
     if config.episodes is not None:
         by_index = {ep.index: ep for ep in episodes}
         missing = [i for i in config.episodes if i not in by_index]
@@ -170,50 +171,72 @@ class Runner:
         with Progress(*columns, console=self.console, transient=False) as progress:
             bar = progress.add_task(stage.name, total=len(todo))
             for batch in _chunks(todo, self.config.batch_size):
-                planned: list[tuple[Episode, int, int]] = []  # (episode, first request, request count)
-                requests = []
+                planned: list[tuple[Episode, list[Request]]] = []
                 for ep in batch:
                     try:
-                        reqs = stage.requests(ep, records[ep.index])
+                        planned.append((ep, stage.requests(ep, records[ep.index])))
                     except (EpisodeError, OSError) as e:
                         records[ep.index].fail(stage.name, str(e))
-                        continue
-                    planned.append((ep, len(requests), len(reqs)))
-                    requests.extend(reqs)
-                answers = answerer.generate(requests) if requests else []
-                for ep, first, count in planned:
-                    rec, mine = records[ep.index], answers[first : first + count]
-                    refused = next((a for a in mine if a.error), None)
-                    if refused:
-                        rec.fail(stage.name, f"{ep.source}: episode {ep.index}: request {refused.request_id}: {refused.error}")
-                        continue
-                    try:
-                        stage.apply(ep, rec, mine)
-                    except (StageError, EpisodeError) as e:
-                        rec.fail(stage.name, str(e))
-                        continue
-                    rec.usage[stage.name] = Usage(
-                        requests=count,
-                        prompt_tokens=sum(a.prompt_tokens for a in mine),
-                        cached_tokens=sum(a.cached_tokens for a in mine),
-                        completion_tokens=sum(a.completion_tokens for a in mine),
-                        seconds=sum(a.seconds for a in mine),
-                    )
-                    rec.provenance[stage.name] = self._provenance(stage)
-                vlm_seconds += sum(a.seconds for a in answers)
+                rejected, seconds = self._answer(stage, planned, records, answerer)
+                if rejected:  # asked once more, sampled with another seed; a second rejection fails the episode
+                    for ep, _, why in rejected:
+                        records[ep.index].retried[stage.name] = why
+                    again, more = self._answer(stage, [(ep, [self._retry(r) for r in reqs]) for ep, reqs, _ in rejected], records, answerer)
+                    seconds += more
+                    for ep, reqs, why in again:
+                        records[ep.index].fail(stage.name, f"{why} (rejected again when asked once more with seed {reqs[0].sampling.seed})")
+                vlm_seconds += seconds
                 write_labels(self.labels_path, records)
                 progress.advance(bar, len(batch))
         return vlm_seconds
 
-    def _provenance(self, stage: StageRunner) -> Provenance:
+    def _answer(
+        self, stage: StageRunner, planned: list[tuple[Episode, list[Request]]], records: dict[int, EpisodeLabels], answerer: Backend
+    ) -> tuple[list[tuple[Episode, list[Request], str]], float]:
+        """Send the planned requests as one batch and store each episode's labels; returns the
+        episodes whose answers a rule rejected (with their requests and why), and the VLM seconds."""
+        answers = answerer.generate([r for _, reqs in planned for r in reqs]) if planned else []
+        rejected = []
+        position = 0
+        for ep, reqs in planned:
+            rec, mine = records[ep.index], answers[position : position + len(reqs)]
+            position += len(reqs)
+            refused = next((a for a in mine if a.error), None)
+            if refused:
+                rec.fail(stage.name, f"{ep.source}: episode {ep.index}: request {refused.request_id}: {refused.error}")
+                continue
+            try:
+                stage.apply(ep, rec, mine)
+            except AnswerRejected as e:
+                rejected.append((ep, reqs, str(e)))
+                continue
+            except (StageError, EpisodeError) as e:
+                rec.fail(stage.name, str(e))
+                continue
+            rec.usage[stage.name] = Usage(
+                requests=len(reqs),
+                prompt_tokens=sum(a.prompt_tokens for a in mine),
+                cached_tokens=sum(a.cached_tokens for a in mine),
+                completion_tokens=sum(a.completion_tokens for a in mine),
+            )
+            rec.provenance[stage.name] = self._provenance(stage, reqs[0].sampling)
+        return rejected, sum(a.seconds for a in answers)
+
+    def _retry(self, request: Request) -> Request:
+        """The request asked once more: seed + 1, sampled at least at the retry temperature."""
+        sampling = request.sampling.model_copy(
+            update={"seed": request.sampling.seed + 1, "temperature": max(request.sampling.temperature, self.config.retry.temperature)}
+        )
+        return replace(request, id=f"{request.id}/retry", sampling=sampling)
+
+    def _provenance(self, stage: StageRunner, sampling: SamplingSettings) -> Provenance:
         return Provenance(
             card=self.card.name,
             weights=self.card.weights_path(),
             backend=self.backend_name,
             prompt_sha256=stage.prompt_sha256,
-            sampling=stage.ctx.sampling,
+            sampling=sampling,
             tread_version=__version__,
-            finished_at=datetime.now(UTC).isoformat(timespec="seconds"),
         )
 
     def _summarise(self, summary: RunSummary, records: list[EpisodeLabels]) -> None:
@@ -225,6 +248,7 @@ class Runner:
                 summary.failures.append((rec.episode_index, rec.failed_stage or "", rec.error or ""))
             summary.segments += len(rec.segments or []) if rec.status == "done" else 0
             summary.repairs.update(r.rule for r in rec.repairs)
+            summary.retried.update(rec.retried.keys())
         for name in STAGES:
             used = [r.usage[name] for r in records if name in r.usage]
             summary.tokens[name] = (
@@ -242,6 +266,7 @@ def summary_table(summary: RunSummary) -> Table:
     table.add_row("episodes", f"{summary.episodes} ({summary.done} done, {summary.failed} failed)")
     table.add_row("segments", str(summary.segments))
     table.add_row("repairs", ", ".join(f"{k} {v}" for k, v in sorted(summary.repairs.items())) or "none")
+    table.add_row("asked again", ", ".join(f"{k} {v}" for k, v in sorted(summary.retried.items())) or "none")
     table.add_row("backend start", f"{summary.backend_load_seconds:.1f} s")
     table.add_row("request cache", f"{summary.cache_hits} answered from cache, {summary.cache_misses} sent")
     for name, secs in summary.stage_seconds.items():

@@ -7,6 +7,7 @@ into text. Each engine lives in its own module and is found through `registry.ge
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -89,8 +90,17 @@ class Answer:
         return cls(request_id, "", prompt_tokens, 0, 0.0, error=error)
 
 
+# on_answer(position of the request in the call's list, its answer)
+AnswerCallback = Callable[[int, Answer], None]
+
+
 class BackendError(RuntimeError):
     """The engine cannot answer at all (load failure, server down, a malformed request...)."""
+
+
+class BackendStopped(BackendError):
+    """The engine stopped answering part-way (a server down for longer than it is waited for, an
+    engine process that died): nothing is wrong with the run, the same command resumes it."""
 
 
 class Backend(ABC):
@@ -99,8 +109,14 @@ class Backend(ABC):
     name: str
 
     @abstractmethod
-    def generate(self, requests: list[Request]) -> list[Answer]:
-        """Answer every request, in order. Engines may batch or run them concurrently."""
+    def generate(self, requests: list[Request], *, on_answer: AnswerCallback | None = None) -> list[Answer]:
+        """Answer every request, in order. Engines may batch or run them concurrently.
+
+        `on_answer(i, answer)`, if given, is called as soon as each answer is ready (refusals
+        included), with the request's position `i` in `requests`: once per request, in the order
+        the answers arrive, always from the thread that called `generate`. The return value is
+        still the full list in request order. Callers use it to keep every answer that arrived
+        when a later one makes the call raise (BackendError) or the process is killed."""
 
     def close(self) -> None:  # noqa: B027 - engines without resources need nothing here
         """Release the engine's resources."""

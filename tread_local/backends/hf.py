@@ -15,7 +15,7 @@ from typing import Any
 import torch
 from transformers import AutoProcessor, GenerationConfig, Qwen2_5_VLForConditionalGeneration
 
-from tread_local.backends.base import Answer, Backend, BackendError, Request
+from tread_local.backends.base import Answer, AnswerCallback, Backend, BackendError, Request
 from tread_local.backends.grammar import AllowedTokens, GrammarError, JsonGrammar
 from tread_local.backends.qwen_inputs import conversation, processor_kwargs, video_metadata
 from tread_local.cards import ModelCard, weights_error
@@ -59,10 +59,13 @@ class TransformersBackend(Backend):
         self._model = model.to(device).eval()
         self._grammar = JsonGrammar(self._tokenizer, end_token_id=self._end_id)
 
-    def generate(self, requests: list[Request]) -> list[Answer]:
+    def generate(self, requests: list[Request], *, on_answer: AnswerCallback | None = None) -> list[Answer]:
         answers: list[Answer] = []
         for batch in _batches(requests, self.batch_size):
-            answers.extend(self._generate_batch(batch))
+            for answer in self._generate_batch(batch):  # reported after each micro-batch
+                if on_answer is not None:
+                    on_answer(len(answers), answer)
+                answers.append(answer)
         return answers
 
     def _generate_batch(self, batch: list[Request]) -> list[Answer]:

@@ -8,9 +8,14 @@ budgets and frame sampling are the server's settings (vLLM refuses per-request o
 started with --trust-request-mm-kwargs): `tread serve` sets the card's budgets and tells vLLM to
 keep every frame sent; a server started otherwise uses its own.
 
-Connection errors, timeouts, 429 and 5xx answers are retried with exponential backoff (the
-`openai` client's); a request the server refuses (400, e.g. longer than the context) fails its
-episode alone; a server that stays unreachable stops the run (finished episodes are kept).
+Connection errors, timeouts, 429 and 5xx answers are first retried by the `openai` client
+(`retries`, with its backoff). A request that still gets a connection error, a timeout or a 5xx
+then waits for the server: it is sent again with exponential backoff (1 s doubling to 30 s) until
+the server answers (a restarted server, the same URL) or `server_wait_s` have passed since its
+failure began; then BackendStopped ends the run (finished episodes are kept, a rerun resumes). A
+request the server refuses (400, e.g. longer than the context) fails its episode alone; any other
+4xx is a BackendError at once. Every answer is handed to `on_answer` as it arrives, in the calling
+thread, so a caller can store it before the rest of the batch is done.
 """
 
 from __future__ import annotations
@@ -18,9 +23,10 @@ from __future__ import annotations
 import base64
 import io
 import logging
+import threading
 import time
 from collections.abc import Iterator
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor, as_completed
 from fractions import Fraction
 from typing import Any
 
@@ -29,7 +35,15 @@ import numpy as np
 import openai
 from PIL import Image as PILImage
 
-from tread_local.backends.base import Answer, Backend, BackendError, Request, Video
+from tread_local.backends.base import (
+    Answer,
+    AnswerCallback,
+    Backend,
+    BackendError,
+    BackendStopped,
+    Request,
+    Video,
+)
 from tread_local.backends.qwen_inputs import conversation
 from tread_local.cards import ModelCard
 
@@ -40,6 +54,9 @@ DEFAULT_URL = "http://127.0.0.1:8000/v1"
 
 class OpenAIServerBackend(Backend):
     name = "openai"
+    # Waiting for a server that stopped answering: the first pause, doubled after each try up to the last.
+    backoff_first_s = 1.0
+    backoff_max_s = 30.0
 
     def __init__(
         self,
@@ -50,16 +67,25 @@ class OpenAIServerBackend(Backend):
         concurrency: int = 8,
         timeout_s: float = 600.0,
         retries: int = 3,
+        server_wait_s: float = 600.0,
     ) -> None:
         """`url`: the server's OpenAI API root (ending in /v1); `model`: the served model name
         (default: whichever of the card's name and weights the server serves); `concurrency`:
-        requests in flight at once; `timeout_s`: per request; `retries`: after the first try."""
+        requests in flight at once; `timeout_s`: per request; `retries`: the client's, after the
+        first try; `server_wait_s`: how long a request then keeps waiting, with backoff, for a
+        server that is down or failing (0: stop at once)."""
         if concurrency < 1:
             raise ValueError(f"concurrency must be at least 1, got {concurrency} (field 'backend.options.concurrency')")
+        if server_wait_s < 0:
+            raise ValueError(f"server_wait_s must be at least 0, got {server_wait_s} (field 'backend.options.server_wait_s')")
         self.card = card
         self.url = url
         self.concurrency = concurrency
+        self.server_wait_s = server_wait_s
         self._client = openai.OpenAI(base_url=url, api_key=api_key, timeout=timeout_s, max_retries=retries)
+        self._waiting_client = self._client.with_options(max_retries=0)  # while waiting, our backoff paces the tries
+        self._outage_lock = threading.Lock()
+        self._outage_since: float | None = None  # when requests started waiting for the server (for the log)
         self.model = self._served_model(model)
 
     def _served_model(self, model: str | None) -> str:
@@ -82,32 +108,86 @@ class OpenAIServerBackend(Backend):
             "backend.options.model to the served name if it is the same model"
         )
 
-    def generate(self, requests: list[Request]) -> list[Answer]:
+    def generate(self, requests: list[Request], *, on_answer: AnswerCallback | None = None) -> list[Answer]:
+        """Up to `concurrency` requests in flight; `on_answer` is called in this thread as each
+        one completes. When one fails (BackendError), no more are sent, the ones in flight are
+        awaited (their answers still reach `on_answer`) and the first failure is raised."""
         if not requests:
             return []
         encoded: dict[int, str] = {}  # few-shot clips recur in every stage-2 request: encoded once per call
         messages = [chat_messages(request, encoded) for request in requests]
+        answers: list[Answer | None] = [None] * len(requests)
+        failure: BaseException | None = None
+        stop = threading.Event()  # set on the first failure: requests waiting for the server give up
         with ThreadPoolExecutor(max_workers=min(self.concurrency, len(requests))) as pool:
-            return list(pool.map(self._one, requests, messages))
+            futures: dict[Future[Answer], int] = {
+                pool.submit(self._one, request, chat, stop): i for i, (request, chat) in enumerate(zip(requests, messages, strict=True))
+            }
+            try:
+                for future in as_completed(futures):
+                    if future.cancelled():
+                        continue
+                    error = future.exception()
+                    if error is not None:
+                        if failure is None:
+                            failure = error
+                            stop.set()
+                            for other in futures:
+                                other.cancel()  # not started yet: never sent
+                        continue
+                    i = futures[future]
+                    answers[i] = future.result()
+                    if on_answer is not None:
+                        on_answer(i, answers[i])
+            except BaseException:  # on_answer failed, or an interrupt: stop as soon as the ones in flight end
+                stop.set()
+                for other in futures:
+                    other.cancel()
+                raise
+        if failure is not None:
+            raise failure
+        return answers  # type: ignore[return-value]
 
-    def _one(self, request: Request, messages: list[dict[str, Any]]) -> Answer:
-        started = time.perf_counter()
-        try:
-            response = self._client.chat.completions.create(
-                model=self.model,
-                messages=messages,
-                temperature=request.sampling.temperature,
-                top_p=request.sampling.top_p,
-                max_tokens=request.sampling.max_tokens,
-                seed=request.sampling.seed,
-                response_format={"type": "json_schema", "json_schema": {"name": "answer", "schema": request.schema}},
-            )
-        except openai.BadRequestError as e:  # this request only (too long, refused input)
-            return Answer.refused(request.id, f"the server refused the request: {e.message}")
-        except (openai.APIConnectionError, openai.APIStatusError) as e:
-            raise BackendError(
-                f"request {request.id}: the server at {self.url} failed after {self._client.max_retries} retries: {_why(e)}"
-            ) from None
+    def _one(self, request: Request, messages: list[dict[str, Any]], stop: threading.Event) -> Answer:
+        client, failing_since, pause = self._client, None, self.backoff_first_s
+        while True:
+            started = time.perf_counter()
+            try:
+                response = client.chat.completions.create(
+                    model=self.model,
+                    messages=messages,
+                    temperature=request.sampling.temperature,
+                    top_p=request.sampling.top_p,
+                    max_tokens=request.sampling.max_tokens,
+                    seed=request.sampling.seed,
+                    response_format={"type": "json_schema", "json_schema": {"name": "answer", "schema": request.schema}},
+                )
+                break
+            except openai.BadRequestError as e:  # this request only (too long, refused input)
+                self._answering()
+                return Answer.refused(request.id, f"the server refused the request: {e.message}")
+            except openai.APIStatusError as e:
+                if e.status_code < 500:  # 401, 404, 422, 429...: waiting will not change it
+                    raise BackendError(self._failed(request, e)) from None
+                fault: openai.APIError = e
+            except openai.APIConnectionError as e:  # refused, reset, timed out
+                fault = e
+            now = time.monotonic()
+            if failing_since is None:
+                failing_since, client = now, self._waiting_client
+            waited = now - failing_since
+            if self.server_wait_s == 0:
+                raise BackendStopped(self._failed(request, fault))
+            if waited >= self.server_wait_s:
+                raise BackendStopped(
+                    f"request {request.id}: the server at {self.url} has been unreachable for {waited:.0f} s "
+                    f"(backend.options.server_wait_s = {self.server_wait_s:g}); last error: {_why(fault)}"
+                )
+            self._waiting(fault)
+            if stop.wait(min(pause, self.server_wait_s - waited)):  # another request of the call failed
+                raise BackendStopped(f"request {request.id}: given up waiting for the server at {self.url}: another request failed")
+            pause = min(2 * pause, self.backoff_max_s)
+        self._answering()
         choice, usage = response.choices[0], response.usage
         if choice.finish_reason == "length":
             log.warning("request %s: the answer hit the %d-token limit before the JSON ended", request.id, request.sampling.max_tokens)
@@ -120,6 +200,28 @@ class OpenAIServerBackend(Backend):
             seconds=time.perf_counter() - started,
             cached_tokens=(details.cached_tokens or 0) if details else 0,
         )
+
+    def _failed(self, request: Request, error: openai.APIError) -> str:
+        return f"request {request.id}: the server at {self.url} failed after {self._client.max_retries} retries: {_why(error)}"
+
+    def _waiting(self, fault: openai.APIError) -> None:
+        """Says once per outage that requests are waiting for the server."""
+        with self._outage_lock:
+            if self._outage_since is None:
+                self._outage_since = time.monotonic()
+                log.warning(
+                    "the server at %s does not answer (%s); waiting up to %g s for it, retrying with backoff",
+                    self.url, _why(fault), self.server_wait_s,
+                )
+
+    def _answering(self) -> None:
+        """Says once that the server answers again after an outage."""
+        if self._outage_since is None:  # the usual case, without taking the lock
+            return
+        with self._outage_lock:
+            if self._outage_since is not None:
+                log.warning("the server at %s answers again after %.0f s", self.url, time.monotonic() - self._outage_since)
+                self._outage_since = None
 
 
 def _why(error: openai.APIError) -> str:

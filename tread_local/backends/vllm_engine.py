@@ -14,7 +14,7 @@ import os
 import time
 from typing import Any
 
-from tread_local.backends.base import Answer, Backend, BackendError, Request, SamplingSettings, Video
+from tread_local.backends.base import Answer, AnswerCallback, Backend, BackendError, BackendStopped, Request, SamplingSettings, Video
 from tread_local.backends.qwen_inputs import conversation, processor_kwargs, video_metadata
 from tread_local.cards import ModelCard, weights_error
 
@@ -85,7 +85,7 @@ class VllmBackend(Backend):
         except (OSError, ValueError, RuntimeError) as e:
             raise BackendError(weights_error(card, e)) from e
 
-    def generate(self, requests: list[Request]) -> list[Answer]:
+    def generate(self, requests: list[Request], *, on_answer: AnswerCallback | None = None) -> list[Answer]:
         if not requests:
             return []
         prompts = [self._prompt(request) for request in requests]
@@ -97,12 +97,24 @@ class VllmBackend(Backend):
             outputs = self._llm.generate(prompts, params, use_tqdm=False)
         except (VLLMClientError, ValueError) as e:  # one request vLLM refuses (e.g. too long) fails the call
             if len(requests) == 1:
-                return [Answer.refused(requests[0].id, f"vLLM refused the request: {e}")]
-            return [answer for request in requests for answer in self.generate([request])]
+                answers = [Answer.refused(requests[0].id, f"vLLM refused the request: {e}")]
+            else:  # one at a time: the refused one fails alone, the others are answered
+                answers = []
+                for request in requests:
+                    (answer,) = self.generate([request])
+                    if on_answer is not None:
+                        on_answer(len(answers), answer)
+                    answers.append(answer)
+                return answers
         except Exception as e:  # the engine died or broke: nothing more can be answered
-            raise BackendError(f"vLLM engine failed on requests {requests[0].id}..{requests[-1].id}: {type(e).__name__}: {e}") from e
-        seconds = (time.perf_counter() - started) / len(requests)
-        return [self._answer(request, output, seconds) for request, output in zip(requests, outputs, strict=True)]
+            raise BackendStopped(f"vLLM engine failed on requests {requests[0].id}..{requests[-1].id}: {type(e).__name__}: {e}") from e
+        else:
+            seconds = (time.perf_counter() - started) / len(requests)
+            answers = [self._answer(request, output, seconds) for request, output in zip(requests, outputs, strict=True)]
+        if on_answer is not None:  # vLLM's generate returns the whole batch at once
+            for i, answer in enumerate(answers):
+                on_answer(i, answer)
+        return answers
 
     def _prompt(self, request: Request) -> dict[str, Any]:
         chat = conversation(request)

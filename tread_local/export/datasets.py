@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from tread_local.config import RunConfig
+from tread_local.export.convert import ensure_converted
 from tread_local.formats.lerobot_v3 import SubEpisode, write_subepisodes
 from tread_local.labels import EpisodeLabels, Segment
+from tread_local.sources import source_kind
+from tread_local.sources.libero_hdf5 import libero_files
 
 # name -> which text of a segment becomes the sub-episode's task
 VARIANTS: dict[str, Callable[[Segment], str | None]] = {
@@ -48,14 +51,28 @@ def sub_episodes(records: Sequence[EpisodeLabels], variant: str) -> list[SubEpis
 
 
 def export_datasets(config: RunConfig, records: Sequence[EpisodeLabels], out: Path | None = None) -> list[ExportResult]:
-    """Write D_A and D_H for the finished episodes into the run's output folder (atomically each)."""
+    """Write D_A and D_H for the finished episodes into the run's output folder (atomically each).
+
+    Their episodes point into a LeRobot v3.0 dataset's mp4 files, so LIBERO HDF5 input is first
+    converted once to `<out>/D` (kept while complete and current) and D_A/D_H point into that.
+    """
     out = out or config.output_dir
-    results = []
-    for variant in VARIANTS:
-        items = sub_episodes(records, variant)
-        if not items:
-            continue
-        report = write_subepisodes(config.dataset, out / variant, items, video_mode=config.export.video_mode)
+    plans = {variant: items for variant in VARIANTS if (items := sub_episodes(records, variant))}
+    if not plans:
+        return []
+    source, results = config.dataset, []
+    if source_kind(config.dataset) == "libero_hdf5":
+        copy = ensure_converted(config.dataset, out / "D")
+        source_bytes = sum(f.stat().st_size for f in libero_files(config.dataset))
+        copy_bytes = sum(p.stat().st_size for p in copy.root.rglob("*") if p.is_file())
+        results.append(ExportResult("D", copy.root, len(copy.source_episodes), copy.frames, copy_bytes, source_bytes))
+        plans = {  # the copy skips demos that cannot be read, so its episode numbers may differ
+            variant: [replace(item, source_episode=copy.index_of(item.source_episode)) for item in items]
+            for variant, items in plans.items()
+        }
+        source = copy.root
+    for variant, items in plans.items():
+        report = write_subepisodes(source, out / variant, items, video_mode=config.export.video_mode)
         results.append(
             ExportResult(variant, out / variant, report.episodes, report.frames, report.output_bytes, report.source_bytes)
         )

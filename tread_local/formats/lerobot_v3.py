@@ -220,8 +220,8 @@ class LeRobotV3Dataset:
         start = meta.videos[camera].from_timestamp
         times = [start + i / self.fps for i in wanted]
         try:
-            frames = _decode_nearest(path, times, tolerance=0.5 / self.fps)
-        except (av.FFmpegError, _NoVideoStream) as exc:
+            frames = _decode_nearest(path, times, self.fps)
+        except (av.FFmpegError, _BadStream) as exc:
             raise EpisodeError(f"{path}: episode {index}: cannot decode camera {camera!r}: {exc}") from exc
         missing = [(i, t) for i, t, f in zip(wanted, times, frames, strict=True) if f is None]
         if missing:
@@ -328,8 +328,8 @@ def _episode_meta(row: dict[str, Any], video_keys: Sequence[str], path: Path) ->
     for name, value in row.items():
         if value is None and name != "tasks" and not name.endswith("/to_timestamp"):
             raise EpisodeError(f"{path}: episode {index}: field {name!r} is empty")
-    if row["length"] <= 0:
-        raise EpisodeError(f"{path}: episode {index}: field 'length' must be positive, not {row['length']}")
+    if row["length"] < 0:  # 0 frames is representable; such an episode fails alone (Episode.check)
+        raise EpisodeError(f"{path}: episode {index}: field 'length' must not be negative, not {row['length']}")
     videos = {
         key: VideoRef(
             chunk_index=row[f"videos/{key}/chunk_index"],
@@ -382,16 +382,21 @@ def _column_to_numpy(column: pa.ChunkedArray, shape: tuple[int, ...]) -> np.ndar
     return flat.reshape((rows, *shape)).copy()  # writable, not a view of the (cached) Arrow buffers
 
 
-class _NoVideoStream(Exception):
+class _BadStream(Exception):
     pass
 
 
-def _decode_nearest(path: Path, times: Sequence[float], tolerance: float) -> list[np.ndarray | None]:
-    """For each sorted time (seconds), the RGB frame whose pts time is nearest, if within `tolerance`."""
+def _decode_nearest(path: Path, times: Sequence[float], fps: float) -> list[np.ndarray | None]:
+    """For each sorted time (seconds), the RGB frame whose pts time is nearest, if within half a
+    frame at the dataset's `fps`, which the stream's own frame rate must match."""
+    tolerance = 0.5 / fps
     with av.open(str(path)) as container:
         if not container.streams.video:
-            raise _NoVideoStream("no video stream")
+            raise _BadStream("no video stream")
         stream = container.streams.video[0]
+        rate = stream.average_rate or stream.guessed_rate
+        if rate and abs(float(rate) - fps) > 0.01 * fps:  # frames would be matched to the wrong times
+            raise _BadStream(f"the video stream runs at {float(rate):g} fps but field 'fps' of {INFO_PATH} says {fps:g}")
         stream.thread_type = "AUTO"
         seek_from = max(times[0] - tolerance, 0.0)
         best, first_time = _scan(container, stream, seek_from, times, tolerance)

@@ -1,1 +1,45 @@
 """Adapters that turn a source dataset on disk into tread_local.episodes.Episode records."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from tread_local.episodes import Episode
+from tread_local.formats.lerobot_v3 import INFO_PATH, DatasetError
+
+SourceKind = Literal["lerobot_v3", "libero_hdf5"]
+
+
+def source_kind(path: str | Path) -> SourceKind:
+    """Which reader a dataset path needs: a folder with meta/info.json is LeRobot v3.0; a .hdf5/.h5
+    file, or a folder of them, is LIBERO HDF5. Anything else raises DatasetError."""
+    path = Path(path)
+    if path.is_dir() and (path / INFO_PATH).is_file():
+        return "lerobot_v3"
+    from tread_local.sources.libero_hdf5 import SUFFIXES, is_hdf5_path  # h5py only where it is needed
+
+    if is_hdf5_path(path):
+        return "libero_hdf5"
+    if path.is_dir():
+        raise DatasetError(
+            f"{path}: not a LeRobot v3.0 dataset (no {INFO_PATH}) nor a folder of LIBERO HDF5 files "
+            f"({', '.join('*' + s for s in SUFFIXES)})"
+        )
+    if path.exists():
+        raise DatasetError(
+            f"{path}: not a dataset: need a LeRobot v3.0 folder or a LIBERO HDF5 file ({', '.join(SUFFIXES)})"
+        )
+    raise DatasetError(f"{path}: dataset folder or file does not exist")
+
+
+def open_source(path: str | Path, camera: str | None = None) -> list[Episode]:
+    """The episodes of a LeRobot v3.0 dataset or of LIBERO HDF5 demos (LIBERO's defaults: its
+    control rate, images rotated upright), in index order; `camera` first in Episode.cameras."""
+    if source_kind(path) == "lerobot_v3":
+        from tread_local.sources.lerobot_v3 import open_lerobot_v3
+
+        return open_lerobot_v3(path, camera)
+    from tread_local.sources.libero_hdf5 import open_libero_hdf5
+
+    return open_libero_hdf5(path, camera)

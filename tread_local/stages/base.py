@@ -18,6 +18,11 @@ class StageError(ValueError):
     """An answer that cannot be used for one episode; the episode is marked failed with this message."""
 
 
+class AnswerRejected(StageError):
+    """An answer that breaks the schema or a written rule with no repair (see repair.py): the
+    runner sends the episode's requests once more with another seed, then fails the episode."""
+
+
 @dataclass(frozen=True)
 class StageContext:
     config: RunConfig
@@ -43,7 +48,8 @@ class StageRunner(ABC):
 
     @abstractmethod
     def apply(self, episode: Episode, labels: EpisodeLabels, answers: list[Answer]) -> None:
-        """Store the validated answers in `labels` (raises StageError for unusable answers)."""
+        """Store the validated answers in `labels`. Raises AnswerRejected (or StageError for what a
+        retry cannot change) before changing anything, so that the retry's answers start afresh."""
 
     def request_id(self, episode: Episode, i: int = 0) -> str:
         return f"{self.name}/{episode.index}/{i}"
@@ -55,7 +61,7 @@ def validate(model: type[BaseModel], answer: Answer, episode: Episode, stage: st
     except ValidationError as e:
         err = e.errors()[0]
         field = ".".join(map(str, err["loc"])) or "(answer)"
-        raise StageError(
+        raise AnswerRejected(
             f"{episode.source}: episode {episode.index}: {stage} answer invalid at field '{field}': "
             f"{err['msg']} (answer: {answer.text[:200]!r})"
         ) from None

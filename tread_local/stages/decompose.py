@@ -6,8 +6,9 @@ from tread_local.backends.base import Answer, Image, Message, Request
 from tread_local.episodes import Episode, EpisodeError
 from tread_local.labels import EpisodeLabels
 from tread_local.prompts import load_prompt
+from tread_local.repair import RepairRejected, max_subtasks, min_frames, repair_plan
 from tread_local.schemas import json_schema, plan_model
-from tread_local.stages.base import StageContext, StageRunner, validate
+from tread_local.stages.base import AnswerRejected, StageContext, StageRunner, validate
 
 
 class DecomposeStage(StageRunner):
@@ -23,6 +24,7 @@ class DecomposeStage(StageRunner):
     def requests(self, episode: Episode, labels: EpisodeLabels) -> list[Request]:
         if not episode.instruction.strip():
             raise EpisodeError(f"{episode.source}: episode {episode.index}: field 'task': no instruction to decompose")
+        episode.check(min_frames(self.ctx.config.segment.min_segment_s, episode.fps))
         first = episode.frames(self.ctx.camera, [0])[0]
         text = self.prompt.render_user(instruction=episode.instruction, max_subtasks=self.ctx.config.decompose.max_subtasks)
         messages = (
@@ -32,5 +34,11 @@ class DecomposeStage(StageRunner):
         return [Request(self.request_id(episode), messages, self.schema, self.ctx.sampling)]
 
     def apply(self, episode: Episode, labels: EpisodeLabels, answers: list[Answer]) -> None:
-        plan = validate(self.model, answers[0], episode, self.name)
-        labels.plan = [s.strip() for s in plan.subtasks]
+        answer = validate(self.model, answers[0], episode, self.name)
+        capacity = max_subtasks(episode.length, min_frames(self.ctx.config.segment.min_segment_s, episode.fps))
+        try:
+            plan, repairs = repair_plan(list(answer.subtasks), capacity=capacity)
+        except RepairRejected as e:
+            raise AnswerRejected(f"{episode.source}: episode {episode.index}: plan rejected: {e}") from None
+        labels.plan = plan
+        labels.repairs.extend(repairs)

@@ -8,8 +8,9 @@ from tread_local.backends.base import Answer, Image, Message, Request
 from tread_local.episodes import Episode
 from tread_local.labels import EpisodeLabels
 from tread_local.prompts import load_prompt
+from tread_local.repair import Repair, RepairRejected, repair_paraphrases
 from tread_local.schemas import json_schema, paraphrases_model
-from tread_local.stages.base import StageContext, StageRunner, validate
+from tread_local.stages.base import AnswerRejected, StageContext, StageRunner, validate
 
 
 class DiversifyStage(StageRunner):
@@ -43,8 +44,19 @@ class DiversifyStage(StageRunner):
     def apply(self, episode: Episode, labels: EpisodeLabels, answers: list[Answer]) -> None:
         assert labels.segments is not None
         cfg = self.ctx.config.diversify
-        for i, (seg, answer) in enumerate(zip(labels.segments, answers, strict=True)):
-            seg.paraphrases = [p.strip() for p in validate(self.model, answer, episode, self.name).paraphrases]
+        kept: list[list[str]] = []
+        repairs: list[Repair] = []
+        for i, (seg, answer) in enumerate(zip(labels.segments, answers, strict=True)):  # all checked before any is stored
+            paraphrases = list(validate(self.model, answer, episode, self.name).paraphrases)
+            try:
+                good, dropped = repair_paraphrases(seg.label, paraphrases, subtask=i)
+            except RepairRejected as e:
+                raise AnswerRejected(f"{episode.source}: episode {episode.index}: paraphrases of segment {i} rejected: {e}") from None
+            kept.append(good)
+            repairs.extend(dropped)
+        for i, (seg, paraphrases) in enumerate(zip(labels.segments, kept, strict=True)):
+            seg.paraphrases = paraphrases
             # The choice depends only on (seed, episode, sub-task), so reruns and resumes agree.
             rng = random.Random(f"{cfg.seed}/{episode.index}/{i}")
-            seg.chosen = seg.paraphrases[0] if cfg.choose == "first" else rng.choice(seg.paraphrases)
+            seg.chosen = paraphrases[0] if cfg.choose == "first" else rng.choice(paraphrases)
+        labels.repairs.extend(repairs)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import hashlib
-import math
 from pathlib import Path
 
 import yaml
@@ -13,10 +12,10 @@ from tread_local.backends.base import Answer, Message, Request
 from tread_local.episodes import Episode
 from tread_local.labels import EpisodeLabels, Segment
 from tread_local.prompts import load_prompt
-from tread_local.repair import RepairRejected, frame_to_seconds, repair_segments
+from tread_local.repair import RepairRejected, frame_to_seconds, min_frames, repair_segments
 from tread_local.schemas import json_schema, segmentation_json, segmentation_model, segmentation_times
 from tread_local.sources.lerobot_v3 import open_lerobot_v3
-from tread_local.stages.base import StageContext, StageError, StageRunner, validate
+from tread_local.stages.base import AnswerRejected, StageContext, StageRunner, validate
 from tread_local.video import VideoSampling, episode_video
 
 
@@ -107,13 +106,13 @@ class SegmentStage(StageRunner):
         assert labels.plan is not None
         model = self._answer_model(episode, labels.plan)
         times = segmentation_times(validate(model, answers[0], episode, self.name))
-        min_frames = max(1, math.ceil(self.ctx.config.segment.min_segment_s * episode.fps - 1e-9))
+        shortest = min_frames(self.ctx.config.segment.min_segment_s, episode.fps)
         try:
-            ranges, repairs = repair_segments(times, fps=episode.fps, length=episode.length, min_frames=min_frames)
+            ranges, repairs = repair_segments(times, fps=episode.fps, length=episode.length, min_frames=shortest)
         except RepairRejected as e:
-            raise StageError(f"{episode.source}: episode {episode.index}: segments rejected: {e}") from None
+            raise AnswerRejected(f"{episode.source}: episode {episode.index}: segments rejected: {e}") from None
         labels.answered_times = times
-        labels.repairs = repairs
+        labels.repairs.extend(repairs)
         labels.segments = [
             Segment(
                 label=labels.plan[r.subtask],

@@ -1,0 +1,123 @@
+"""Crash safety: a real `tread relabel` (tiny model, greedy) is SIGKILLed at several points, each
+rerun resuming the last one's output folder; the final labels and datasets must be byte for byte
+those of an uninterrupted run, with no stored answer asked for again and no temporary left."""
+
+from __future__ import annotations
+
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from tread_local.cache import CACHE_FILE, RequestCache
+from tread_local.labels import read_labels
+
+TREAD = str(Path(sys.executable).parent / "tread")
+# Not compared: summary.json holds this run's timings; cache.sqlite is compared by its keys below.
+VOLATILE = {"summary.json", "cache.sqlite", "cache.sqlite-wal", "cache.sqlite-shm", ".tread.lock"}
+
+
+def _command(dataset: Path, out: Path) -> list[str]:
+    return [TREAD, "relabel", "--dataset", str(dataset), "--output", str(out), "--set", "batch_size=2",
+            "--set", "backend.options={threads: 1}"]
+
+
+def _stored(out: Path) -> int:
+    try:
+        with sqlite3.connect(f"file:{out / CACHE_FILE}?mode=ro", uri=True, timeout=0.05) as db:
+            return db.execute("SELECT COUNT(*) FROM answers").fetchone()[0]
+    except sqlite3.Error:  # not created yet, or being created
+        return 0
+
+
+def _finished(out: Path, stage: str) -> int:
+    try:
+        return sum(rec.finished(stage) for rec in read_labels(out / "labels.jsonl").values())
+    except (OSError, ValueError):
+        return 0
+
+
+def _staged(out: Path, name: str) -> bool:
+    return any(out.glob(f".{name}.tmp-*"))
+
+
+# Each kill point: a name and a condition on the output folder, checked every millisecond or so
+# from the moment the run starts; the run is killed as soon as it holds. They follow the pipeline
+# in order, so the chain of reruns passes through every one.
+KILL_POINTS: list[tuple[str, Callable[[Path, int], bool]]] = [
+    ("while starting (before any answer)", lambda out, n0: True),
+    ("decompose: first answers stored", lambda out, n0: _stored(out) > n0),
+    ("decompose: more answers stored", lambda out, n0: _stored(out) > n0),
+    ("segment: first episodes labelled", lambda out, n0: _finished(out, "segment") > 0),
+    ("diversify: first episodes labelled", lambda out, n0: _finished(out, "diversify") > 0),
+    ("export: D_A being built", lambda out, n0: _staged(out, "D_A")),
+    ("export: D_H being built", lambda out, n0: _staged(out, "D_H")),
+]
+
+
+def _run_until(cmd: list[str], out: Path, condition: Callable[[Path, int], bool] | None) -> int:
+    n0 = _stored(out)
+    env = os.environ | {"COLUMNS": "200"}
+    process = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env)
+    if condition is not None:
+        if condition is KILL_POINTS[0][1]:
+            time.sleep(1.0)  # well inside the imports and the model load
+        while process.poll() is None and not condition(out, n0):
+            time.sleep(0.001)
+        if process.poll() is None:
+            process.send_signal(signal.SIGKILL)
+    output, _ = process.communicate(timeout=600)
+    if process.returncode not in (0, -signal.SIGKILL):
+        pytest.fail(f"tread relabel exited {process.returncode}:\n{output.decode()[-3000:]}")
+    return process.returncode
+
+
+def _tree(root: Path) -> dict[str, bytes]:
+    return {
+        str(p.relative_to(root)): p.read_bytes()
+        for p in sorted(root.rglob("*"))
+        if p.is_file() and p.name not in VOLATILE
+    }
+
+
+def _keys(out: Path) -> set[str]:
+    with sqlite3.connect(out / CACHE_FILE) as db:
+        return {k for (k,) in db.execute("SELECT key FROM answers")}
+
+
+def test_sigkill_at_every_point_then_rerun_gives_the_uninterrupted_outputs(sample_dataset, tiny_model, tmp_path):
+    reference = tmp_path / "reference"
+    assert _run_until(_command(sample_dataset, reference), reference, None) == 0
+
+    out = tmp_path / "killed"
+    killed_at = []
+    for name, condition in KILL_POINTS:
+        if _run_until(_command(sample_dataset, out), out, condition) == -signal.SIGKILL:
+            killed_at.append(name)
+    assert _run_until(_command(sample_dataset, out), out, None) == 0
+
+    # The kill points are reached in a real run, so most land; the ones that found the run already
+    # past them are named here, and every kill point must have been hit at least this well.
+    missed = [name for name, _ in KILL_POINTS if name not in killed_at]
+    assert len(killed_at) >= len(KILL_POINTS) - 1, f"kills that found the run already finished: {missed}"
+
+    assert _tree(out) == _tree(reference)  # labels.jsonl, D_A and D_H, byte for byte; no temporaries
+    assert all(r.status == "done" for r in read_labels(out / "labels.jsonl").values())
+
+    cache = RequestCache(out / CACHE_FILE)
+    stats = cache.stats()
+    cache.close()
+    assert stats.resent == 0  # no request whose answer was stored reached the model again
+    assert _keys(out) == _keys(reference)  # the same requests, answered once each
+    replayed = sum(hits for _, hits, _ in stats.runs)
+    sent = sum(misses for _, _, misses in stats.runs)
+    lost = sent - stats.entries  # sent by a killed run, answer not stored before the kill
+    assert replayed > 0 and 0 <= lost <= 2 * len(KILL_POINTS)  # at most a batch (2) in flight per kill
+    print(f"kills landed {len(killed_at)}/{len(KILL_POINTS)}, answers replayed from cache {replayed}, "
+          f"requests sent {sent} for {stats.entries} answers ({lost} lost in flight)")

@@ -1,0 +1,387 @@
+"""Training mixtures of D with D_A or D_H: sampling weights, one materialised dataset, Re-Mix updates.
+
+What a ratio means. ``D:D_X = a:b`` (``tread mix --ratio 1:2``) is a proportion of **frames**
+(transitions): a training batch drawn from the mixture holds, in expectation, a/(a+b) frames from D
+and b/(a+b) from D_X. That is what the paper's mixtures and Octo's ``make_interleaved_dataset``
+sample (per frame, with the weights normalised; pass ``balance_weights=False`` or it multiplies them
+by the datasets' sizes again), so the ratio does not depend on how long D_X's sub-episodes are.
+
+The mixture is given two ways (both described in ``mixture.json``):
+
+* **weights**, for loaders that take several datasets and per-dataset weights: ``weight`` is the
+  probability that a sampled frame comes from that dataset (a/(a+b), b/(a+b)); ``frame_weight``
+  = weight / frames is the per-frame weight for a sampler over the concatenated datasets (torch's
+  ``WeightedRandomSampler`` over ``ConcatDataset([D, D_X])``).
+* **one materialised LeRobot v3.0 dataset**, for loaders that take one dataset (lerobot, openpi's
+  ``create_torch_dataset``): D's episodes whole with their own instruction, then D_X's
+  sub-episodes, each repeated so that uniform sampling over its frames gives the ratio. It is
+  written by ``write_subepisodes`` from D, so every repetition points into the same mp4 files
+  (hard-linked, never re-encoded); only the data parquet rows are repeated.
+
+Rounding of the materialised mixture. The dataset that would need fewer copies is included once,
+the other ``m`` = (its share / the other's share) * (the other's frames / its frames) >= 1 times:
+``floor(m)`` whole copies plus one more copy of some of its episodes, chosen in episode order so
+that the extra frames stay nearest to ``(m - floor(m)) * frames`` (each episode is added when that
+brings the running total closer to the running target). The extra frames are then within half the
+longest episode ``L`` of the target, so the achieved frame share of each dataset is within
+``L / (2 N)`` of the requested one (``N``: the mixture's frames). ``mixture.json`` reports the
+requested and achieved ratio and share and that bound.
+
+Re-Mix / DoReMi weights. A training run that trained a reference and a proxy model writes their
+per-domain losses (mean loss per frame of each domain) as JSON::
+
+    {"domains": {"D": {"reference": 1.20, "proxy": 1.40},
+                 "D_A": {"reference": 0.90, "proxy": 0.95}}}
+
+``remix_weights`` makes one DoReMi / Re-Mix step from the ratio's weights ``w``: excess loss
+``e = max(proxy - reference, 0)`` per domain, exponentiated-gradient step ``w' ∝ w * exp(step * e)``,
+then smoothing toward the initial weights ``w'' = (1 - smoothing) * w' / sum(w') + smoothing * w``
+(``step`` 0.2 and ``smoothing`` 0.05 as in jhejna/remix). The domains must be exactly D and the
+variant; anything else is an error and nothing is written.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from tread_local.config import RunConfig
+from tread_local.export.datasets import VARIANTS, sub_episodes
+from tread_local.formats.lerobot_v3 import LeRobotV3Dataset, SubEpisode, write_subepisodes
+from tread_local.labels import EpisodeLabels, dump_json
+
+MIXTURE_FILE = "mixture.json"
+MIXTURE_FORMAT = "tread-mixture/1"
+DEFAULT_STEP = 0.2  # jhejna/remix's domain-weight step size (eta)
+DEFAULT_SMOOTHING = 0.05  # and its smoothing toward the initial weights
+
+
+class MixError(ValueError):
+    """Bad mixture input (ratio, variant, loss file, nothing to mix); one line naming the field."""
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class MixRatio(_Model):
+    """D:D_X as two positive numbers; only their proportion matters (1:2 == 2:4)."""
+
+    d: float = Field(gt=0)  # D's share, before the colon
+    augmented: float = Field(gt=0)  # D_A's or D_H's share, after it
+
+    @property
+    def text(self) -> str:
+        return f"{_num(self.d)}:{_num(self.augmented)}"
+
+    @property
+    def slug(self) -> str:  # for folder names: "1-1.5"
+        return self.text.replace(":", "-")
+
+    def shares(self) -> tuple[float, float]:
+        total = self.d + self.augmented
+        return self.d / total, self.augmented / total
+
+
+class MixSpec(_Model):
+    variant: Literal["D_A", "D_H"]
+    ratio: MixRatio
+    step: float = Field(DEFAULT_STEP, gt=0)
+    smoothing: float = Field(DEFAULT_SMOOTHING, ge=0, le=1)
+
+
+_RATIO_FIELDS = {"d": "ratio.D (before the colon)", "augmented": "ratio.D_X (after the colon)"}
+
+
+def parse_ratio(text: str) -> MixRatio:
+    """'1:2' -> MixRatio(d=1, augmented=2); 0, negative, non-finite or malformed -> MixError."""
+    parts = str(text).split(":")
+    if len(parts) != 2 or not all(p.strip() for p in parts):
+        raise MixError(f"ratio {text!r}: field 'ratio': need two numbers D:D_X, such as 1:2, 1:1.5 or 1:1.1")
+    try:
+        return MixRatio(d=parts[0].strip(), augmented=parts[1].strip())
+    except ValidationError as e:
+        err = e.errors()[0]
+        name = _RATIO_FIELDS.get(str(err["loc"][0]), "ratio")
+        raise MixError(f"ratio {text!r}: field '{name}': {err['msg']}") from None
+
+
+def mix_spec(variant: str, ratio: str | MixRatio, step: float = DEFAULT_STEP, smoothing: float = DEFAULT_SMOOTHING) -> MixSpec:
+    try:
+        return MixSpec(variant=variant, ratio=parse_ratio(ratio) if isinstance(ratio, str) else ratio, step=step, smoothing=smoothing)
+    except ValidationError as e:
+        err = e.errors()[0]
+        raise MixError(f"mixture: field '{'.'.join(map(str, err['loc']))}': {err['msg']}") from None
+
+
+def sampling_weights(variant: str, ratio: MixRatio) -> dict[str, float]:
+    """Per-dataset frame-sampling probabilities: {"D": a/(a+b), variant: b/(a+b)}."""
+    d, x = ratio.shares()
+    return {"D": d, variant: x}
+
+
+# --------------------------------------------------------------------------------------------
+# Re-Mix / DoReMi
+# --------------------------------------------------------------------------------------------
+
+
+class DomainLosses(_Model):
+    reference: float = Field(ge=0)
+    proxy: float = Field(ge=0)
+
+
+class LossFile(_Model):
+    domains: dict[str, DomainLosses]
+
+
+def read_losses(path: Path, domains: Sequence[str]) -> tuple[dict[str, float], dict[str, float]]:
+    """(reference, proxy) per domain from a loss file (format in the module doc); MixError if bad."""
+    path = Path(path)
+    try:
+        data = LossFile.model_validate_json(path.read_text())
+    except FileNotFoundError:
+        raise MixError(f"{path}: loss file not found") from None
+    except ValidationError as e:
+        err = e.errors()[0]
+        where = ".".join(map(str, err["loc"])) or "(the file)"
+        raise MixError(f"{path}: field '{where}': {err['msg']}") from None
+    _check_domains(f"{path}: field 'domains'", data.domains, domains)
+    return {k: v.reference for k, v in data.domains.items()}, {k: v.proxy for k, v in data.domains.items()}
+
+
+def _check_domains(where: str, got: Mapping[str, object], want: Sequence[str]) -> None:
+    unknown, missing = sorted(set(got) - set(want)), sorted(set(want) - set(got))
+    if unknown or missing:
+        parts = ([f"unknown domain(s) {', '.join(unknown)}"] if unknown else []) + (
+            [f"missing domain(s) {', '.join(missing)}"] if missing else []
+        )
+        raise MixError(f"{where}: {'; '.join(parts)} (this mixture's domains: {', '.join(want)})")
+
+
+def remix_weights(
+    initial: Mapping[str, float],
+    reference_losses: Mapping[str, float],
+    proxy_losses: Mapping[str, float],
+    step: float = DEFAULT_STEP,
+    smoothing: float = DEFAULT_SMOOTHING,
+) -> dict[str, float]:
+    """One DoReMi / Re-Mix domain-weight update from `initial` (normalised here); see the module doc."""
+    domains = list(initial)
+    _check_domains("reference losses", reference_losses, domains)
+    _check_domains("proxy losses", proxy_losses, domains)
+    if not step > 0 or not 0 <= smoothing <= 1:
+        raise MixError(f"Re-Mix: need step > 0 and 0 <= smoothing <= 1, got step={step}, smoothing={smoothing}")
+    values = {**reference_losses, **{f"proxy {k}": v for k, v in proxy_losses.items()}, **initial}
+    bad = [k for k, v in values.items() if not math.isfinite(v) or v < 0]
+    if bad or sum(initial.values()) <= 0:
+        raise MixError(f"Re-Mix: weights and losses must be finite and >= 0, weights not all 0 (bad: {', '.join(bad) or 'weights'})")
+    total = sum(initial.values())
+    w0 = {k: initial[k] / total for k in domains}
+    excess = {k: max(proxy_losses[k] - reference_losses[k], 0.0) for k in domains}
+    top = max(excess.values())  # subtracting the largest exponent changes nothing after normalising
+    stepped = {k: w0[k] * math.exp(step * (excess[k] - top)) for k in domains}
+    norm = sum(stepped.values())
+    return {k: (1 - smoothing) * stepped[k] / norm + smoothing * w0[k] for k in domains}
+
+
+# --------------------------------------------------------------------------------------------
+# The materialised mixture
+# --------------------------------------------------------------------------------------------
+
+
+def repeat_to(items: Sequence[SubEpisode], multiplier: float) -> list[SubEpisode]:
+    """`items` repeated `multiplier` (>= 0) times in frames: floor(multiplier) whole copies, then one
+    more copy of the episodes that keep the extra frames nearest (within half the longest episode)
+    to (multiplier - floor) * frames, chosen in order."""
+    whole = math.floor(multiplier)
+    fraction = multiplier - whole
+    out = list(items) * whole
+    target = extra = 0.0
+    for item in items:
+        n = item.end - item.start
+        target += fraction * n
+        if abs(extra + n - target) < abs(extra - target):
+            out.append(item)
+            extra += n
+    return out
+
+
+def _frames(items: Sequence[SubEpisode]) -> int:
+    return sum(item.end - item.start for item in items)
+
+
+@dataclass(frozen=True)
+class MixturePlan:
+    """Which episodes the materialised mixture holds, in order, and how close it gets to the ratio."""
+
+    variant: str
+    ratio: MixRatio  # the ratio realised (the requested one, or Re-Mix's weights as a ratio)
+    items: list[SubEpisode]
+    domains: list[str]  # per item: "D" or the variant
+    source_frames: dict[str, int]  # frames of D and D_X before repetition
+    longest: int  # frames of the longest episode of the repeated dataset (for the bound)
+
+    @property
+    def frames(self) -> dict[str, int]:
+        counts = dict.fromkeys(("D", self.variant), 0)
+        for item, domain in zip(self.items, self.domains, strict=True):
+            counts[domain] += item.end - item.start
+        return counts
+
+    def effective(self) -> dict[str, object]:
+        frames = self.frames
+        total = sum(frames.values())
+        want_d, want_x = self.ratio.shares()
+        got_x = frames[self.variant] / total
+        return {
+            "requested_ratio": self.ratio.text,
+            "effective_ratio": f"{_num(self.ratio.d)}:{_num(self.ratio.d * frames[self.variant] / frames['D'], 4)}",
+            "requested_share": {"D": want_d, self.variant: want_x},
+            "effective_share": {"D": 1 - got_x, self.variant: got_x},
+            "share_error": abs(got_x - want_x),
+            "share_error_bound": self.longest / (2 * total),  # see the module doc
+            "repeats": {d: frames[d] / self.source_frames[d] for d in frames},
+        }
+
+
+def plan_mixture(d_items: Sequence[SubEpisode], x_items: Sequence[SubEpisode], variant: str, ratio: MixRatio) -> MixturePlan:
+    f_d, f_x = _frames(d_items), _frames(x_items)
+    if not f_d or not f_x:
+        raise MixError(f"mixture: nothing to mix ({f_d} frames of D, {f_x} of {variant}; run `tread relabel` first)")
+    m_x = (ratio.augmented / ratio.d) * f_d / f_x  # copies of D_X needed with D once
+    if m_x >= 1:
+        ds, xs, longest = list(d_items), repeat_to(x_items, m_x), max(i.end - i.start for i in x_items)
+    else:
+        ds, xs, longest = repeat_to(d_items, 1 / m_x), list(x_items), max(i.end - i.start for i in d_items)
+    return MixturePlan(variant, ratio, ds + xs, ["D"] * len(ds) + [variant] * len(xs), {"D": f_d, variant: f_x}, longest)
+
+
+@dataclass(frozen=True)
+class MixResult:
+    path: Path  # the mixture's folder: mixture.json, and the dataset when materialised
+    mixture: dict[str, object] = field(repr=False)  # what mixture.json holds
+
+    @property
+    def mixture_file(self) -> Path:
+        return self.path / MIXTURE_FILE
+
+
+def _source(config: RunConfig, out: Path):  # -> (LeRobot v3.0 root of D, source episode -> its index there)
+    from tread_local.sources import source_kind
+
+    if source_kind(config.dataset) == "libero_hdf5":  # as export_datasets: D_A/D_H point into <out>/D
+        from tread_local.export.convert import ensure_converted
+
+        copy = ensure_converted(config.dataset, out / "D")
+        return copy.root, copy.index_of
+    return Path(config.dataset), lambda i: i
+
+
+def build_mixture(
+    config: RunConfig,
+    records: Sequence[EpisodeLabels],
+    variant: str,
+    ratio: str | MixRatio,
+    *,
+    materialise: bool = True,
+    losses: Path | None = None,
+    step: float = DEFAULT_STEP,
+    smoothing: float = DEFAULT_SMOOTHING,
+    out: Path | None = None,
+) -> MixResult:
+    """Write `<out>/mix_<variant>_<ratio>[_remix]/` (mixture.json, and the dataset if `materialise`).
+
+    D is every episode of the source dataset (those of `config.episodes` when it is set), each with
+    its first task as instruction; D_X is `sub_episodes(records, variant)`. With `losses`, the
+    weights (and the materialised dataset) are Re-Mix's update of the ratio's weights. Everything
+    is checked before anything is written; the dataset and mixture.json are each written atomically.
+    """
+    if variant not in VARIANTS:
+        raise MixError(f"mixture: field 'variant': {variant!r} is not one of {', '.join(VARIANTS)}")
+    spec = mix_spec(variant, ratio, step, smoothing)
+    out = Path(out or config.output_dir)
+    initial = sampling_weights(variant, spec.ratio)
+    weights, remix = initial, None
+    if losses is not None:
+        reference, proxy = read_losses(losses, list(initial))
+        weights = remix_weights(initial, reference, proxy, spec.step, spec.smoothing)
+        remix = {"losses": str(losses), "step": spec.step, "smoothing": spec.smoothing, "initial_weights": initial,
+                 "reference_losses": reference, "proxy_losses": proxy}
+    realised = spec.ratio if remix is None else MixRatio(d=1.0, augmented=weights[variant] / weights["D"])
+
+    x_items = sub_episodes(records, variant)
+    if not x_items:
+        raise MixError(f"{out / 'labels.jsonl'}: no finished episodes, so no {variant} to mix (run `tread relabel` first)")
+    root, index_of = _source(config, out)
+    x_items = [replace(item, source_episode=index_of(item.source_episode)) for item in x_items]
+    source = LeRobotV3Dataset(root)
+    wanted = None if config.episodes is None else set(_indices(config.episodes, index_of))
+    d_items = []
+    for meta in source.episodes:
+        if wanted is not None and meta.index not in wanted:
+            continue
+        if not meta.tasks or not meta.tasks[0].strip():
+            raise MixError(f"{root}: episode {meta.index}: field 'tasks': no instruction, so it cannot join the mixture as D")
+        d_items.append(SubEpisode(meta.index, 0, meta.length, meta.tasks[0]))
+    plan = plan_mixture(d_items, x_items, variant, realised)
+
+    name = f"mix_{variant}_{spec.ratio.slug}" + ("_remix" if remix else "")
+    folder = out / name
+    frames = {"D": _frames(d_items), variant: _frames(x_items)}
+    episodes = {"D": len(d_items), variant: len(x_items)}
+    paths = {"D": str(root.absolute()), variant: str((out / variant).absolute())}
+    mixture: dict[str, object] = {
+        "format": MIXTURE_FORMAT,
+        "variant": variant,
+        "unit": "frames",
+        "ratio": spec.ratio.text,
+        "weights": weights,
+        "datasets": [
+            {"name": k, "path": paths[k], "episodes": episodes[k], "frames": frames[k], "weight": weights[k],
+             "frame_weight": weights[k] / frames[k]}
+            for k in ("D", variant)
+        ],
+        "remix": remix,
+        "materialised": None,
+        "usage": {
+            "weights": "per-dataset loaders: sample dataset i with probability datasets[i].weight, then a frame "
+            "uniformly (Octo make_interleaved_dataset(sample_weights=[...], balance_weights=False)); over the "
+            "concatenation of the datasets, weight each frame by datasets[i].frame_weight (torch WeightedRandomSampler)",
+            "materialised": "one-dataset loaders: LeRobotDataset(repo_id, root=materialised.path) and sample "
+            "frames uniformly; the repetition already gives the ratio",
+        },
+    }
+    if materialise:
+        report = write_subepisodes(root, folder, plan.items, video_mode=config.export.video_mode)
+        mixture["materialised"] = {
+            "path": str(folder.absolute()),
+            "episodes": report.episodes,
+            "frames": report.frames,
+            **plan.effective(),
+            "order": "D's episodes (and their copies) first, then the variant's; episodes as [domain, source "
+            "episode, start frame, end frame) in `episodes_of`",
+            "episodes_of": [[d, i.source_episode, i.start, i.end] for d, i in zip(plan.domains, plan.items, strict=True)],
+        }
+    dump_json(folder / MIXTURE_FILE, mixture)
+    return MixResult(folder, json.loads(json.dumps(mixture)))
+
+
+def _indices(episodes: Sequence[int], index_of) -> list[int]:  # index_of: Conversion.index_of or identity
+    """The D episodes of `episodes` (source numbering); a LIBERO demo the copy skipped is not in D."""
+    found = []
+    for i in episodes:
+        try:
+            found.append(index_of(i))
+        except ValueError:  # DatasetError: the demo could not be read, so D has no such episode
+            continue
+    return found
+
+
+def _num(x: float, digits: int = 6) -> str:
+    return f"{round(x, digits):g}"
