@@ -384,7 +384,7 @@ def test_bad_new_episodes(tmp_path: Path, change, message: str) -> None:
 @given(npst.arrays(np.uint8, npst.array_shapes(min_dims=4, max_dims=4, max_side=6).map(lambda s: (*s[:3], 3))))
 def test_histogram_image_stats_equal_numpy(frames: np.ndarray) -> None:
     fast = lerobot_v3._image_stats(frames)
-    exact = lerobot_v3._exact_stats(frames.reshape(-1, 3) / 255.0)
+    exact = lerobot_v3.exact_stats(frames.reshape(-1, 3) / 255.0)
     for name, value in exact.items():
         if name != "count":
             np.testing.assert_allclose(fast[name].reshape(3), value, atol=1e-12, err_msg=name)

@@ -300,3 +300,55 @@ def model_build_tiny(
     console.print(f"tiny model: {build_tiny(target, seed=seed)}")
 
 
+
+
+@app.command("stats")
+def stats_cmd(
+    dataset: Annotated[Path, typer.Argument(help="A LeRobot v3.0 dataset folder (D, D_A, D_H or a materialised mixture).")],
+    output: Annotated[Path | None, typer.Option("--output", "-o", help="Where to write (default: <dataset>/norm_stats.json).")] = None,
+) -> None:
+    """Write openpi's norm_stats.json (state, actions: mean, std, q01, q99 per dimension) and print it."""
+    from tread_local.export.norm_stats import write_norm_stats
+    from tread_local.formats.openpi_norm import OPENPI_KEYS
+
+    try:
+        path, stats = write_norm_stats(dataset, output)
+    except USER_ERRORS as e:
+        raise _fail(e) from None
+    sources = ", ".join(f"{k} = {v}" for k, v in OPENPI_KEYS.items())
+    table = Table("key", "dim", "mean", "std", "q01", "q99", title=f"{path} ({stats['state'].count} frames; {sources})")
+    for key, s in stats.items():
+        for i in range(len(s.mean)):
+            table.add_row(key, str(i), *(f"{float(getattr(s, n)[i]):.6g}" for n in ("mean", "std", "q01", "q99")))
+    Console().print(table)
+
+
+hooks_app = typer.Typer(help="Training commands for a materialised mixture.", no_args_is_help=True)
+app.add_typer(hooks_app, name="hooks")
+
+
+@hooks_app.command("lerobot")
+def hooks_lerobot_cmd(
+    mixture: Annotated[Path, typer.Option("--mixture", "-m", help="A mixture folder written by `tread mix` (materialised).")],
+    policy: Annotated[str, typer.Option(help="pi0fast, pi0 or smolvla.")] = "pi0fast",
+    steps: Annotated[int, typer.Option(help="Training steps (the cosine decays over all of them).")] = 30_000,
+    batch_size: Annotated[int, typer.Option(help="Batch size.")] = 32,
+    lr: Annotated[float, typer.Option(help="Peak learning rate.")] = 2.5e-5,
+    warmup_steps: Annotated[int, typer.Option(help="Linear warm-up steps.")] = 1_000,
+    decay_lr: Annotated[float, typer.Option(help="Learning rate at the end of the cosine decay.")] = 2.5e-6,
+    save_freq: Annotated[int, typer.Option(help="Checkpoint every N steps.")] = 5_000,
+    device: Annotated[str, typer.Option(help="--policy.device for lerobot.")] = "cuda",
+    output_dir: Annotated[Path | None, typer.Option(help="lerobot's --output_dir (default: <mixture>/../train/<name>_<policy>).")] = None,
+    pretrained_path: Annotated[str | None, typer.Option(help="Base weights: hub id or local folder (default: the policy's lerobot base).")] = None,
+) -> None:
+    """Write <mixture>/train_<policy>.sh: the lerobot-train (lerobot 0.4.4) command for the mixture, and print it."""
+    from tread_local.export.hooks import TrainSettings, write_train_script
+
+    try:
+        settings = TrainSettings(steps=steps, batch_size=batch_size, lr=lr, warmup_steps=warmup_steps, decay_lr=decay_lr,
+                                 save_freq=save_freq, device=device)
+        path, _ = write_train_script(mixture, policy, settings, output_dir, pretrained_path)
+    except USER_ERRORS as e:
+        raise _fail(e) from None
+    print(path.read_text(), end="")
+    _say(f"written: {path}")

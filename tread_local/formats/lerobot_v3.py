@@ -26,7 +26,9 @@ the quantiles from histograms, so its values differ slightly. Video stats are pe
 with shape (3, 1, 1): ``write_dataset`` computes them exactly over every pixel of the episode (lerobot
 samples frames and pixels; its ``count`` is the number of frames used, ours the episode length);
 ``write_subepisodes`` copies the source episode's. Dataset-level video stats are the count-weighted
-combination of the episodes' (as lerobot aggregates).
+combination of the episodes' (as lerobot aggregates). Datasets with ``observation.state`` and
+``action`` also get openpi's ``norm_stats.json`` at their root, from the same exact dataset-level
+stats (``tread_local.formats.openpi_norm``).
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from tread_local.episodes import EpisodeError
+from tread_local.formats.openpi_norm import NORM_STATS_FILE, openpi_norm_stats, serialize
 
 CODEBASE_VERSION = "v3.0"
 CHUNK_SIZE = 1000  # files per chunk folder, lerobot's default
@@ -521,7 +524,7 @@ class _DatasetBuilder:
         for key in self.numeric_keys:
             values = _column_to_numpy(table[key], tuple(self.features[key]["shape"]))
             self._values[key].append(values)
-            episode_stats[key] = _exact_stats(values)
+            episode_stats[key] = exact_stats(values)
         for key, stats in episode_stats.items():
             for name, value in stats.items():
                 row[f"stats/{key}/{name}"] = value.tolist()
@@ -542,8 +545,10 @@ class _DatasetBuilder:
             if parts and len(parts) == len(self._episode_rows):
                 stats[key] = _aggregate_stats(parts)
         for key, parts in self._values.items():
-            stats[key] = _exact_stats(np.concatenate(parts))
+            stats[key] = exact_stats(np.concatenate(parts))
         _write_json(self.root / STATS_PATH, {k: {n: v.tolist() for n, v in s.items()} for k, s in stats.items()})
+        if (norm := openpi_norm_stats(stats)) is not None:
+            (self.root / NORM_STATS_FILE).write_text(serialize(norm))
         episodes = len(self._episode_rows)
         full_info = {
             "codebase_version": CODEBASE_VERSION,
@@ -568,8 +573,8 @@ class _DatasetBuilder:
             self._writer.close()
 
 
-def _exact_stats(values: np.ndarray) -> Stats:
-    """Stats over frames (axis 0), shaped like one frame's value: the keys lerobot writes."""
+def exact_stats(values: np.ndarray) -> Stats:
+    """Stats over frames (axis 0), shaped like one frame's value: the keys lerobot writes (quantiles exact)."""
     as_float = values.astype(np.float64)
     stats = {
         "min": values.min(axis=0),

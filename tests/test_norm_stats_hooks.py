@@ -1,0 +1,229 @@
+"""openpi norm_stats.json against numpy (sample dataset and a mixture), and the lerobot-train hook
+checked flag by flag against the installed lerobot 0.4.4 source's config dataclasses (read with
+`ast`: lerobot.configs.train and the policy configs do not import in this venv, whose lerobot is
+installed without its dependencies)."""
+
+from __future__ import annotations
+
+import ast
+import importlib.util
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import SchemaAnswers
+from typer.testing import CliRunner
+
+from tread_local.cli import app
+from tread_local.config import load_config
+from tread_local.export.hooks import (
+    POLICIES,
+    HookError,
+    TrainSettings,
+    lerobot_train_args,
+    script_args,
+    write_train_script,
+)
+from tread_local.export.mix import build_mixture
+from tread_local.export.norm_stats import compute_norm_stats, write_norm_stats
+from tread_local.formats.lerobot_v3 import DatasetError, LeRobotV3Dataset
+from tread_local.formats.openpi_norm import NORM_STATS_FILE, OPENPI_KEYS
+from tread_local.labels import read_labels
+from tread_local.runner import Runner
+
+
+def _numpy_stats(root: Path) -> dict[str, dict[str, np.ndarray]]:
+    ds = LeRobotV3Dataset(root)
+    out = {}
+    for key, feature in OPENPI_KEYS.items():
+        x = np.concatenate([ds.read_arrays(m.index)[feature] for m in ds.episodes]).astype(np.float64)
+        out[key] = {"mean": x.mean(0), "std": x.std(0), "q01": np.quantile(x, 0.01, axis=0), "q99": np.quantile(x, 0.99, axis=0), "x": x}
+    return out
+
+
+def _check_file(root: Path) -> None:
+    data = json.loads((root / NORM_STATS_FILE).read_text())
+    assert list(data) == ["norm_stats"] and set(data["norm_stats"]) == {"state", "actions"}
+    want = _numpy_stats(root)
+    meta_stats = json.loads((root / "meta" / "stats.json").read_text())
+    for key, feature in OPENPI_KEYS.items():
+        got = data["norm_stats"][key]
+        assert set(got) == {"mean", "std", "q01", "q99"}
+        for name in ("mean", "std", "q01", "q99"):
+            np.testing.assert_allclose(got[name], want[key][name], rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(got[name], meta_stats[feature][name], rtol=1e-6, atol=1e-7)  # the writer's exact stats
+        # openpi's histogram quantile (left edge of the first of 5000 bins whose cumulative count reaches q * n)
+        # lies within one bin below the order statistic x_(ceil(q n)); the exact one interpolates x_(k), x_(k+1)
+        x = want[key]["x"]
+        n = len(x)
+        for name, q in (("q01", 0.01), ("q99", 0.99)):
+            for d in range(x.shape[1]):
+                col = np.sort(x[:, d])
+                edges = np.linspace(col[0] - 1e-10, col[-1] + 1e-10, 5001)
+                approx = edges[np.searchsorted(np.cumsum(np.histogram(col, bins=edges)[0]), q * n)]
+                order = col[max(math.ceil(q * n), 1) - 1]
+                assert order - (edges[1] - edges[0]) - 1e-12 <= approx <= order + 1e-12
+                low = math.floor((n - 1) * q)
+                assert col[low] - 1e-12 <= got[name][d] <= col[min(low + 1, n - 1)] + 1e-12
+
+
+def test_norm_stats_of_the_sample_dataset(sample_dataset, tmp_path):
+    import shutil
+
+    root = tmp_path / "d"
+    shutil.copytree(sample_dataset, root)  # the session's sample dataset stays untouched
+    path, stats = write_norm_stats(root)
+    assert path == root / NORM_STATS_FILE and stats["state"].count == sum(m.length for m in LeRobotV3Dataset(root).episodes)
+    _check_file(root)
+    assert not [p for p in root.iterdir() if p.name.endswith(".tmp")]
+    # the file openpi's deserialiser would read: plain lists under norm_stats.<key>.<stat>
+    assert json.loads(path.read_text())["norm_stats"]["actions"]["q99"] == stats["actions"].as_json()["q99"]
+
+
+def test_missing_feature_is_a_clear_error(sample_dataset):
+    with pytest.raises(DatasetError, match="no numeric feature 'joints'"):
+        compute_norm_stats(sample_dataset, {"state": "joints"})
+
+
+@pytest.fixture(scope="module")
+def mixture(sample_dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("nsh") / "out"
+    cfg = load_config(None, {"dataset": str(sample_dataset), "output": str(out)})
+    assert Runner(cfg, backend=SchemaAnswers()).run().failed == 0
+    records = list(read_labels(out / "labels.jsonl").values())
+    return build_mixture(cfg, records, "D_A", "1:2").path
+
+
+def test_every_written_dataset_carries_its_norm_stats(mixture):
+    """D_A, D_H and the mixture get norm_stats.json when written, equal to a recomputation."""
+    for root in (mixture.parent / "D_A", mixture.parent / "D_H", mixture):
+        written = json.loads((root / NORM_STATS_FILE).read_text())["norm_stats"]
+        for key, stats in compute_norm_stats(root).items():
+            for name, value in stats.as_json().items():
+                np.testing.assert_allclose(written[key][name], value, rtol=1e-12, atol=1e-12)
+        _check_file(root)
+
+
+def test_norm_stats_of_a_mixture_and_the_cli(mixture):
+    result = CliRunner().invoke(app, ["stats", str(mixture)])
+    assert result.exit_code == 0, result.output
+    assert "q99" in result.output and "actions" in result.output and "norm_stats.json" in result.output
+    _check_file(mixture)
+    bad = CliRunner().invoke(app, ["stats", str(mixture / "nope")])
+    assert bad.exit_code == 2 and "does not exist" in bad.output
+
+
+# ------------------------------------------------------------------ lerobot-train flags vs lerobot's source
+
+
+def _lerobot_dir() -> Path:
+    spec = importlib.util.find_spec("lerobot")
+    if spec is None or not spec.submodule_search_locations:
+        pytest.skip("lerobot is not installed")
+    return Path(next(iter(spec.submodule_search_locations)))
+
+
+def _dataclasses(root: Path):
+    """{class name: (base names, {field: annotation source})} of every class in lerobot's config files,
+    and {choice name: class name} of the PreTrainedConfig.register_subclass(...) decorators."""
+    files = [root / "configs" / f for f in ("train.py", "default.py", "policies.py")]
+    files += sorted((root / "policies").glob("*/configuration_*.py"))
+    classes, registered = {}, {}
+    for path in files:
+        for node in ast.walk(ast.parse(path.read_text())):
+            if not isinstance(node, ast.ClassDef):
+                continue
+            fields = {
+                stmt.target.id: ast.unparse(stmt.annotation)
+                for stmt in node.body
+                if isinstance(stmt, ast.AnnAssign) and isinstance(stmt.target, ast.Name)
+            }
+            classes[node.name] = ([ast.unparse(b) for b in node.bases], fields)
+            for dec in node.decorator_list:
+                if isinstance(dec, ast.Call) and ast.unparse(dec.func).endswith("register_subclass") and dec.args:
+                    registered[dec.args[0].value] = node.name
+    return classes, registered
+
+
+def _fields(classes, name: str) -> dict[str, str]:
+    bases, fields = classes.get(name, ([], {}))
+    merged = {}
+    for base in bases:
+        merged.update(_fields(classes, base.split(".")[-1]))
+    return merged | fields
+
+
+def _check_value(annotation: str, value: str) -> None:
+    kinds = {t.strip() for t in annotation.split("|")}
+    if kinds & {"int"}:
+        int(value)
+    elif kinds & {"float"}:
+        float(value)
+    elif kinds & {"bool"}:
+        assert value in ("true", "false"), value
+    else:
+        assert kinds & {"str", "Path"}, annotation
+
+
+def _check_flags(args: list[str], classes, registered) -> None:
+    policy_type = next(a.split("=", 1)[1] for a in args if a.startswith("--policy.type="))
+    assert policy_type in registered, f"--policy.type={policy_type}: lerobot registers {sorted(registered)}"
+    for arg in args:
+        assert arg.startswith("--") and "=" in arg, arg
+        dotted, value = arg[2:].split("=", 1)
+        if dotted == "policy.type":
+            continue
+        *path, last = dotted.split(".")
+        cls = "TrainPipelineConfig"
+        for part in path:
+            annotation = _fields(classes, cls).get(part)
+            assert annotation is not None, f"--{dotted}: {cls} has no field {part!r}"
+            cls = annotation.split("|")[0].strip().split(".")[-1]
+            if cls == "PreTrainedConfig":
+                cls = registered[policy_type]
+        fields = _fields(classes, cls)
+        assert last in fields, f"--{dotted}: no field {last!r} in {cls} (lerobot {_lerobot_dir()})"
+        _check_value(fields[last], value)
+
+
+@pytest.mark.parametrize("policy", sorted(POLICIES))
+def test_every_lerobot_train_flag_is_a_field_of_lerobots_configs(mixture, policy, tmp_path):
+    classes, registered = _dataclasses(_lerobot_dir())
+    assert "TrainPipelineConfig" in classes and "DatasetConfig" in classes
+    settings = TrainSettings(steps=3000, batch_size=16)
+    path, args = write_train_script(mixture, policy, settings, output_dir=tmp_path / "run")
+    assert path == mixture / f"train_{policy}.sh" and os.access(path, os.X_OK)
+    assert script_args(path.read_text()) == args
+    _check_flags(args, classes, registered)
+    flags = dict(a[2:].split("=", 1) for a in args)
+    assert flags["dataset.root"] == str(mixture.absolute()) and flags["policy.type"] == POLICIES[policy].type
+    assert flags["steps"] == flags["policy.scheduler_decay_steps"] == "3000" and flags["batch_size"] == "16"
+    assert LeRobotV3Dataset(flags["dataset.root"]).episodes  # the root is the mixture lerobot will read
+
+
+def test_paper_defaults_and_cli(mixture):
+    args = dict(a[2:].split("=", 1) for a in lerobot_train_args(mixture))
+    assert (args["steps"], args["batch_size"], args["policy.optimizer_lr"]) == ("30000", "32", "2.5e-05")
+    assert args["policy.scheduler_warmup_steps"] == "1000" and args["policy.scheduler_decay_steps"] == "30000"
+    assert args["policy.pretrained_path"] == "lerobot/pi0fast-base"
+    result = CliRunner().invoke(app, ["hooks", "lerobot", "--mixture", str(mixture), "--policy", "smolvla", "--steps", "500"])
+    assert result.exit_code == 0, result.output
+    assert "lerobot-train" in result.output and "--policy.type=smolvla" in result.output and "--steps=500" in result.output
+    bad = CliRunner().invoke(app, ["hooks", "lerobot", "--mixture", str(mixture.parent), "--policy", "pi0"])
+    assert bad.exit_code == 2 and "no mixture file" in bad.output
+    with pytest.raises(HookError, match="not one of"):
+        lerobot_train_args(mixture, "act")
+
+
+def test_the_flag_check_rejects_flags_lerobot_lacks():
+    classes, registered = _dataclasses(_lerobot_dir())
+    good = ["--policy.type=pi0_fast", "--steps=10"]
+    _check_flags(good, classes, registered)
+    for bad in ("--policy.optimizer_peak_lr=1e-4", "--dataset.path=/x", "--stepz=3", "--steps=ten"):
+        with pytest.raises((AssertionError, ValueError)):
+            _check_flags([*good, bad], classes, registered)
+    with pytest.raises(AssertionError, match="lerobot registers"):
+        _check_flags(["--policy.type=pi0fast"], classes, registered)  # lerobot <= 0.3's name

@@ -1,0 +1,146 @@
+"""Training hooks: the `lerobot-train` command (lerobot 0.4.4) for a materialised mixture.
+
+``tread hooks lerobot --mixture MIXDIR`` writes ``MIXDIR/train_<policy>.sh``. Every flag is a field
+of lerobot 0.4.4's config dataclasses (checked by tests/test_norm_stats_hooks.py against the installed
+package's source): ``TrainPipelineConfig`` (configs/train.py: ``steps``, ``batch_size``, ``output_dir``,
+``job_name``, ``save_freq``, ``log_freq``, ``seed``), ``DatasetConfig`` (configs/default.py:
+``repo_id``, ``root``), ``WandBConfig`` (``enable``), ``PreTrainedConfig`` (configs/policies.py:
+``type`` is the draccus choice key, ``pretrained_path``, ``push_to_hub``, ``device``) and the policy's
+own config (policies/pi0_fast/configuration_pi0_fast.py and the pi0 / smolvla ones: ``optimizer_lr``,
+``scheduler_warmup_steps``, ``scheduler_decay_steps``, ``scheduler_decay_lr``).
+
+The defaults follow the paper's pi0-FAST fine-tune and openpi's recipe it mirrors: 30k steps,
+batch 32, AdamW at peak lr 2.5e-5 with 1000 warm-up steps and cosine decay to 2.5e-6 over the run
+(lerobot's ``CosineDecayWithWarmupSchedulerConfig``, which the policy's presets build from those
+fields while ``use_policy_training_preset`` is true, its default). ``scheduler_decay_steps`` is set to
+``steps`` so the cosine ends with the run (lerobot would otherwise rescale warm-up and decay itself
+when ``steps`` < ``scheduler_decay_steps``).
+"""
+
+from __future__ import annotations
+
+import json
+import shlex
+from dataclasses import dataclass
+from pathlib import Path
+
+from tread_local.export.mix import MIXTURE_FILE
+from tread_local.labels import write_atomic
+
+
+@dataclass(frozen=True)
+class PolicyHook:
+    type: str  # lerobot's --policy.type (the config's register_subclass name)
+    pretrained: str  # the hub id of the base weights that lerobot 0.4.4's implementation loads
+
+
+POLICIES: dict[str, PolicyHook] = {
+    # lerobot 0.4's pi0_fast (the openpi port) loads "lerobot/pi0fast-base"; "lerobot/pi0fast_base"
+    # (underscore) holds the weights of the older, removed `pi0fast` implementation.
+    "pi0fast": PolicyHook("pi0_fast", "lerobot/pi0fast-base"),
+    "pi0": PolicyHook("pi0", "lerobot/pi0_base"),
+    "smolvla": PolicyHook("smolvla", "lerobot/smolvla_base"),
+}
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    steps: int = 30_000
+    batch_size: int = 32
+    lr: float = 2.5e-5  # peak
+    warmup_steps: int = 1_000
+    decay_lr: float = 2.5e-6  # the cosine's final lr
+    save_freq: int = 5_000
+    log_freq: int = 100
+    seed: int = 1000
+    device: str = "cuda"
+
+
+class HookError(ValueError):
+    """Bad hook input (not a materialised mixture, unknown policy, bad settings); one line."""
+
+
+def check_mixture(mixdir: Path) -> dict[str, object]:
+    """mixture.json of a materialised mixture at `mixdir` (a LeRobot v3.0 dataset), else HookError."""
+    path = mixdir / MIXTURE_FILE
+    if not path.is_file():
+        raise HookError(f"{path}: no mixture file (give the folder `tread mix` wrote, e.g. <output>/mix_D_A_1-2)")
+    mixture = json.loads(path.read_text())
+    if mixture.get("materialised") is None or not (mixdir / "meta" / "info.json").is_file():
+        raise HookError(f"{path}: field 'materialised': this mixture has no dataset (run `tread mix` without --no-materialise)")
+    return mixture
+
+
+def lerobot_train_args(
+    mixdir: Path, policy: str = "pi0fast", settings: TrainSettings = TrainSettings(), output_dir: Path | None = None,
+    pretrained_path: str | None = None,
+) -> list[str]:
+    """The `lerobot-train` arguments (without the program name) for the mixture at `mixdir`."""
+    if policy not in POLICIES:
+        raise HookError(f"policy {policy!r}: not one of {', '.join(POLICIES)}")
+    if settings.steps < 1 or settings.batch_size < 1 or settings.warmup_steps < 0 or not settings.lr > 0:
+        raise HookError(f"training settings: need steps >= 1, batch_size >= 1, warmup_steps >= 0, lr > 0 (got {settings})")
+    hook = POLICIES[policy]
+    mixdir = Path(mixdir).absolute()
+    output_dir = Path(output_dir).absolute() if output_dir is not None else mixdir.parent / "train" / f"{mixdir.name}_{policy}"
+    s = settings
+    return [
+        f"--dataset.repo_id=local/{mixdir.name}",  # any id: with --dataset.root lerobot reads the local folder
+        f"--dataset.root={mixdir}",
+        f"--policy.type={hook.type}",
+        f"--policy.pretrained_path={pretrained_path or hook.pretrained}",
+        "--policy.push_to_hub=false",
+        f"--policy.device={s.device}",
+        f"--policy.optimizer_lr={s.lr:g}",
+        f"--policy.scheduler_warmup_steps={s.warmup_steps}",
+        f"--policy.scheduler_decay_steps={s.steps}",
+        f"--policy.scheduler_decay_lr={s.decay_lr:g}",
+        f"--steps={s.steps}",
+        f"--batch_size={s.batch_size}",
+        f"--save_freq={min(s.save_freq, s.steps)}",
+        f"--log_freq={s.log_freq}",
+        f"--seed={s.seed}",
+        f"--output_dir={output_dir}",
+        f"--job_name={mixdir.name}_{policy}",
+        "--wandb.enable=false",
+    ]
+
+
+def train_script(mixdir: Path, args: list[str], policy: str) -> str:
+    hook = POLICIES[policy]
+    lines = [
+        "#!/usr/bin/env bash",
+        f"# lerobot-train (lerobot 0.4.4) on the tread mixture {Path(mixdir).absolute()}",
+        f"# written by `tread hooks lerobot --policy {policy}`; extra lerobot-train flags given to this script are appended.",
+        f"# Base weights: {hook.pretrained} (hub id; lerobot downloads them unless they are in your HF cache,",
+        "# or give --pretrained-path a local folder). Have them before you run this: with HF_HUB_OFFLINE=1 and no",
+        "# cached copy the run stops at start-up. lerobot normalises with the mixture's meta/stats.json",
+        f"# ({hook.type}: mean/std for state and action by default, as lerobot's config sets it).",
+        "# --output_dir must not exist yet (lerobot refuses to overwrite a run unless --resume=true).",
+        "set -euo pipefail",
+        "lerobot-train \\",
+    ]
+    lines += [f"  {shlex.quote(a)} \\" for a in args]
+    lines.append('  "$@"')
+    return "\n".join(lines) + "\n"
+
+
+def write_train_script(
+    mixdir: str | Path, policy: str = "pi0fast", settings: TrainSettings = TrainSettings(), output_dir: Path | None = None,
+    pretrained_path: str | None = None,
+) -> tuple[Path, list[str]]:
+    """Write `<mixdir>/train_<policy>.sh` (executable, atomically); returns its path and the arguments."""
+    mixdir = Path(mixdir)
+    check_mixture(mixdir)
+    args = lerobot_train_args(mixdir, policy, settings, output_dir, pretrained_path)
+    path = mixdir / f"train_{policy}.sh"
+    write_atomic(path, train_script(mixdir, args, policy))
+    path.chmod(0o755)
+    return path, args
+
+
+def script_args(text: str) -> list[str]:
+    """The lerobot-train arguments of a script written by `train_script` (for checks)."""
+    body = text.split("lerobot-train \\\n", 1)[1].replace("\\\n", " ")
+    args = shlex.split(body)
+    return [a for a in args if a != "$@"]

@@ -1,0 +1,54 @@
+"""``tread stats``: openpi's norm_stats.json for any LeRobot v3.0 dataset, recomputed exactly.
+
+Datasets that tread-local writes get the file when they are written (the v3.0 writer's ``finish``);
+this recomputes it from the data parquet for any other dataset, e.g. one whose ``meta/stats.json``
+quantiles are lerobot's histogram approximations. The layout and how it differs from openpi's own
+``compute_norm_stats`` are described in ``tread_local.formats.openpi_norm``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+
+from tread_local.formats.lerobot_v3 import DatasetError, LeRobotV3Dataset, exact_stats
+from tread_local.formats.openpi_norm import NORM_STATS_FILE, OPENPI_KEYS, NormStats, serialize
+from tread_local.labels import write_atomic
+
+
+def compute_norm_stats(root: str | Path, keys: Mapping[str, str] = OPENPI_KEYS) -> dict[str, NormStats]:
+    """{openpi key: NormStats} over every frame of every episode of the LeRobot v3.0 dataset at `root`."""
+    dataset = LeRobotV3Dataset(root)
+    for feature in keys.values():
+        if feature not in dataset.numeric_keys:
+            raise DatasetError(
+                f"{dataset.root / 'meta/info.json'}: field 'features': no numeric feature {feature!r} "
+                f"(numeric features: {', '.join(dataset.numeric_keys) or 'none'})"
+            )
+    if not dataset.episodes:
+        raise DatasetError(f"{dataset.root}: no episodes, so no normalisation stats")
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in keys}
+    for meta in dataset.episodes:
+        arrays = dataset.read_arrays(meta.index)
+        for key, feature in keys.items():
+            parts[key].append(arrays[feature])
+    stats = {}
+    for key, feature in keys.items():
+        values = np.concatenate(parts[key])
+        if not np.isfinite(values).all():
+            raise DatasetError(f"{dataset.root}: field {feature!r}: NaN or infinite values, so no normalisation stats")
+        if len(values) < 2:
+            raise DatasetError(f"{dataset.root}: field {feature!r}: need at least 2 frames for normalisation stats, got {len(values)}")
+        stats[key] = NormStats.from_stats(exact_stats(values.reshape(len(values), -1)))
+    return stats
+
+
+def write_norm_stats(root: str | Path, out: str | Path | None = None) -> tuple[Path, dict[str, NormStats]]:
+    """Compute the stats of the dataset at `root` and write them atomically to `out`
+    (default `<root>/norm_stats.json`); returns the path and the stats."""
+    stats = compute_norm_stats(root)
+    path = Path(out) if out is not None else Path(root) / NORM_STATS_FILE
+    write_atomic(path, serialize(stats))
+    return path, stats
