@@ -17,6 +17,7 @@ video:
     min_pixels: 50176    # 64 * 28 * 28
     max_pixels: 200704   # 256 * 28 * 28
 backend: vllm
+tensor_parallel: 4  # bf16 weights ~145 GB: four 80 GB GPUs per engine (Ray executor default)
 structured_outputs:
   backend: xgrammar
   disable_any_whitespace: true

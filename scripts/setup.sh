@@ -7,16 +7,17 @@ cd "$(dirname "$0")/.."
 
 PYTHON=${PYTHON:-python3.11}
 VENV=.venv
-stamp="$VENV/.setup-$(cat requirements.txt requirements-nodeps.txt pyproject.toml scripts/setup.sh | sha256sum | cut -c1-16)"
+stamp="$VENV/.setup-$(cat requirements.txt requirements-nodeps.txt requirements-rlds.txt pyproject.toml scripts/setup.sh | sha256sum | cut -c1-16)"
 [ -f "$stamp" ] && exit 0
 
 # Debian's ffmpeg: torchcodec (the video backend of the real lerobot, used by the compatibility
-# tests) loads against it.
-if ! command -v ffmpeg >/dev/null 2>&1; then
+# tests) loads against it. Debian's chromium: tests/test_report.py opens `tread report`'s pages in it,
+# headless (about 50 s to install).
+if ! command -v ffmpeg >/dev/null 2>&1 || ! command -v chromium >/dev/null 2>&1; then
   if [ "$(id -u)" = 0 ]; then
-    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq ffmpeg >/dev/null
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq ffmpeg chromium >/dev/null
   else
-    echo "setup: ffmpeg is missing; install it (e.g. sudo apt-get install ffmpeg) and rerun" >&2
+    echo "setup: ffmpeg or chromium is missing; install them (e.g. sudo apt-get install ffmpeg chromium) and rerun" >&2
     exit 1
   fi
 fi
@@ -32,12 +33,23 @@ pip install -r requirements.txt
 # the CPU torch); what they need at run time is pinned in requirements.txt instead.
 pip install --no-deps -r requirements-nodeps.txt
 pip install --no-deps -e .
+# The `rlds` extra (TensorFlow CPU + tensorflow-datasets, for the Octo export), with the main pins as constraints so
+# nothing above moves; checked in its own process (importing TensorFlow before triton in one process aborts).
+pip install -r requirements-rlds.txt -c requirements.txt
+"$VENV/bin/python" -c "import tensorflow, tensorflow_datasets"
+# A LeRobot v2.1 reader (openpi pins one) for tests/test_openpi_v21.py, kept out of the venv's
+# site-packages: lerobot 0.3.3 (the last v2.1 release) and the datasets it needs (< 4; datasets 4+
+# returns Column objects that lerobot 0.3.3's torch.stack cannot take). Put the folder first on
+# PYTHONPATH to shadow lerobot 0.4.4 and datasets 5; everything else comes from the venv.
+V21_READER="$VENV/lerobot-v21"
+[ -f "$V21_READER/lerobot-0.3.3.dist-info/METADATA" ] && [ -f "$V21_READER/datasets-3.6.0.dist-info/METADATA" ] ||
+  pip install --no-deps --upgrade --target "$V21_READER" lerobot==0.3.3 datasets==3.6.0
 
 # PyPI's torchvision is a CUDA build whose C++ ops cannot load beside the CPU torch; this hook
 # registers their schemas before torchvision is first imported (see tread_local/_torchvision_fix.py).
 site=$("$VENV/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
 echo "import tread_local._torchvision_fix" > "$site/tread_torchvision_fix.pth"
-"$VENV/bin/python" -c "import torchvision.transforms.v2, transformers, vllm; from transformers import Qwen2_5_VLForConditionalGeneration"
+"$VENV/bin/python" -c "import torchvision.transforms.v2, transformers, vllm, ray; from transformers import Qwen2_5_VLForConditionalGeneration"
 
 rm -f "$VENV"/.setup-*
 touch "$stamp"

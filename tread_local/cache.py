@@ -32,12 +32,13 @@ CACHE_FILE = "cache.sqlite"
 def model_identity(card: ModelCard) -> dict[str, Any]:
     """What decides a model's answers: the card's settings (minus its name, description and default
     backend) and, for local weights, each weight and config file's name, size and mtime."""
-    identity: dict[str, Any] = card.model_dump(mode="json", exclude={"name", "description", "backend"})
-    weights = Path(card.weights_path())
-    if weights.is_dir():
-        identity["files"] = sorted(
-            (p.name, p.stat().st_size, p.stat().st_mtime_ns) for p in weights.iterdir() if p.suffix in (".json", ".safetensors", ".bin")
-        )
+    # `adapter` only when set, so that the keys of runs without one stay as they were.
+    identity: dict[str, Any] = card.model_dump(mode="json", exclude={"name", "description", "backend", "tensor_parallel"} | ({"adapter"} if card.adapter is None else set()))
+    for field, folder in (("files", Path(card.weights_path())), ("adapter_files", card.adapter_path())):
+        if folder is not None and folder.is_dir():
+            identity[field] = sorted(
+                (p.name, p.stat().st_size, p.stat().st_mtime_ns) for p in folder.iterdir() if p.suffix in (".json", ".safetensors", ".bin")
+            )
     return identity
 
 
@@ -136,6 +137,7 @@ class CachedBackend(Backend):
     def __init__(self, start: Callable[[], Backend], cache: RequestCache, card: ModelCard) -> None:
         self._start, self.cache = start, cache
         self._identity = model_identity(card)
+        self.sent_tokens = 0  # prompt + completion tokens of the answers the backend gave (cache hits excluded)
 
     def generate(self, requests: list[Request], *, on_answer: Callable[[int, Answer], None] | None = None) -> list[Answer]:
         """Stored answers are reported to `on_answer` at once, fresh ones as they arrive."""
@@ -156,6 +158,7 @@ class CachedBackend(Backend):
                 return  # reported twice: stored once
             self.cache.put(keys[i], answer)  # refusals are not stored
             answers[i] = answer
+            self.sent_tokens += answer.prompt_tokens + answer.completion_tokens
             if on_answer is not None:
                 on_answer(i, answer)
 

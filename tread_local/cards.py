@@ -64,6 +64,9 @@ class ModelCard(BaseModel):
     family: Literal["qwen2_5_vl"] = "qwen2_5_vl"
     weights: str  # a hub id (resolved from the local hub cache only) or a local folder; "~" and $TREAD_HOME expand
     revision: str | None = None
+    # A LoRA adapter folder (peft; what `tread finetune train` writes) applied on top of `weights`.
+    # Only the transformers backend loads one; for vLLM, merge it first (`tread finetune merge`).
+    adapter: str | None = None
     dtype: Literal["bfloat16", "float16", "float32"] = "bfloat16"
     max_model_len: int = Field(ge=512)
     image: PixelBudget
@@ -72,6 +75,9 @@ class ModelCard(BaseModel):
     backend: Literal["transformers", "vllm", "openai"] = "vllm"
     structured_outputs: StructuredOutputs = StructuredOutputs()
     sampling: SamplingSettings = SamplingSettings()
+    # GPUs one engine spans (vLLM tensor parallel): the Ray executor's default gpus_per_worker. It
+    # does not change answers, so the request cache leaves it out of the model's identity.
+    tensor_parallel: int = Field(1, ge=1)
 
     def weights_path(self) -> str:
         """The weights as a local path when they look like one, else the hub id unchanged."""
@@ -79,6 +85,9 @@ class ModelCard(BaseModel):
         if w.startswith(("/", "~", ".")):
             return str(Path(w).expanduser())
         return w
+
+    def adapter_path(self) -> Path | None:
+        return None if self.adapter is None else Path(self.adapter.replace("$TREAD_HOME", str(home()))).expanduser()
 
 
 TINY_CARD = "tiny-qwen2.5-vl"

@@ -41,6 +41,8 @@ def _config(config: Path | None, dataset: Path | None, output: Path | None, card
     for key, value in (("dataset", dataset), ("output", output), ("model.card", card)):
         if value is not None:
             overrides[key] = str(value)
+    if config is None and "dataset" not in overrides and output is not None and output.name.endswith(".tread"):
+        overrides["dataset"] = str(output.with_name(output.name.removesuffix(".tread")))  # the default <dataset>.tread layout
     if config is None and "dataset" not in overrides:
         raise ConfigError("no dataset: give --dataset or a --config that names one")
     return load_config(config, overrides)
@@ -67,7 +69,12 @@ def _run(cfg: RunConfig, stages: tuple[Stage, ...], export: bool, retry_failed: 
 
     runner = Runner(cfg, console)
     try:
-        summary = runner.run(stages, export=export, retry_failed=retry_failed)
+        if cfg.executor.kind == "ray":  # the same Runner, in Ray actors over shards (tread_local/executors)
+            from tread_local.executors.ray_executor import run_on_ray
+
+            summary = run_on_ray(cfg, console, stages, export=export, retry_failed=retry_failed)
+        else:
+            summary = runner.run(stages, export=export, retry_failed=retry_failed)
     except BackendStopped as e:  # other BackendErrors (no weights, wrong model...) are bad configuration: exit 2
         _say(f"[red]error:[/red] {e}")
         _say(f"stopped: everything finished so far is kept in {runner.labels_path} and the request cache "
@@ -164,6 +171,61 @@ def mix_cmd(
     if (m := mixture["materialised"]) is not None:
         _say(f"dataset: {m['path']} ({m['episodes']} episodes, {m['frames']} frames; effective ratio {m['effective_ratio']} "
             f"vs requested {m['requested_ratio']}, share error {m['share_error']:.4f} <= bound {m['share_error_bound']:.4f})")
+
+
+@app.command("eval")
+def eval_cmd(
+    config: ConfigOpt = None,
+    dataset: DatasetOpt = None,
+    output: OutputOpt = None,
+    set_: SetOpt = None,
+    ground_truth: Annotated[Path | None, typer.Option("--ground-truth", "-g", help="Segments JSONL (default: <dataset>/ground_truth.jsonl).")] = None,
+    json_out: Annotated[Path | None, typer.Option("--json", help="Where to write the record (default: <output>/eval.json).")] = None,
+    paraphrases: Annotated[bool, typer.Option("--paraphrases/--no-paraphrases", help="Score paraphrases with all-MiniLM-L6-v2.")] = True,
+) -> None:
+    """Measure a run's labels against ground truth, beside uniform and kinematic baselines (no VLM calls)."""
+    from tread_local.eval.run import run_eval
+    from tread_local.eval.tables import paraphrase_table, repairs_table, segmentation_table, summary_lines
+
+    try:
+        record, path = run_eval(_config(config, dataset, output, None, set_), ground_truth, json_out, paraphrases=paraphrases)
+    except USER_ERRORS as e:
+        raise _fail(e) from None
+    out = Console()
+    out.print(segmentation_table(record))
+    for line in summary_lines(record):
+        out.print(line, highlight=False, soft_wrap=True)
+    out.print(repairs_table(record))
+    if (table := paraphrase_table(record)) is not None:
+        out.print(table)
+    _say(f"eval: {path}")
+
+
+@app.command("report")
+def report_cmd(
+    config: ConfigOpt = None,
+    dataset: DatasetOpt = None,
+    output: OutputOpt = None,
+    set_: SetOpt = None,
+    report_dir: Annotated[Path | None, typer.Option("--report-dir", "-r", help="Report folder (default: <output>/report).")] = None,
+    ground_truth: Annotated[Path | None, typer.Option("--ground-truth", "-g", help="Segments JSONL (default: <dataset>/ground_truth.jsonl if present).")] = None,
+    paraphrases: Annotated[bool, typer.Option("--paraphrases/--no-paraphrases", help="Score paraphrases with all-MiniLM-L6-v2.")] = True,
+    previews: Annotated[bool, typer.Option("--previews/--no-previews", help="Write an mp4 preview of every segment.")] = True,
+) -> None:
+    """Write a static HTML report of a run: film strips, timelines, paraphrases, repairs, failures, eval metrics (no VLM calls)."""
+    from tread_local.report.build import report_run
+    from tread_local.report.media import MediaSettings
+
+    try:
+        cfg = _config(config, dataset, output, None, set_)
+        result = report_run(cfg, report_dir, ground_truth, paraphrases=paraphrases, media=MediaSettings(previews=previews))
+    except USER_ERRORS as e:
+        raise _fail(e) from None
+    for index, why in result.media_errors.items():
+        _say(f"[yellow]warning:[/yellow] episode {index}: no pictures: {why}")
+    _say(f"report: {result.index} ({result.episodes} episodes, {result.files} files, {result.bytes} bytes, {result.seconds:.1f} s); "
+         "open it in a browser from disk")
+
 
 @app.command("sample-data")
 def sample_data_cmd(
@@ -352,3 +414,111 @@ def hooks_lerobot_cmd(
         raise _fail(e) from None
     print(path.read_text(), end="")
     _say(f"written: {path}")
+
+
+@hooks_app.command("openpi")
+def hooks_openpi_cmd(
+    mixture: Annotated[Path, typer.Option("--mixture", "-m", help="A mixture folder written by `tread mix` (materialised).")],
+    policy: Annotated[str, typer.Option(help="pi0_fast or pi0 (openpi's pi0_fast_libero / pi0_libero settings).")] = "pi0_fast",
+    repo_id: Annotated[str | None, typer.Option(help="openpi's repo_id (default: tread/<mixture folder name>).")] = None,
+    config_name: Annotated[str | None, typer.Option(help="The TrainConfig name (default: <policy>_<mixture folder name>).")] = None,
+    video: Annotated[str, typer.Option(help="h264 (lossy, yuv420p CRF 18) or lossless (libx264rgb CRF 0: the source frames exactly).")] = "h264",
+    image_key: Annotated[str | None, typer.Option(help="Camera feature for openpi's image (default: the non-wrist one).")] = None,
+    wrist_key: Annotated[str | None, typer.Option(help="Camera feature for openpi's wrist_image (default: the one named *wrist*).")] = None,
+    steps: Annotated[int, typer.Option(help="num_train_steps (the cosine decays over all of them).")] = 30_000,
+    batch_size: Annotated[int, typer.Option(help="Batch size.")] = 32,
+    lr: Annotated[float, typer.Option(help="Peak learning rate.")] = 2.5e-5,
+    warmup_steps: Annotated[int, typer.Option(help="Linear warm-up steps.")] = 1_000,
+    decay_lr: Annotated[float, typer.Option(help="Learning rate at the end of the cosine decay.")] = 2.5e-6,
+) -> None:
+    """Write <mixture>/openpi/: the mixture as LeRobot v2.1, openpi norm stats and a TrainConfig block; print the steps."""
+    from tread_local.export.hooks import TrainSettings
+    from tread_local.export.openpi import export_openpi
+
+    try:
+        settings = TrainSettings(steps=steps, batch_size=batch_size, lr=lr, warmup_steps=warmup_steps, decay_lr=decay_lr)
+        result = export_openpi(mixture, policy, repo_id=repo_id, config_name=config_name, video=video,
+                               image_key=image_key, wrist_key=wrist_key, settings=settings)
+    except USER_ERRORS as e:
+        raise _fail(e) from None
+    d = result.dataset
+    print(result.instructions, end="")
+    _say(f"written: {d.root} ({d.episodes} episodes, {d.frames} frames, {d.videos_encoded} videos encoded, "
+         f"{d.videos_linked} hard-linked, {d.bytes} bytes, {d.seconds:.1f} s), {result.norm_stats}, {result.config_file}")
+
+
+@hooks_app.command("octo")
+def hooks_octo_cmd(
+    mixture: Annotated[Path, typer.Option("--mixture", "-m", help="A mixture folder written by `tread mix` (weights suffice).")],
+    steps: Annotated[int, typer.Option(help="Training steps (the cosine decays over all of them).")] = 50_000,
+    batch_size: Annotated[int, typer.Option(help="Batch size.")] = 256,
+    lr: Annotated[float, typer.Option(help="Peak learning rate.")] = 3e-4,
+    warmup_steps: Annotated[int, typer.Option(help="Linear warm-up steps.")] = 2_000,
+    pretrained: Annotated[str, typer.Option(help="Octo base weights.")] = "hf://rail-berkeley/octo-small-1.5",
+    t5_tokenizer: Annotated[Path | None, typer.Option(help="t5-base spiece.model, tokenizer.json or folder, for exact token counts.")] = None,
+    image_format: Annotated[str, typer.Option(help="png (lossless: the decoded frames exactly) or jpeg.")] = "png",
+) -> None:
+    """Write <mixture>/rlds/ (D and D_A/D_H as RLDS), octo_finetune_config.py and octo_report.json; print how to run Octo."""
+    from tread_local.export.octo import OCTO_MAX_TOKENS, OctoSettings, run_instructions, write_octo_hook
+
+    try:
+        settings = OctoSettings(steps=steps, batch_size=batch_size, lr=lr, warmup_steps=warmup_steps, pretrained=pretrained)
+        result = write_octo_hook(mixture, settings, tokenizer=t5_tokenizer, image_format=image_format)
+    except USER_ERRORS as e:
+        raise _fail(e) from None
+    report = result.report
+    for w in result.too_long:
+        where = f"episode {w['episode']}" + (f" (source episode {w['source_episode']}, segment {w['segment']})" if w["segment"] is not None else "")
+        _say(f"[yellow]warning:[/yellow] {w['dataset']} {where} {w['key']}: {w['tokens']} T5 tokens > Octo's {OCTO_MAX_TOKENS} "
+             f"(cut when training): {w['text']!r}")
+    print(run_instructions(result.mixdir))
+    for d in report["datasets"]:
+        _say(f"RLDS {d['domain']}: {d['builder_dir']} ({d['episodes']} episodes, {d['steps']} steps, {d['bytes']} bytes, "
+             f"weight {d['weight']:.4f}; language keys {', '.join(d['language_keys'])})")
+    _say(f"written: {result.config_file}, {result.report_file} ({len(result.too_long)} instructions over {OCTO_MAX_TOKENS} "
+         f"tokens by {report['token_counter']}; export {report['export_seconds']} s)")
+
+
+finetune_app = typer.Typer(help="LoRA fine-tuning of the VLM on labels.jsonl (peft).", no_args_is_help=True)
+app.add_typer(finetune_app, name="finetune")
+
+
+@finetune_app.command("train")
+def finetune_train_cmd(
+    config: Annotated[Path, typer.Option("--config", "-c", help="Finetune YAML, e.g. finetune/lora.yaml or finetune/tiny-smoke.yaml.")],
+    labels: Annotated[Path | None, typer.Option("--labels", "-l", help="A labels.jsonl (overrides data.labels).")] = None,
+    output: Annotated[Path | None, typer.Option("--output", "-o", help="Output folder (default: <labels folder>/finetune/<config name>).")] = None,
+    set_: SetOpt = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue the run in the output folder from its latest saved state.")] = False,
+) -> None:
+    """Train a LoRA adapter on the done episodes of a labels.jsonl; writes adapter/, checkpoints and metrics.jsonl."""
+    from tread_local.finetune.train import default_output, load_finetune_config, train
+
+    try:
+        cfg = load_finetune_config(config, dict(parse_override(s) for s in set_ or []))
+        path = labels or cfg.data.labels
+        if path is None:
+            raise ConfigError("no labels: give --labels or set data.labels in the finetune config")
+        result = train(cfg, path, output or default_output(cfg, path, config.stem), log=_say, resume=resume)
+    except USER_ERRORS as e:
+        raise _fail(e) from None
+    _say(f"adapter: {result.adapter} ({result.train_examples} train / {result.eval_examples} eval examples); "
+        f"metrics: {result.output_dir / 'metrics.jsonl'}; use it with --set model.adapter={result.adapter}")
+    for example, why in result.skipped:
+        _say(f"[yellow]skipped[/yellow] {example}: {why}")
+
+
+@finetune_app.command("merge")
+def finetune_merge_cmd(
+    adapter: Annotated[Path, typer.Argument(help="An adapter folder written by `tread finetune train`.")],
+    output: Annotated[Path, typer.Option("--output", "-o", help="Folder for the merged checkpoint.")],
+    card: CardOpt = None,
+) -> None:
+    """Write a full checkpoint with the adapter merged into its base weights (for vLLM or the transformers backend)."""
+    from tread_local.finetune.train import adapter_card, merge
+
+    try:
+        path = merge(adapter, output, adapter_card(adapter, card))
+    except USER_ERRORS as e:
+        raise _fail(e) from None
+    _say(f"merged checkpoint: {path}; relabel with it: --set model.weights={path}")

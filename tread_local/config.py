@@ -18,6 +18,7 @@ class _Section(BaseModel):
 class ModelSection(_Section):
     card: str = "tiny-qwen2.5-vl"  # a name in model_cards/ or a path to a card YAML
     weights: str | None = None  # overrides the card's weights (local folder or hub id)
+    adapter: str | None = None  # overrides the card's LoRA adapter folder (transformers backend)
 
 
 class BackendSection(_Section):
@@ -44,6 +45,17 @@ class SegmentSection(_Section):
     min_segment_s: float = Field(0.3, ge=0.0)  # shorter sub-tasks are dropped (recorded as a repair)
 
 
+class RefineSection(_Section):
+    """Kinematic boundary refinement (tread_local/kinematics.py): after stage 2's repair, each
+    boundary is snapped to the nearest gripper event or end-effector speed minimum within
+    window_s, recorded as a `kinematic_snap` repair in labels.jsonl (so exports use it and reruns
+    stay byte-identical). Applies to episodes segmented while it is set; `tread eval` always
+    reports the effect of refining with window_s, whatever this says."""
+
+    kinematic: bool = False
+    window_s: float = Field(0.5, gt=0.0, le=5.0)  # seconds either side of a boundary searched for an event
+
+
 class DiversifySection(_Section):
     k: int = Field(3, ge=1, le=10)  # paraphrases per sub-task
     choose: Literal["random", "first"] = "random"  # which paraphrase becomes D_H's task
@@ -61,6 +73,25 @@ class ExportSection(_Section):
     video_mode: Literal["hardlink", "symlink", "copy"] = "hardlink"
 
 
+class ExecutorSection(_Section):
+    """Where the stages run. `local`: in this process, with one engine. `ray`: the episode list is cut
+    into shards of `shard_size` episodes, each run by one of `workers` Ray actors (one engine each)
+    with the same Runner code into `<output>/shards/<id>/`, then merged into `<output>` (see
+    tread_local/executors/ray_executor.py). A finished shard is never run again."""
+
+    kind: Literal["local", "ray"] = "local"
+    # None: a Ray cluster on this machine, started for the run (or the one this process already
+    # joined); "auto": the cluster `ray start` made on this node; "ray://host:10001": a remote one.
+    address: str | None = None
+    workers: int = Field(2, ge=1)  # Ray actors, each holding one engine
+    shard_size: int = Field(64, ge=1)  # episodes per shard: the unit retried after a lost worker
+    in_flight: int | None = Field(None, ge=1)  # requests a worker hands its engine at once; None: batch_size
+    # GPUs per actor (vLLM tensor parallel size); None: the card's tensor_parallel on a cluster with GPUs, else 0.
+    gpus_per_worker: int | None = Field(None, ge=0)
+    cpus_per_worker: float = Field(1.0, gt=0.0)  # Ray CPU resources per actor
+    max_retries: int = Field(3, ge=0)  # restarts of a lost actor (its shard is resumed there)
+
+
 class RunConfig(_Section):
     dataset: Path  # the source dataset: a LeRobot v3.0 folder, or LIBERO HDF5 file(s) (a file or a folder)
     output: Path | None = None  # default: "<dataset>.tread" beside the dataset
@@ -72,9 +103,11 @@ class RunConfig(_Section):
     sampling: SamplingOverrides = SamplingOverrides()
     decompose: DecomposeSection = DecomposeSection()
     segment: SegmentSection = SegmentSection()
+    refine: RefineSection = RefineSection()
     diversify: DiversifySection = DiversifySection()
     retry: RetrySection = RetrySection()
     export: ExportSection = ExportSection()
+    executor: ExecutorSection = ExecutorSection()
 
     @field_validator("dataset", "output", mode="after")
     @classmethod

@@ -34,6 +34,8 @@ class Provenance(_Record):
 
     card: str
     weights: str
+    # The LoRA adapter folder applied on top of `weights`; left out of the JSON when none was.
+    adapter: str | None = Field(None, exclude_if=lambda v: v is None)
     backend: str
     prompt_sha256: str  # of the stage's template files (and few-shot set for segment)
     sampling: SamplingSettings

@@ -26,7 +26,7 @@ class Repair(BaseModel):
 
     stage: Literal["decompose", "segment", "diversify"]
     # decompose: merged_repeat | segment: clamped, swapped, reordered, overlap_split, gap_split,
-    # extended, dropped_sliver | diversify: dropped_paraphrase
+    # extended, dropped_sliver, kinematic_snap (refine.kinematic) | diversify: dropped_paraphrase
     rule: str
     subtask: int  # 0-based position of the sub-task the rule touched: in the plan (stages 1-2), in the segments (3)
     detail: str

@@ -36,6 +36,21 @@ STAGE_CLASSES: dict[Stage, type[StageRunner]] = {
 
 
 @dataclass
+class Throughput:
+    """What one worker (this process, or one Ray actor) did this run, its engine's start excluded."""
+
+    worker: str
+    episodes: int = 0  # episodes it had work for (some requested stage unfinished)
+    seconds: float = 0.0  # wall time spent on them
+    tokens: int = 0  # prompt + completion tokens its engine produced answers for (cache hits excluded)
+
+    def to_dict(self) -> dict[str, object]:
+        per_s = (lambda n: n / self.seconds) if self.seconds > 0 else (lambda n: 0.0)
+        return {"worker": self.worker, "episodes": self.episodes, "seconds": self.seconds, "tokens": self.tokens,
+                "episodes_per_s": per_s(self.episodes), "tokens_per_s": per_s(self.tokens)}
+
+
+@dataclass
 class RunSummary:
     episodes: int = 0
     done: int = 0
@@ -51,6 +66,8 @@ class RunSummary:
     vlm_seconds: dict[str, float] = field(default_factory=dict)  # backend time this run, per stage
     tokens: dict[str, tuple[int, int, int]] = field(default_factory=dict)  # (prompt, cached, completion), all runs
     exports: list[ExportResult] = field(default_factory=list)
+    workers: list[Throughput] = field(default_factory=list)  # per worker, this run
+    total: Throughput = field(default_factory=lambda: Throughput("total"))  # all workers, wall time of the run
 
     def to_dict(self) -> dict[str, object]:
         return {
@@ -67,12 +84,14 @@ class RunSummary:
             "vlm_seconds": self.vlm_seconds,
             "tokens": {k: {"prompt": p, "cached": h, "completion": c} for k, (p, h, c) in self.tokens.items()},
             "exports": [x.to_dict() for x in self.exports],
+            "throughput": {"workers": [w.to_dict() for w in self.workers], "total": self.total.to_dict()},
         }
 
 
 def effective_card(config: RunConfig) -> ModelCard:
     card = load_card(config.model.card)
-    return card.model_copy(update={"weights": config.model.weights}) if config.model.weights else card
+    update = {key: value for key, value in (("weights", config.model.weights), ("adapter", config.model.adapter)) if value}
+    return card.model_copy(update=update) if update else card
 
 
 def effective_sampling(card: ModelCard, config: RunConfig) -> SamplingSettings:
@@ -107,6 +126,9 @@ class Runner:
         self.out = config.output_dir
         self.labels_path = self.out / "labels.jsonl"
         self._cache: RequestCache | None = None
+        # Set by an executor that ran the stages elsewhere (Ray): its workers' and total throughput,
+        # reported instead of this process's own.
+        self.throughput: tuple[list[Throughput], Throughput] | None = None
 
     @property
     def backend(self) -> Backend:
@@ -143,12 +165,15 @@ class Runner:
         answerer = CachedBackend(lambda: self.backend, self._cache, self.card)
         hits, misses = self._cache.hits, self._cache.misses
         summary = RunSummary()
+        worked = sum(records[ep.index].status == "pending" and not all(records[ep.index].finished(s) for s in stages) for ep in episodes)
         for name in stages:
             stage = STAGE_CLASSES[name](ctx)
             t0, loaded_before = time.perf_counter(), self._load_seconds
             summary.vlm_seconds[name] = self._run_stage(stage, episodes, records, answerer)
             summary.stage_seconds[name] = time.perf_counter() - t0 - (self._load_seconds - loaded_before)
         summary.backend_load_seconds = self._load_seconds
+        mine = Throughput("local", worked, sum(summary.stage_seconds.values()), answerer.sent_tokens)
+        summary.workers, summary.total = self.throughput or ([mine], replace(mine, worker="total"))
         summary.cache_hits, summary.cache_misses = self._cache.hits - hits, self._cache.misses - misses
         for rec in records.values():
             if rec.status == "pending" and all(rec.finished(s) for s in STAGES):
@@ -233,6 +258,7 @@ class Runner:
         return Provenance(
             card=self.card.name,
             weights=self.card.weights_path(),
+            adapter=None if self.card.adapter is None else str(self.card.adapter_path()),
             backend=self.backend_name,
             prompt_sha256=stage.prompt_sha256,
             sampling=sampling,
@@ -273,6 +299,10 @@ def summary_table(summary: RunSummary) -> Table:
         p, h, c = summary.tokens.get(name, (0, 0, 0))
         cached = f" ({h} cached)" if h else ""
         table.add_row(name, f"{secs:.1f} s (VLM {summary.vlm_seconds.get(name, 0):.1f} s), tokens {p} in{cached} / {c} out")
+    for w in [*summary.workers, summary.total] if summary.total.episodes else []:
+        rates = w.to_dict()
+        table.add_row(f"throughput {w.worker}", f"{w.episodes} episodes in {w.seconds:.1f} s: {rates['episodes_per_s']:.2f} episodes/s, "
+                      f"{rates['tokens_per_s']:.0f} tokens/s")
     for x in summary.exports:
         table.add_row(x.name, f"{x.path}: {x.episodes} episodes, {x.frames} frames, {x.size_ratio:.1%} of source size")
     return table

@@ -17,7 +17,7 @@ from transformers import AutoProcessor, GenerationConfig, Qwen2_5_VLForCondition
 
 from tread_local.backends.base import Answer, AnswerCallback, Backend, BackendError, Request
 from tread_local.backends.grammar import AllowedTokens, GrammarError, JsonGrammar
-from tread_local.backends.qwen_inputs import conversation, processor_kwargs, video_metadata
+from tread_local.backends.qwen_inputs import conversation, model_inputs, prompt_text
 from tread_local.cards import ModelCard, weights_error
 
 log = logging.getLogger(__name__)
@@ -48,6 +48,8 @@ class TransformersBackend(Backend):
             )
         except (OSError, ValueError) as e:
             raise BackendError(weights_error(card, e)) from e
+        if card.adapter is not None:
+            model = _with_adapter(model, card)
         self._tokenizer = self._processor.tokenizer
         self._tokenizer.padding_side = "left"  # batched prompts must end where generation starts
         # The grammar ends answers with the tokenizer's end of turn (<|im_end|>) and generation
@@ -115,19 +117,7 @@ class TransformersBackend(Backend):
     def _inputs(self, batch: list[Request]) -> Any:
         """Token ids, pixels and grids of a batch of requests, as the model's forward takes them."""
         chats = [conversation(request) for request in batch]
-        texts = [self._processor.apply_chat_template(c.messages, tokenize=False, add_generation_prompt=True) for c in chats]
-        images = [image for c in chats for image in c.images]
-        videos = [video for c in chats for video in c.videos]
-        kwargs = processor_kwargs(self.card)
-        return self._processor(
-            text=texts,
-            images=images or None,
-            videos=[video.frames for video in videos] or None,
-            padding=True,
-            return_tensors="pt",
-            images_kwargs=kwargs["images_kwargs"],
-            videos_kwargs=kwargs["videos_kwargs"] | {"video_metadata": [video_metadata(v) for v in videos]},
-        )
+        return model_inputs(self._processor, self.card, chats, [prompt_text(self._processor, c) for c in chats])
 
     def _constraint(self, request: Request) -> AllowedTokens:
         try:
@@ -142,6 +132,19 @@ class TransformersBackend(Backend):
         length = len(ids) if end is None else end + 1  # the end token counts, as in vLLM's usage numbers
         text = self._tokenizer.decode(ids[:length], skip_special_tokens=True, clean_up_tokenization_spaces=False)
         return Answer(request.id, text, prompt_tokens, length, seconds)
+
+
+def _with_adapter(model: Any, card: ModelCard) -> Any:
+    """The base model with the card's LoRA adapter merged in (in memory): as fast as the base."""
+    from peft import PeftModel
+
+    path = card.adapter_path()
+    if path is None or not (path / "adapter_config.json").is_file():
+        raise BackendError(f"card {card.name!r}: no LoRA adapter at {path} (field 'adapter'; no adapter_config.json there)")
+    try:
+        return PeftModel.from_pretrained(model, str(path), is_trainable=False).merge_and_unload()
+    except (OSError, ValueError, RuntimeError, KeyError) as e:
+        raise BackendError(f"card {card.name!r}: cannot apply the adapter in {path} to {card.weights_path()} ({type(e).__name__}: {e})") from e
 
 
 def _batches(requests: list[Request], size: int) -> Iterator[list[Request]]:

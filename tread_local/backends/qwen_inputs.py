@@ -103,3 +103,25 @@ def video_metadata(video: Video) -> dict[str, Any]:
         "height": height,
         "width": width,
     }
+
+
+def prompt_text(processor: Any, chat: Conversation) -> str:
+    """The chat as the model reads it, up to where the assistant's answer starts."""
+    return processor.apply_chat_template(chat.messages, tokenize=False, add_generation_prompt=True)
+
+
+def model_inputs(processor: Any, card: ModelCard, chats: list[Conversation], texts: list[str]) -> Any:
+    """Token ids, pixels and grids of templated texts (one per chat, its media in prompt order), as
+    the model's forward takes them. The transformers engine and fine-tuning both build inputs here."""
+    images = [image for c in chats for image in c.images]
+    videos = [video for c in chats for video in c.videos]
+    kwargs = processor_kwargs(card)
+    return processor(
+        text=texts,
+        images=images or None,
+        videos=[video.frames for video in videos] or None,
+        padding=True,
+        return_tensors="pt",
+        images_kwargs=kwargs["images_kwargs"],
+        videos_kwargs=kwargs["videos_kwargs"] | {"video_metadata": [video_metadata(v) for v in videos]},
+    )

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from tread_local.export.mix import MIXTURE_FILE
+from tread_local.export.render import render
 from tread_local.labels import write_atomic
 
 
@@ -107,22 +108,8 @@ def lerobot_train_args(
 
 
 def train_script(mixdir: Path, args: list[str], policy: str) -> str:
-    hook = POLICIES[policy]
-    lines = [
-        "#!/usr/bin/env bash",
-        f"# lerobot-train (lerobot 0.4.4) on the tread mixture {Path(mixdir).absolute()}",
-        f"# written by `tread hooks lerobot --policy {policy}`; extra lerobot-train flags given to this script are appended.",
-        f"# Base weights: {hook.pretrained} (hub id; lerobot downloads them unless they are in your HF cache,",
-        "# or give --pretrained-path a local folder). Have them before you run this: with HF_HUB_OFFLINE=1 and no",
-        "# cached copy the run stops at start-up. lerobot normalises with the mixture's meta/stats.json",
-        f"# ({hook.type}: mean/std for state and action by default, as lerobot's config sets it).",
-        "# --output_dir must not exist yet (lerobot refuses to overwrite a run unless --resume=true).",
-        "set -euo pipefail",
-        "lerobot-train \\",
-    ]
-    lines += [f"  {shlex.quote(a)} \\" for a in args]
-    lines.append('  "$@"')
-    return "\n".join(lines) + "\n"
+    """The text of train_<policy>.sh (templates/lerobot_train.sh.j2): `lerobot-train`, one quoted argument a line."""
+    return render("lerobot_train.sh.j2", mixdir=Path(mixdir).absolute(), policy=policy, hook=POLICIES[policy], args=args)
 
 
 def write_train_script(

@@ -10,9 +10,10 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from tread_local.backends.base import Answer, Message, Request
 from tread_local.episodes import Episode
+from tread_local.kinematics import refine_starts
 from tread_local.labels import EpisodeLabels, Segment
 from tread_local.prompts import load_prompt
-from tread_local.repair import RepairRejected, frame_to_seconds, min_frames, repair_segments
+from tread_local.repair import FrameRange, Repair, RepairRejected, frame_to_seconds, min_frames, repair_segments
 from tread_local.schemas import json_schema, segmentation_json, segmentation_model, segmentation_times
 from tread_local.sources.lerobot_v3 import open_lerobot_v3
 from tread_local.stages.base import AnswerRejected, StageContext, StageRunner, validate
@@ -111,6 +112,9 @@ class SegmentStage(StageRunner):
             ranges, repairs = repair_segments(times, fps=episode.fps, length=episode.length, min_frames=shortest)
         except RepairRejected as e:
             raise AnswerRejected(f"{episode.source}: episode {episode.index}: segments rejected: {e}") from None
+        if self.ctx.config.refine.kinematic:
+            ranges, snapped = kinematic_refinement(ranges, episode, self.ctx.config.refine.window_s, shortest)
+            repairs = repairs + snapped
         labels.answered_times = times
         labels.repairs.extend(repairs)
         labels.segments = [
@@ -123,3 +127,18 @@ class SegmentStage(StageRunner):
             )
             for r in ranges
         ]
+
+
+def kinematic_refinement(ranges: list[FrameRange], episode: Episode, window_s: float, shortest: int) -> tuple[list[FrameRange], list[Repair]]:
+    """refine.kinematic: the repaired ranges with their boundaries snapped to the episode's gripper
+    events / speed minima within window_s (tread_local/kinematics.py), each move a recorded repair."""
+    starts, snaps = refine_starts(
+        [r.start for r in ranges], episode.arrays(), fps=episode.fps, length=episode.length, window_s=window_s, min_frames=shortest
+    )
+    ends = [*starts[1:], episode.length]
+    refined = [FrameRange(r.subtask, s, e) for r, s, e in zip(ranges, starts, ends, strict=True)]
+    repairs = [
+        Repair(stage="segment", rule="kinematic_snap", subtask=ranges[s.boundary].subtask, detail=f"start frame {s.old} -> {s.new} ({s.kind})")
+        for s in snaps
+    ]
+    return refined, repairs

@@ -1,0 +1,360 @@
+"""RLDS export and the Octo hook: read back with the real tensorflow_datasets (builder_from_directory) and
+compared with the LeRobot v3.0 sources frame by frame; paraphrase keys through Octo's own key-sampling
+formula; the mixture's sampling ratio; the T5 16-token warning; bad input.
+
+TensorFlow is only ever imported in child processes (as tread_local does): importing it before triton
+(vLLM's) in one process aborts that process, and other test files import vLLM later in the session.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import subprocess
+import sys
+import textwrap
+import types
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import SchemaAnswers
+from typer.testing import CliRunner
+
+from tread_local.cli import app
+from tread_local.config import load_config
+from tread_local.export.mix import MIXTURE_FILE, build_mixture
+from tread_local.export.octo import (
+    CONFIG_FILE,
+    OCTO_MAX_TOKENS,
+    REPORT_FILE,
+    OctoHookError,
+    effective_shares,
+    estimate_t5_tokens,
+    t5_counter,
+)
+from tread_local.export.rlds import (
+    LANGUAGE_KEY,
+    UNSAMPLED_KEY,
+    RldsError,
+    export_rlds,
+    language_keys,
+    plan_episodes,
+    step_instructions,
+)
+from tread_local.formats.lerobot_v3 import LeRobotV3Dataset
+from tread_local.labels import read_labels, write_labels
+from tread_local.runner import Runner
+
+pytestmark = pytest.mark.skipif(
+    importlib.util.find_spec("tensorflow_datasets") is None, reason="the rlds extra (requirements-rlds.txt) is not installed"
+)
+
+LONG = "carefully pick up the small orange block from the table and then place it very gently onto the yellow plate"
+EXTRA = "grab it and put it down over there"
+
+# Read every builder folder back with tensorflow_datasets, and draw language keys with Octo's
+# sample_match_keys_uniform (octo/data/utils/data_utils.py) applied the way make_dataset_from_rlds
+# applies it: to the trajectory dict (steps batched) inside a tf.data map.
+READER = textwrap.dedent(
+    """
+    import json, sys
+    from fnmatch import fnmatch
+    import numpy as np
+    import tensorflow as tf
+    import tensorflow_datasets as tfds
+
+    job = json.loads(sys.argv[1])
+    out, arrays = {}, {}
+    for tag, path in job["builders"].items():
+        b = tfds.builder_from_directory(path)
+        eps = []
+        for e, ep in enumerate(tfds.as_numpy(b.as_dataset(split="train"))):
+            steps = list(ep["steps"])
+            for key in ("image", "wrist_image", "state"):
+                if key in steps[0]["observation"]:
+                    arrays[f"{tag}/{e}/{key}"] = np.stack([s["observation"][key] for s in steps])
+            arrays[f"{tag}/{e}/action"] = np.stack([s["action"] for s in steps])
+            lang = sorted(k for k in steps[0] if k.startswith("language_instruction"))
+            eps.append({
+                "meta": {k: int(v) for k, v in ep["episode_metadata"].items()},
+                "lang": {k: sorted({s[k].decode() for s in steps}) for k in lang},
+                "flags": {k: [bool(s[k]) for s in steps] for k in ("is_first", "is_last", "is_terminal")},
+                "reward": [float(s["reward"]) for s in steps], "discount": [float(s["discount"]) for s in steps],
+            })
+        out[tag] = {"episodes": eps, "splits": {k: v.num_examples for k, v in b.info.splits.items()},
+                    "val_steps": sum(len(list(ep["steps"])) for ep in tfds.as_numpy(b.as_dataset(split="val")))}
+
+    seen_keys = []
+    def sample_match_keys_uniform(d, key_template):  # Octo's formula: upper end exclusive
+        match_keys = [key for key in d.keys() if fnmatch(key, key_template)]
+        seen_keys.append(match_keys)
+        if len(match_keys) > 1:
+            stacked = tf.stack([d[key] for key in match_keys])
+            idx = tf.random.uniform((), 0, len(stacked) - 1, dtype=tf.int32)
+            return stacked[idx], idx
+        return d[match_keys[0]], tf.constant(0)
+
+    tf.random.set_seed(0)
+    path = job["builders"][job["sample"]]  # <data_dir>/<name>/<version>, opened as Octo opens it
+    b = tfds.builder(path.split("/")[-2], data_dir="/".join(path.split("/")[:-2]))
+    skip = {"steps": {"observation": {"image": tfds.decode.SkipDecoding(), "wrist_image": tfds.decode.SkipDecoding()}}}
+    trajs = b.as_dataset(split="train", decoders=skip).map(lambda ep: ep["steps"].batch(1_000_000).get_single_element())
+    drawn = trajs.cache().repeat(job["repeats"]).map(lambda t: sample_match_keys_uniform(t, "language_instruction*"))
+    draws = [(s[0].decode(), int(i)) for s, i in tfds.as_numpy(drawn)]
+    out["sampling"] = {"keys": seen_keys[0], "draws": draws, "builder": type(b).__name__}
+    np.savez(job["arrays"], **arrays)
+    print(json.dumps(out))
+    """
+)
+
+
+def read_back(builders: dict[str, Path], sample: str, tmp: Path, repeats: int = 60) -> tuple[dict, dict]:
+    job = {"builders": {k: str(v) for k, v in builders.items()}, "sample": sample, "repeats": repeats, "arrays": str(tmp / "arrays.npz")}
+    script = tmp / "read_rlds.py"  # a file, not `-c`: AutoGraph (tf.data's map) reads the function's source to convert len()
+    script.write_text(READER)
+    proc = subprocess.run([sys.executable, str(script), json.dumps(job)], capture_output=True, text=True, check=False,
+                          env={"TF_CPP_MIN_LOG_LEVEL": "2", "PATH": "/usr/bin:/bin", "HOME": str(tmp)})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    with np.load(job["arrays"]) as z:
+        arrays = {k: z[k] for k in z.files}
+    return json.loads(proc.stdout.strip().splitlines()[-1]), arrays
+
+
+@pytest.fixture(scope="module")
+def run(sample_dataset, tmp_path_factory):
+    """A finished run whose paraphrases are edited: episode 0 gets a third one, episode 1 a long one (> 16 T5
+    tokens), episode 2 keeps two (so its keys are filled by cycling)."""
+    out = tmp_path_factory.mktemp("octo") / "out"
+    cfg = load_config(None, {"dataset": str(sample_dataset), "output": str(out)})
+    assert Runner(cfg, backend=SchemaAnswers()).run().failed == 0
+    records = read_labels(out / "labels.jsonl")
+    for i, extra in ((0, EXTRA), (1, LONG), (3, EXTRA)):
+        for seg in records[i].segments:
+            seg.paraphrases.append(extra)
+    write_labels(out / "labels.jsonl", records)
+    return cfg, list(read_labels(out / "labels.jsonl").values())
+
+
+@pytest.fixture(scope="module")
+def hook(run):
+    """`tread hooks octo` on a D_H mixture (1:2), through the CLI; plus D_A exported on its own."""
+    cfg, records = run
+    mix = build_mixture(cfg, records, "D_H", "1:2", materialise=False)
+    result = CliRunner().invoke(app, ["hooks", "octo", "--mixture", str(mix.path)])
+    assert result.exit_code == 0, result.output
+    d_a = export_rlds(cfg.output_dir / "D_A", cfg.output_dir / "rlds_d_a", "tread_d_a", "D_A", records,
+                      labels_path=cfg.output_dir / "labels.jsonl")
+    report = json.loads((mix.path / REPORT_FILE).read_text())
+    builders = {d["domain"]: Path(d["builder_dir"]) for d in report["datasets"]} | {"D_A": d_a.builder_dir}
+    back, arrays = read_back(builders, "D_H", mix.path.parent)
+    return mix, result.output, report, back, arrays
+
+
+def _ds_of(cfg, domain: str) -> LeRobotV3Dataset:
+    return LeRobotV3Dataset(cfg.dataset if domain == "D" else cfg.output_dir / domain)
+
+
+@pytest.mark.parametrize("domain", ["D", "D_A", "D_H"])
+def test_every_frame_state_action_and_instruction_equal_the_source(run, hook, domain):
+    cfg, records = run
+    _, _, _, back, arrays = hook
+    dataset, source = _ds_of(cfg, domain), LeRobotV3Dataset(cfg.dataset)
+    episodes = plan_episodes(dataset, domain, records)
+    got = back[domain]["episodes"]
+    assert len(got) == len(dataset.episodes) == len(episodes)
+    assert back[domain]["splits"] == {"train": len(episodes), "val": 1}
+    primary, wrist = dataset.video_keys
+    for e, (plan, ep) in enumerate(zip(episodes, got, strict=True)):
+        n = plan.end_frame - plan.start_frame
+        assert ep["meta"] == {"episode": plan.episode, "source_episode": plan.source_episode,
+                              "start_frame": plan.start_frame, "end_frame": plan.end_frame}
+        # pixels: the exported dataset's own decoded frames, and the source's frames of that range
+        frames = range(plan.start_frame, plan.end_frame)
+        for key, cam in (("image", primary), ("wrist_image", wrist)):
+            assert arrays[f"{domain}/{e}/{key}"].dtype == np.uint8
+            np.testing.assert_array_equal(arrays[f"{domain}/{e}/{key}"], dataset.decode_frames(plan.episode, cam, range(n)))
+            np.testing.assert_array_equal(arrays[f"{domain}/{e}/{key}"], source.decode_frames(plan.source_episode, cam, frames))
+        src = source.read_arrays(plan.source_episode)
+        np.testing.assert_array_equal(arrays[f"{domain}/{e}/state"], src["observation.state"][plan.start_frame:plan.end_frame].astype(np.float32))
+        np.testing.assert_array_equal(arrays[f"{domain}/{e}/action"], src["action"][plan.start_frame:plan.end_frame].astype(np.float32))
+        assert ep["lang"][LANGUAGE_KEY] == [dataset.episode(plan.episode).tasks[0]]
+        assert ep["flags"]["is_first"] == [True] + [False] * (n - 1)
+        assert ep["flags"]["is_last"] == ep["flags"]["is_terminal"] == [False] * (n - 1) + [True]
+        assert ep["reward"] == [0.0] * (n - 1) + [1.0] and ep["discount"] == [1.0] * n
+    assert back[domain]["val_steps"] == episodes[-1].end_frame - episodes[-1].start_frame  # a copy of the last episode
+
+
+def test_paraphrase_keys_hold_every_paraphrase(run, hook):
+    _, records = run
+    _, _, _, back, _ = hook
+    by_episode = {r.episode_index: r for r in records}
+    keys = language_keys(3)
+    assert keys == [LANGUAGE_KEY, "language_instruction_2", "language_instruction_3", UNSAMPLED_KEY]
+    for ep in back["D_H"]["episodes"]:
+        assert sorted(ep["lang"]) == keys
+        seg = by_episode[ep["meta"]["source_episode"]].segments[0]
+        values = [ep["lang"][k][0] for k in keys]
+        assert values[0] == values[-1] == seg.chosen  # the unsampled key repeats language_instruction
+        assert set(values) == {seg.chosen, *seg.paraphrases} - {seg.label}  # every paraphrase (the label was dropped)
+    assert [sorted(ep["lang"]) for ep in back["D_A"]["episodes"]] == [[LANGUAGE_KEY]] * len(back["D_A"]["episodes"])
+    assert [sorted(ep["lang"]) for ep in back["D"]["episodes"]] == [[LANGUAGE_KEY]] * len(back["D"]["episodes"])
+
+
+def test_octo_sampler_reaches_every_paraphrase_and_never_the_copy(run, hook):
+    """Octo's formula over the keys as tf.data hands them over: sorted, the copy last, so it is never drawn and
+    every real paraphrase is."""
+    _, records = run
+    _, _, _, back, _ = hook
+    s = back["sampling"]
+    assert s["builder"] == "ReadOnlyBuilder"  # tfds.builder(name, data_dir) found the export without its code
+    assert s["keys"] == sorted(s["keys"]) and s["keys"][-1] == UNSAMPLED_KEY
+    k = len(s["keys"]) - 1
+    idx = {i for _, i in s["draws"]}
+    assert idx == set(range(k))  # 0..k-1 drawn, never k (the copy)
+    by_episode = {r.episode_index: r for r in records}
+    reachable = {t for r in by_episode.values() for seg in r.segments for t in [seg.chosen, *seg.paraphrases] if t != seg.label}
+    assert {t for t, _ in s["draws"]} == reachable
+
+
+def test_step_values_follow_the_keys():
+    assert step_instructions(["a"]) == ["a"] and language_keys(1) == [LANGUAGE_KEY]
+    assert step_instructions(["a", "b", "c"]) == ["a", "b", "c", "a"]
+    keys = language_keys(12)
+    assert max(keys) == UNSAMPLED_KEY and len(set(keys)) == 13  # also past 9 (_10 sorts before _2)
+
+
+def _load_config(path: Path) -> dict:
+    """Run the written Octo config with stand-ins for ml_collections and octo.utils.spec (not installed here)."""
+    fakes = {
+        "ml_collections": types.SimpleNamespace(ConfigDict=dict),
+        "ml_collections.config_dict": types.SimpleNamespace(FieldReference=lambda value=None, default=None: value if value is not None else default,
+                                                            placeholder=lambda t: None),
+        "octo": types.ModuleType("octo"), "octo.utils": types.ModuleType("octo.utils"),
+        "octo.utils.spec": types.SimpleNamespace(ModuleSpec=types.SimpleNamespace(
+            create=lambda name, *a, **kw: {"module": name.split(":")[0], "name": name.split(":")[1], "args": a, "kwargs": kw})),
+    }
+    saved = {k: sys.modules.get(k) for k in fakes}
+    sys.modules.update(fakes)
+    try:
+        namespace: dict = {}
+        exec(compile(path.read_text(), str(path), "exec"), namespace)  # noqa: S102 - the file this test wrote
+        return namespace["get_config"]()
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                sys.modules.pop(k, None)
+            else:
+                sys.modules[k] = v
+
+
+def test_config_has_the_papers_settings_and_the_mixture(run, hook):
+    mix, _, _, back, _ = hook
+    mixture = json.loads((mix.path / MIXTURE_FILE).read_text())
+    config = _load_config(mix.path / CONFIG_FILE)
+    assert config["pretrained_path"] == "hf://rail-berkeley/octo-small-1.5"
+    assert (config["num_steps"], config["batch_size"]) == (50_000, 256)
+    lr = config["optimizer"]["learning_rate"]
+    assert (lr["name"], lr["peak_value"], lr["warmup_steps"], lr["decay_steps"], lr["init_value"]) == ("cosine", 3e-4, 2000, 50_000, 0.0)
+    inter = config["interleaved_dataset_kwargs"]
+    assert inter["balance_weights"] is False and inter["batch_size"] == 256
+    names = [d["name"] for d in inter["dataset_kwargs_list"]]
+    assert names == ["tread_d", "tread_d_h"]
+    for kw in inter["dataset_kwargs_list"]:
+        assert kw["image_obs_keys"] == {"primary": "image", "wrist": "wrist_image"} and kw["proprio_obs_key"] == "state"
+        assert kw["language_key"] == "language_instruction*" and Path(kw["data_dir"], kw["name"], "1.0.0").is_dir()
+    assert config["update_config"]["model"]["observation_tokenizers"]["proprio"]["kwargs"]["obs_keys"] == ["proprio"]
+    # The ratio Octo realises: make_interleaved_dataset's normalised weights (balance_weights=False), with the
+    # training frames read back (num_transitions of the train split)
+    train_frames = [sum(len(ep["reward"]) for ep in back[d]["episodes"]) for d in ("D", "D_H")]
+    assert train_frames == [d["frames"] for d in mixture["datasets"]]
+    shares = effective_shares(inter["sample_weights"], train_frames)
+    assert shares == pytest.approx([mixture["weights"]["D"], mixture["weights"]["D_H"]])
+    assert shares == pytest.approx([1 / 3, 2 / 3])
+    # per frame: weight / frames is mixture.json's frame_weight; balancing would count the frames twice
+    per_frame = [s / n for s, n in zip(shares, train_frames, strict=True)]
+    assert per_frame == pytest.approx([d["frame_weight"] for d in mixture["datasets"]])
+    if train_frames[0] != train_frames[1]:
+        assert effective_shares(inter["sample_weights"], train_frames, balance_weights=True) != pytest.approx(shares)
+
+
+def test_long_instructions_are_warned_about(run, hook):
+    _, output, report, _, _ = hook
+    over = report["instructions_over_limit"]
+    assert report["token_limit"] == OCTO_MAX_TOKENS and report["token_counter"]
+    assert over and {w["text"] for w in over} == {LONG}
+    w = over[0]
+    assert (w["dataset"], w["source_episode"], w["segment"]) == ("tread_d_h", 1, 0) and w["tokens"] > OCTO_MAX_TOKENS
+    warnings = [ln for ln in output.splitlines() if ln.startswith("warning:")]
+    assert len(warnings) == len(over) and "source episode 1, segment 0" in warnings[0] and LONG in warnings[0]
+
+
+def test_token_counts():
+    assert estimate_t5_tokens("pick up the bowl") == 5  # 4 words + </s>
+    assert estimate_t5_tokens("put the counterclockwise-rotated spatula, 2 cm left.") > 10
+    assert estimate_t5_tokens(LONG) > OCTO_MAX_TOKENS >= estimate_t5_tokens("put the orange block on the yellow plate")
+
+
+def test_a_given_sentencepiece_model_is_used(tmp_path):
+    import sentencepiece
+
+    corpus = [f"pick up the {c} block and put it on the {d} plate" for c in ("red", "blue", "green") for d in ("big", "small")]
+    sentencepiece.SentencePieceTrainer.train(sentence_iterator=iter(corpus * 20), model_prefix=str(tmp_path / "spiece"),
+                                             vocab_size=40, model_type="unigram", hard_vocab_limit=False, minloglevel=2)
+    counter = t5_counter(tmp_path / "spiece.model")
+    sp = sentencepiece.SentencePieceProcessor(model_file=str(tmp_path / "spiece.model"))
+    assert counter.method.startswith("sentencepiece:") and counter.count("pick up the red block") == len(sp.encode("pick up the red block")) + 1
+    with pytest.raises(OctoHookError, match="T5 tokenizer not found"):
+        t5_counter(tmp_path / "nope.model")
+
+
+# ------------------------------------------------------------------ bad input: one line, nothing written
+
+
+def test_stale_labels_are_named(run):
+    cfg, records = run
+    changed = [r.model_copy(deep=True) for r in records]
+    changed[2].segments[0].chosen = "something else entirely"
+    with pytest.raises(RldsError, match=r"episode 2: fields 'length'/'tasks'.*episode 2 segment 0.*stale"):
+        plan_episodes(_ds_of(cfg, "D_H"), "D_H", changed)
+    with pytest.raises(RldsError, match="needs the run's labels.jsonl"):
+        plan_episodes(_ds_of(cfg, "D_H"), "D_H", None)
+
+
+def test_bad_camera_or_name_writes_nothing(run, tmp_path):
+    cfg, _ = run
+    with pytest.raises(RldsError, match=r"info.json: field 'features': no camera 'nope'"):
+        export_rlds(cfg.dataset, tmp_path / "rlds", "tread_d", primary="nope")
+    with pytest.raises(RldsError, match="lower-case identifier"):
+        export_rlds(cfg.dataset, tmp_path / "rlds", "Tread-D")
+    assert not (tmp_path / "rlds").exists() or not any((tmp_path / "rlds").iterdir())
+
+
+def test_undecodable_video_fails_in_the_child_and_keeps_the_old_export(run, tmp_path):
+    import shutil
+
+    cfg, _ = run
+    broken = tmp_path / "D"
+    shutil.copytree(cfg.dataset, broken)
+    ds = LeRobotV3Dataset(broken)
+    video = ds.video_file(ds.episodes[-1].index, ds.video_keys[1])
+    video.write_bytes(video.read_bytes()[:2000])
+    old = tmp_path / "rlds" / "tread_d"
+    old.mkdir(parents=True)
+    (old / "marker").write_text("old")
+    with pytest.raises(RldsError) as e:
+        export_rlds(broken, tmp_path / "rlds", "tread_d")
+    message = str(e.value)
+    assert "\n" not in message and str(video) in message and "episode" in message
+    assert sorted(p.name for p in (tmp_path / "rlds").iterdir()) == ["tread_d"] and (old / "marker").read_text() == "old"
+
+
+def test_cli_bad_mixture_is_one_line(tmp_path):
+    result = CliRunner().invoke(app, ["hooks", "octo", "--mixture", str(tmp_path)])
+    assert result.exit_code == 2
+    errors = [ln for ln in result.output.splitlines() if ln.startswith("error:")]
+    assert len(errors) == 1 and MIXTURE_FILE in errors[0] and "Traceback" not in result.output
+
+
+def test_tensorflow_never_loaded_in_this_process(hook):
+    assert not {"tensorflow", "tensorflow_datasets"} & set(sys.modules)  # see the module doc

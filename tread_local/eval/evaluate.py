@@ -1,0 +1,202 @@
+"""A run's labels against ground truth, beside the baselines, per episode and overall: the
+eval.json record that `tread eval` prints and writes.
+
+Episodes evaluated: those done in labels.jsonl that the ground truth has. Methods (segmentations
+of each such episode), all scored with eval/metrics.py:
+- vlm: the labels' segments as stored (after stage-2 repair, and refinement if the run had it);
+- vlm_refined: those with kinematic refinement applied now (window refine.window_s);
+- uniform@pred / kinematic@pred: as many parts as the VLM's segments;
+- uniform@true / kinematic@true: as many parts as the ground truth (an oracle count).
+Overall numbers pool the episodes: boundary error is the mean over every paired boundary (each
+boundary weighs the same), F1 is computed from the summed matches (micro), IoU is the mean of the
+episodes' mean IoU. Plan count accuracy compares the stage-1 plan (after merging repeats) with the
+true number of segments. Repair shares count every answer in labels.jsonl, and paraphrase metrics every
+done episode's paraphrases, ground truth or not.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import asdict
+
+import numpy as np
+
+from tread_local.eval import baselines
+from tread_local.eval.ground_truth import Truth
+from tread_local.eval.metrics import (
+    TOLERANCES_S,
+    BoundaryMatch,
+    boundary_error,
+    boundary_match,
+    mean_iou,
+)
+from tread_local.eval.paraphrase import NEAR_DUPLICATE_COSINE, Encoder, score_segment
+from tread_local.labels import STAGES, EpisodeLabels
+from tread_local.repair import min_frames as min_frames_of
+
+METHODS = ("vlm", "vlm_refined", "uniform@pred", "uniform@true", "kinematic@pred", "kinematic@true")
+REFINE_RULE = "kinematic_snap"  # a refinement, not a repair of a bad answer: not counted in repair shares
+
+
+def _episode_methods(rec: EpisodeLabels, truth: list[tuple[int, int]], arrays: dict[str, np.ndarray], *, window_s: float, min_frames: int) -> tuple[dict[str, list[tuple[int, int]]], int]:
+    assert rec.segments
+    vlm = [(s.start_frame, s.end_frame) for s in rec.segments]
+    refined, moved = baselines.refined(vlm, arrays, fps=rec.fps, length=rec.length, window_s=window_s, min_frames=min_frames)
+    kin = {"fps": rec.fps, "length": rec.length, "min_frames": min_frames}
+    return {
+        "vlm": vlm,
+        "vlm_refined": refined,
+        "uniform@pred": baselines.uniform(rec.length, len(vlm)),
+        "uniform@true": baselines.uniform(rec.length, len(truth)),
+        "kinematic@pred": baselines.kinematic(arrays, parts=len(vlm), **kin),
+        "kinematic@true": baselines.kinematic(arrays, parts=len(truth), **kin),
+    }, moved
+
+
+def _scores(pred: list[tuple[int, int]], truth: list[tuple[int, int]], fps: float) -> dict:
+    err = boundary_error(pred, truth, fps)
+    matches = {f"{tau:g}": boundary_match(pred, truth, fps, tau) for tau in TOLERANCES_S}
+    return {
+        "parts": len(pred),
+        "boundary_pairs": err.pairs,
+        "boundary_error_frames": err.frames,
+        "boundary_error_s": err.seconds,
+        "f1": {tau: m.f1 for tau, m in matches.items()},
+        "matches": {tau: asdict(m) for tau, m in matches.items()},
+        "iou": mean_iou(pred, truth),
+        "ranges": [list(r) for r in pred],
+    }
+
+
+def _pool(per_episode: list[dict]) -> dict:
+    pairs = sum(e["boundary_pairs"] for e in per_episode)
+    frames = sum(e["boundary_error_frames"] * e["boundary_pairs"] for e in per_episode if e["boundary_pairs"])
+    seconds = sum(e["boundary_error_s"] * e["boundary_pairs"] for e in per_episode if e["boundary_pairs"])
+    f1 = {}
+    for tau in (f"{t:g}" for t in TOLERANCES_S):
+        total = sum((BoundaryMatch(**e["matches"][tau]) for e in per_episode), BoundaryMatch(0, 0, 0))
+        f1[tau] = total.f1
+    return {
+        "episodes": len(per_episode),
+        "mean_parts": float(np.mean([e["parts"] for e in per_episode])) if per_episode else None,
+        "boundary_pairs": pairs,
+        "boundary_error_frames": frames / pairs if pairs else None,
+        "boundary_error_s": seconds / pairs if pairs else None,
+        "f1": f1,
+        "iou": float(np.mean([e["iou"] for e in per_episode])) if per_episode else None,
+    }
+
+
+def repair_counts(records: Sequence[EpisodeLabels]) -> dict[str, dict]:
+    """Per stage: answers kept (decompose, segment: one per episode; diversify: one per segment),
+    how many had a repair recorded, how many came from an episode asked again (its first answer
+    rejected), and the share needing either."""
+    out = {}
+    for stage in STAGES:
+        answers = repaired = retried = either = 0
+        for rec in records:
+            if not rec.finished(stage):
+                continue
+            units = len(rec.segments or []) if stage == "diversify" else 1
+            fixed = {r.subtask for r in rec.repairs if r.stage == stage and r.rule != REFINE_RULE}
+            n_fixed = len(fixed & set(range(units))) if stage == "diversify" else int(bool(fixed))
+            again = stage in rec.retried
+            answers += units
+            repaired += n_fixed
+            retried += units if again else 0
+            either += units if again else n_fixed
+        out[stage] = {"answers": answers, "repaired": repaired, "retried": retried, "share": either / answers if answers else None}
+    return out
+
+
+def _paraphrases(rec: EpisodeLabels, encode: Encoder) -> list[dict]:
+    return [asdict(score_segment(s.label, s.paraphrases, encode)) for s in rec.segments or [] if s.paraphrases]
+
+
+def _paraphrase_summary(scores: list[dict]) -> dict:
+    def mean(key: str) -> float | None:
+        vals = [s[key] for s in scores if s[key] is not None]
+        return float(np.mean(vals)) if vals else None
+
+    n = sum(s["paraphrases"] for s in scores)
+    pairs = sum(s["paraphrases"] * (s["paraphrases"] - 1) // 2 for s in scores)
+    return {
+        "segments": len(scores),
+        "paraphrases": n,
+        "fidelity": mean("fidelity"),
+        "diversity": mean("diversity"),
+        "distinct_1": mean("distinct_1"),
+        "distinct_2": mean("distinct_2"),
+        "near_duplicate_pairs": sum(len(s["near_duplicates"]) for s in scores),
+        "near_duplicate_share": sum(len(s["near_duplicates"]) for s in scores) / pairs if pairs else None,
+        "lost_action_share": sum(len(s["lost_action"]) for s in scores) / n if n else None,
+        "lost_object_share": sum(len(s["lost_object"]) for s in scores) / n if n else None,
+    }
+
+
+def evaluate(
+    records: dict[int, EpisodeLabels],
+    truth: Truth,
+    arrays_of: Callable[[int], dict[str, np.ndarray]],
+    *,
+    min_segment_s: float,
+    window_s: float,
+    encode: Encoder | None,
+) -> dict:
+    """The eval record; `encode` None skips the paraphrase metrics."""
+    done = [r for i, r in sorted(records.items()) if r.status == "done" and r.segments]
+    evaluated = [r for r in done if r.episode_index in truth.episodes]
+    paraphrases = {r.episode_index: _paraphrases(r, encode) for r in done} if encode else {}
+    per_episode = []
+    moved = boundaries = 0
+    for rec in evaluated:
+        gt = truth.episodes[rec.episode_index]
+        shortest = min_frames_of(min_segment_s, rec.fps)
+        methods, n_moved = _episode_methods(rec, gt.ranges, arrays_of(rec.episode_index), window_s=window_s, min_frames=shortest)
+        moved, boundaries = moved + n_moved, boundaries + len(rec.segments) - 1
+        per_episode.append({
+            "episode_index": rec.episode_index,
+            "fps": rec.fps,
+            "length": rec.length,
+            "true_parts": len(gt.segments),
+            "plan_parts": len(rec.plan or []),
+            "true_ranges": [list(r) for r in gt.ranges],
+            "methods": {name: _scores(ranges, gt.ranges, rec.fps) for name, ranges in methods.items()},
+            "repairs": repair_counts([rec]),
+            "paraphrases": paraphrases.get(rec.episode_index),
+        })
+    count_ok = [e["plan_parts"] == e["true_parts"] for e in per_episode]
+    vlm, refined = (_pool([e["methods"][m] for e in per_episode]) for m in ("vlm", "vlm_refined"))
+    before, after = vlm["boundary_error_frames"], refined["boundary_error_frames"]
+    return {
+        "ground_truth": str(truth.path),
+        "settings": {
+            "tolerances_s": list(TOLERANCES_S),
+            "refine_window_s": window_s,
+            "min_segment_s": min_segment_s,
+            "near_duplicate_cosine": NEAR_DUPLICATE_COSINE,
+        },
+        "episodes": {
+            "labelled": len(records),
+            "done": len(done),
+            "evaluated": len(evaluated),
+            "done_without_truth": [r.episode_index for r in done if r.episode_index not in truth.episodes],
+            "truth_not_done": sorted(set(truth.episodes) - {r.episode_index for r in done}),
+        },
+        "methods": {m: _pool([e["methods"][m] for e in per_episode]) for m in METHODS},
+        "refinement": {
+            "window_s": window_s,
+            "boundaries": boundaries,
+            "moved": moved,
+            "labels_already_refined": sum(r.rule == REFINE_RULE for rec in evaluated for r in rec.repairs),
+            "boundary_error_frames": {"unrefined": before, "refined": after, "change": after - before if before is not None and after is not None else None},
+        },
+        "plan": {
+            "episodes": len(per_episode),
+            "count_accuracy": sum(count_ok) / len(count_ok) if count_ok else None,
+            "mean_abs_count_error": float(np.mean([abs(e["plan_parts"] - e["true_parts"]) for e in per_episode])) if per_episode else None,
+        },
+        "repairs": repair_counts(list(records.values())),
+        "paraphrases": _paraphrase_summary([s for scores in paraphrases.values() for s in scores]) if encode else None,
+        "per_episode": per_episode,
+    }

@@ -1,0 +1,302 @@
+"""Octo fine-tuning hook: `tread hooks octo --mixture MIXDIR`.
+
+Writes, next to the mixture (``MIXDIR`` holds mixture.json from ``tread mix``):
+
+* ``MIXDIR/rlds/tread_d/1.0.0`` and ``MIXDIR/rlds/tread_d_a/1.0.0`` (or ``tread_d_h``): the RLDS exports
+  of D and the mixture's variant (tread_local/export/rlds.py), replaced as a whole, atomically;
+* ``MIXDIR/octo_finetune_config.py``: an Octo config file in the style of octo's
+  ``scripts/configs/finetune_config.py`` whose ``interleaved_dataset_kwargs`` go to
+  ``make_interleaved_dataset(dataset_kwargs_list, sample_weights=mixture.json's weights,
+  balance_weights=False)`` (the weights already are frame shares; balancing would multiply them by
+  the datasets' sizes again, see mix.py), with the paper's settings: Octo-Small 1.5
+  (``hf://rail-berkeley/octo-small-1.5``), 50k steps, batch 256, linear warm-up (2000 steps) then
+  cosine decay from a peak lr of 3e-4, primary + wrist images, proprio (a new LowdimObsTokenizer,
+  as octo's examples/02_finetune_new_observation_action.py adds one), ``language_key`` glob
+  ``language_instruction*`` (so D_H's paraphrases are sampled);
+* ``MIXDIR/octo_report.json``: what was written, and every instruction longer than Octo's text limit.
+
+Octo's text limit. Octo encodes instructions with the t5-base tokenizer at ``max_length=16``
+(``truncation=True``; the count includes T5's end-of-sequence token), so a longer instruction is cut.
+No PyPI package ships t5-base's ``spiece.model`` (checked: ``t5``, ``flan-t5-hf`` and the t5-small
+fine-tuning wrappers carry none) and the hubs are out of reach here, so the counts come from, in order:
+a tokenizer given with ``--t5-tokenizer`` (a ``spiece.model``, a ``tokenizer.json`` or a saved
+tokenizer folder), a t5-base already in the Hugging Face cache (``local_files_only``), else a
+deliberately high estimate (``estimate_t5_tokens``) that warns rather than misses.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import shutil
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from tread_local.export.mix import MIXTURE_FILE
+from tread_local.export.render import render
+from tread_local.export.rlds import (
+    LANGUAGE_GLOB,
+    RldsError,
+    RldsResult,
+    build_rlds,
+    language_keys,
+    prepare_rlds,
+)
+from tread_local.labels import EpisodeLabels, dump_json, read_labels, write_atomic
+
+OCTO_MAX_TOKENS = 16  # octo's text_processor: HFTokenizer("t5-base", max_length=16, truncation=True)
+OCTO_PRETRAINED = "hf://rail-berkeley/octo-small-1.5"
+CONFIG_FILE = "octo_finetune_config.py"
+REPORT_FILE = "octo_report.json"
+RLDS_DIR = "rlds"
+
+
+class OctoHookError(ValueError):
+    """Bad `tread hooks octo` input (no mixture, missing datasets or labels, bad settings); one line."""
+
+
+@dataclass(frozen=True)
+class OctoSettings:
+    steps: int = 50_000
+    batch_size: int = 256
+    lr: float = 3e-4  # peak of the cosine schedule
+    warmup_steps: int = 2_000  # linear from 0
+    pretrained: str = OCTO_PRETRAINED
+    action_horizon: int = 4  # octo's finetune_config
+    window_size: int = 1
+
+
+# --------------------------------------------------------------------------------------------
+# T5 token counts
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TokenCounter:
+    method: str  # "sentencepiece:<file>", "tokenizers:<file>", "transformers:<name or folder>" or "estimate"
+    count: Callable[[str], int]  # tokens with the end-of-sequence token, as octo's tokenizer call counts them
+
+
+_PIECE = re.compile(r"[A-Za-z]+|[0-9]|[^\sA-Za-z0-9]")
+
+
+def estimate_t5_tokens(text: str) -> int:
+    """A high estimate of t5-base tokens (with </s>): a letter run of n letters counts 1 + (n - 1) // 6
+    (t5's 32k English pieces hold most words of up to 6-8 letters whole), each digit and each other
+    non-space character 1 (ASCII punctuation is usually its own piece), plus 1 for </s>."""
+    return 1 + sum(1 + (len(p) - 1) // 6 if p[0].isalpha() and p.isascii() else 1 for p in _PIECE.findall(text))
+
+
+def t5_counter(tokenizer: str | Path | None = None) -> TokenCounter:
+    """The best T5 token counter available offline; see the module doc for the order tried."""
+    if tokenizer is not None:
+        path = Path(tokenizer)
+        if not path.exists():
+            raise OctoHookError(f"{path}: T5 tokenizer not found (give a spiece.model, a tokenizer.json or a tokenizer folder)")
+        if path.is_file() and path.suffix == ".model":
+            import sentencepiece
+
+            sp = sentencepiece.SentencePieceProcessor(model_file=str(path))
+            return TokenCounter(f"sentencepiece:{path}", lambda t: len(sp.encode(t)) + 1)  # + </s>, as T5Tokenizer adds
+        if path.is_file() and path.suffix == ".json":
+            from tokenizers import Tokenizer
+
+            tok = Tokenizer.from_file(str(path))  # t5's tokenizer.json appends </s> in its post-processor
+            return TokenCounter(f"tokenizers:{path}", lambda t: len(tok.encode(t).ids))
+        return _transformers_counter(str(path))
+    try:
+        return _transformers_counter("t5-base")
+    except OctoHookError:
+        return TokenCounter("estimate", estimate_t5_tokens)
+
+
+def _transformers_counter(name: str) -> TokenCounter:
+    try:
+        from transformers import AutoTokenizer
+
+        tok = AutoTokenizer.from_pretrained(name, local_files_only=True)
+    except Exception as e:  # noqa: BLE001 - OSError, hub errors, missing sentencepiece...: all mean "not available offline"
+        raise OctoHookError(f"{name}: cannot load a T5 tokenizer offline ({' '.join(str(e).split())[:200]})") from None
+    return TokenCounter(f"transformers:{name}", lambda t: len(tok(t)["input_ids"]))
+
+
+# --------------------------------------------------------------------------------------------
+# The hook
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class OctoHookResult:
+    mixdir: Path
+    config_file: Path
+    report_file: Path
+    report: dict[str, object]
+
+    @property
+    def too_long(self) -> list[dict[str, object]]:
+        return self.report["instructions_over_limit"]  # type: ignore[return-value]
+
+
+def _read_mixture(mixdir: Path) -> dict:
+    path = mixdir / MIXTURE_FILE
+    if not path.is_file():
+        raise OctoHookError(f"{path}: no mixture file (give the folder `tread mix` wrote, e.g. <output>/mix_D_H_1-2)")
+    try:
+        mixture = json.loads(path.read_text())
+        variant = mixture["variant"]
+        datasets = {d["name"]: d for d in mixture["datasets"]}
+        weights = {k: float(mixture["weights"][k]) for k in ("D", variant)}
+        for k in ("D", variant):
+            datasets[k]["path"], datasets[k]["frames"]
+    except (ValueError, KeyError, TypeError) as e:
+        raise OctoHookError(f"{path}: not a tread mixture file (field {e})") from None
+    if not all(w > 0 for w in weights.values()):
+        raise OctoHookError(f"{path}: field 'weights': must be > 0 ({weights})")
+    return mixture
+
+
+def _d_episodes(mixture: dict) -> set[int] | None:
+    """D's episodes when the mixture names them (materialised: `episodes_of`), else None (all)."""
+    m = mixture.get("materialised")
+    if not m:
+        return None
+    return {int(src) for domain, src, _, _ in m["episodes_of"] if domain == "D"}
+
+
+def _too_long(counter: TokenCounter, name: str, episodes: Sequence, keys: Sequence[str]) -> list[dict[str, object]]:
+    found, seen = [], {}
+    for e in episodes:
+        for key, text in zip(keys, e.instructions, strict=False):
+            n = seen.setdefault(text, counter.count(text))
+            if n > OCTO_MAX_TOKENS:
+                found.append({"dataset": name, "episode": e.episode, "source_episode": e.source_episode, "segment": e.segment,
+                              "frames": [e.start_frame, e.end_frame], "key": key, "text": text, "tokens": n})
+    return found
+
+
+def write_octo_hook(
+    mixdir: str | Path,
+    settings: OctoSettings = OctoSettings(),
+    *,
+    tokenizer: str | Path | None = None,
+    image_format: str = "png",
+    primary: str | None = None,
+    wrist: str | None = None,
+) -> OctoHookResult:
+    """Write the RLDS exports, the Octo config and the report for the mixture at `mixdir` (see the module doc)."""
+    mixdir = Path(mixdir).absolute()
+    if settings.steps < 1 or settings.batch_size < 1 or settings.warmup_steps < 0 or not settings.lr > 0:
+        raise OctoHookError(f"Octo settings: need steps >= 1, batch_size >= 1, warmup_steps >= 0, lr > 0 (got {settings})")
+    mixture = _read_mixture(mixdir)
+    variant = mixture["variant"]
+    entries = {d["name"]: d for d in mixture["datasets"]}
+    labels_path = Path(entries[variant]["path"]).parent / "labels.jsonl"
+    if not labels_path.is_file():
+        raise OctoHookError(f"{labels_path}: the run's labels (paraphrases for {variant}) are missing")
+    records: list[EpisodeLabels] = list(read_labels(labels_path).values())
+    only = _d_episodes(mixture)
+    counter = t5_counter(tokenizer)
+
+    # Everything that can be checked without TensorFlow, before anything is written.
+    jobs, too_long = {}, []
+    for k in ("D", variant):
+        root = Path(entries[k]["path"])
+        if not (root / "meta" / "info.json").is_file():
+            hint = "run `tread export`" if k != "D" else "the source dataset moved?"
+            raise OctoHookError(f"{root}: {k} is not a LeRobot v3.0 dataset ({hint})")
+        name = f"tread_{k.lower()}"
+        try:
+            jobs[k] = prepare_rlds(root, name, k, records, labels_path=labels_path, primary=primary, wrist=wrist,
+                                   image_format=image_format, only=only if k == "D" else None)
+        except ValueError as e:  # RldsError, DatasetError, EpisodeError: already one line
+            raise OctoHookError(str(e)) from None
+        episodes = jobs[k].episodes
+        frames = sum(e.end_frame - e.start_frame for e in episodes)
+        if frames != int(entries[k]["frames"]):
+            raise OctoHookError(f"{mixdir / MIXTURE_FILE}: field 'datasets[{k}].frames' = {entries[k]['frames']}, but {root} "
+                                f"has {frames} frames in the episodes it mixes (rerun `tread mix` after `tread export`)")
+        too_long += _too_long(counter, name, episodes, language_keys(len(episodes[0].instructions)))
+
+    t0 = time.monotonic()
+    with tempfile.TemporaryDirectory(prefix=".rlds.tmp-", dir=mixdir) as stage:
+        try:
+            built = build_rlds(list(jobs.values()), stage)
+        except RldsError as e:
+            raise OctoHookError(str(e)) from None
+        target = mixdir / RLDS_DIR
+        old = None
+        if target.exists():
+            old = Path(tempfile.mkdtemp(prefix=".rlds.old-", dir=mixdir))
+            target.rename(old / RLDS_DIR)
+        Path(stage).rename(target)
+        Path(stage).mkdir()  # for TemporaryDirectory's clean-up
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    seconds = time.monotonic() - t0
+    results = {k: RldsResult(**{**r.__dict__, "data_dir": target}) for k, r in zip(jobs, built, strict=True)}
+
+    weights = [float(mixture["weights"][k]) for k in ("D", variant)]
+    kwargs_list = [_dataset_kwargs(results[k], target) for k in ("D", variant)]
+    config_file = mixdir / CONFIG_FILE
+    write_atomic(config_file, config_source(mixdir, mixture, kwargs_list, weights, settings))
+    report: dict[str, object] = {
+        "format": "tread-octo-hook/1",
+        "mixture": str(mixdir / MIXTURE_FILE),
+        "config": str(config_file),
+        "data_dir": str(target),
+        "datasets": [{"domain": k, **results[k].to_dict(), "weight": float(mixture["weights"][k])} for k in ("D", variant)],
+        "sample_weights": weights,
+        "balance_weights": False,
+        "export_seconds": round(seconds, 2),
+        "token_limit": OCTO_MAX_TOKENS,
+        "token_counter": counter.method,
+        "instructions_over_limit": too_long,
+    }
+    report_file = mixdir / REPORT_FILE
+    dump_json(report_file, report)
+    return OctoHookResult(mixdir, config_file, report_file, json.loads(json.dumps(report, default=str)))
+
+
+def _dataset_kwargs(result: RldsResult, data_dir: Path) -> dict[str, object]:
+    return {
+        "name": result.name,
+        "data_dir": str(data_dir),
+        "image_obs_keys": {"primary": "image", "wrist": "wrist_image" if _has_wrist(result) else None},
+        "proprio_obs_key": "state",
+        "language_key": LANGUAGE_GLOB,
+        "action_proprio_normalization_type": "normal",
+    }
+
+
+def _has_wrist(result: RldsResult) -> bool:
+    features = json.loads((result.builder_dir / "features.json").read_text())
+    return "wrist_image" in json.dumps(features)
+
+
+def run_instructions(mixdir: Path) -> str:
+    """How to run Octo on the config (templates/octo_run_instructions.txt.j2), without a final newline (print adds it)."""
+    text = render("octo_run_instructions.txt.j2", config=Path(mixdir) / CONFIG_FILE, save_dir=Path(mixdir) / "octo_runs")
+    return text.removesuffix("\n")
+
+
+def config_source(mixdir: Path, mixture: dict, kwargs_list: list[dict], weights: list[float], s: OctoSettings) -> str:
+    """The text of octo_finetune_config.py (templates/octo_finetune_config.py.j2: values are Python literals; the
+    structure follows octo's finetune_config)."""
+    text = render(
+        "octo_finetune_config.py.j2", mixdir=mixdir, variant=mixture["variant"], ratio=mixture["ratio"],
+        run_instructions=run_instructions(mixdir), data_dir=str(mixdir / RLDS_DIR), kwargs_list=kwargs_list,
+        weights=weights, s=s,
+    )
+    compile(text, str(mixdir / CONFIG_FILE), "exec")  # a syntax error here is a bug of this writer
+    return text
+
+
+def effective_shares(sample_weights: Sequence[float], num_transitions: Sequence[int], balance_weights: bool = False) -> list[float]:
+    """Octo's per-dataset frame-sampling probabilities (make_interleaved_dataset's normalisation)."""
+    w = [x * n for x, n in zip(sample_weights, num_transitions, strict=True)] if balance_weights else list(sample_weights)
+    total = math.fsum(w)
+    return [x / total for x in w]

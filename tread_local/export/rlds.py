@@ -1,0 +1,382 @@
+"""LeRobot v3.0 datasets (D, D_A, D_H) as RLDS datasets in TFDS format, for Octo and other RLDS loaders.
+
+One RLDS episode per LeRobot episode, in the same order. Each step holds::
+
+    observation/image        primary camera (uint8 HxWx3, PNG: lossless, so equal to the decoded mp4 frame)
+    observation/wrist_image  second camera, when the dataset has one
+    observation/state        float32 (the LeRobot ``observation.state``)
+    action                   float32 (the LeRobot ``action``)
+    language_instruction     the episode's task: D's instruction, D_A's sub-task label, D_H's chosen paraphrase
+    language_instruction_2.. (D_H only) the segment's other paraphrases from labels.jsonl
+    language_instruction_zz_unsampled  (D_H only) a copy of language_instruction, see below
+    is_first, is_last, is_terminal (True on the last step), reward (1.0 on the last step, else 0.0), discount (1.0)
+
+and ``episode_metadata`` holds ``source_episode`` (the episode of D, in labels.jsonl's numbering, that the
+frames come from), ``start_frame``/``end_frame`` (the frame range in it, end exclusive) and ``episode``
+(the episode's index in the exported LeRobot dataset). Key names follow openvla's LIBERO RLDS
+(``image``, ``wrist_image``, ``state``), so its Octo/openvla configs map onto them unchanged.
+
+Paraphrases and Octo's sampler. Octo's ``make_dataset_from_rlds(language_key="language_instruction*")``
+picks one key per trajectory with ``sample_match_keys_uniform``: the matching keys (tf.data hands the
+step dict over with its keys sorted), then ``tf.random.uniform((), 0, len(keys) - 1, tf.int32)``, whose
+upper end is exclusive, so the **last** matching key is never picked. The extra key
+``language_instruction_zz_unsampled`` sorts after every ``language_instruction_<n>`` and repeats
+``language_instruction``; Octo then draws uniformly among the k real paraphrases. A segment with fewer
+distinct paraphrases than the dataset's most fills its keys by cycling its own (so some weigh more);
+``RldsResult.padded`` counts them.
+
+Splits. ``train`` holds every episode. ``val`` holds a copy of the last episode: without a ``val``
+split Octo trains on ``train[:95%]`` only, which would drop episodes and shift the mixture's ratio.
+Octo's dataset statistics (``split="all"``) therefore count that copy too (``num_transitions`` =
+frames + the last episode's); the mixture's weights do not use them (``balance_weights=False``).
+
+TensorFlow runs in a child process (``python -m tread_local.export.rlds``): TensorFlow and triton
+(vLLM's) both carry LLVM, and importing TensorFlow before triton in one process aborts it. Everything
+that can be checked without TensorFlow (dataset, cameras, features, labels) is checked here first;
+the dataset is built in a temporary folder next to the target and renamed into place, so a failure
+leaves the target as it was.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from collections.abc import Collection, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from tread_local.formats.lerobot_v3 import LeRobotV3Dataset
+from tread_local.labels import EpisodeLabels
+
+LANGUAGE_KEY = "language_instruction"
+UNSAMPLED_KEY = "language_instruction_zz_unsampled"  # sorts last among language_instruction*; see the module doc
+LANGUAGE_GLOB = "language_instruction*"
+VERSION = "1.0.0"
+STATE_KEY = "observation.state"
+ACTION_KEY = "action"
+IMAGE_FORMATS = ("png", "jpeg")
+
+
+class RldsError(ValueError):
+    """Bad export input (dataset, camera, feature, labels that do not match the dataset); one line."""
+
+
+@dataclass(frozen=True)
+class RldsEpisode:
+    episode: int  # episode_index in the LeRobot dataset exported
+    source_episode: int  # the episode of D it comes from (labels.jsonl numbering)
+    start_frame: int  # in the source episode, inclusive
+    end_frame: int  # exclusive
+    instructions: tuple[str, ...]  # [0] is language_instruction, then language_instruction_2, ...
+    segment: int | None = None  # the segment's position in its labels.jsonl record (D_A / D_H)
+
+
+@dataclass(frozen=True)
+class RldsResult:
+    name: str  # the TFDS name (Octo's dataset_kwargs["name"])
+    data_dir: Path  # Octo's dataset_kwargs["data_dir"]; the builder folder is data_dir/name/VERSION
+    episodes: int
+    steps: int  # train split = the LeRobot dataset's frames
+    val_steps: int
+    language_keys: tuple[str, ...]
+    padded: int  # D_H segments whose keys were filled by cycling their paraphrases
+    bytes: int
+    seconds: float
+
+    @property
+    def builder_dir(self) -> Path:
+        return self.data_dir / self.name / VERSION
+
+    def to_dict(self) -> dict[str, object]:
+        return {**asdict(self), "data_dir": str(self.data_dir), "builder_dir": str(self.builder_dir)}
+
+
+def language_keys(k: int) -> list[str]:
+    """Step keys for k instructions: language_instruction, _2 .. _k, and the unsampled copy when k > 1."""
+    keys = [LANGUAGE_KEY] + [f"{LANGUAGE_KEY}_{i}" for i in range(2, k + 1)]
+    return keys + [UNSAMPLED_KEY] if k > 1 else keys
+
+
+def step_instructions(instructions: Sequence[str]) -> list[str]:
+    """The values of `language_keys(len(instructions))` for one episode."""
+    return list(instructions) + ([instructions[0]] if len(instructions) > 1 else [])
+
+
+def plan_episodes(dataset: LeRobotV3Dataset, variant: str, records: Sequence[EpisodeLabels] | None = None,
+                  labels_path: Path | None = None, only: Collection[int] | None = None) -> list[RldsEpisode]:
+    """One RldsEpisode per episode of `dataset` (of D: those in `only`, when given); for D_A / D_H the
+    episodes must be labels.jsonl's finished segments, in order."""
+    root = dataset.root
+    if variant == "D":
+        out = []
+        for meta in dataset.episodes:
+            if only is not None and meta.index not in only:
+                continue
+            if not meta.tasks or not meta.tasks[0].strip():
+                raise RldsError(f"{root}: episode {meta.index}: field 'tasks': no instruction")
+            out.append(RldsEpisode(meta.index, meta.index, 0, meta.length, (meta.tasks[0],)))
+        if not out:
+            raise RldsError(f"{root}: none of episodes {sorted(only or [])[:5]} is in the dataset")
+        return out
+    if variant not in ("D_A", "D_H"):
+        raise RldsError(f"{root}: variant {variant!r}: not one of D, D_A, D_H")
+    where = labels_path or "labels.jsonl"
+    if records is None:
+        raise RldsError(f"{root}: {variant} needs the run's labels.jsonl (its segments and paraphrases)")
+    segments = []
+    for rec in sorted(records, key=lambda r: r.episode_index):
+        if rec.status == "done":
+            segments += [(rec.episode_index, s, seg) for s, seg in enumerate(rec.segments or [])]
+    if len(segments) != len(dataset.episodes):
+        raise RldsError(f"{root}: {len(dataset.episodes)} episodes, but {where} has {len(segments)} finished segments "
+                        f"(is {variant} stale? run `tread export`)")
+    out = []
+    for meta, (source, s, seg) in zip(dataset.episodes, segments, strict=True):
+        task = seg.label if variant == "D_A" else seg.chosen
+        place = f"{where}: episode {source} segment {s}"
+        if not task or not task.strip():
+            raise RldsError(f"{place}: field '{'label' if variant == 'D_A' else 'chosen'}': empty")
+        if meta.length != seg.end_frame - seg.start_frame or not meta.tasks or meta.tasks[0] != task:
+            raise RldsError(f"{root}: episode {meta.index}: fields 'length'/'tasks' ({meta.length} frames, "
+                            f"{(meta.tasks or ('',))[0]!r}) do not match {place} (frames {seg.start_frame}..{seg.end_frame}, "
+                            f"{task!r}); is {variant} stale? run `tread export`")
+        texts = (task,)
+        if variant == "D_H":
+            others = [p for p in dict.fromkeys(seg.paraphrases) if p.strip() and p != task]
+            texts = (task, *others)
+        out.append(RldsEpisode(meta.index, source, seg.start_frame, seg.end_frame, texts, s))
+    if variant == "D_H":
+        k = max(len(e.instructions) for e in out)
+        out = [e if len(e.instructions) == k else _cycled(e, k) for e in out]
+    return out
+
+
+def _cycled(e: RldsEpisode, k: int) -> RldsEpisode:
+    texts = [e.instructions[i % len(e.instructions)] for i in range(k)]
+    return RldsEpisode(e.episode, e.source_episode, e.start_frame, e.end_frame, tuple(texts), e.segment)
+
+
+def cameras(dataset: LeRobotV3Dataset, primary: str | None = None, wrist: str | None = None) -> tuple[str, str | None]:
+    """(primary, wrist) video keys: the given ones, else the dataset's first and second camera."""
+    keys = dataset.video_keys
+    if not keys:
+        raise RldsError(f"{dataset.root / 'meta/info.json'}: field 'features': no video feature (RLDS needs a primary image)")
+    primary = primary or keys[0]
+    if wrist is None and len(keys) > 1:
+        wrist = next(k for k in keys if k != primary)
+    for key in (primary, wrist):
+        if key is not None and key not in keys:
+            raise RldsError(f"{dataset.root / 'meta/info.json'}: field 'features': no camera {key!r} (video keys: {', '.join(keys)})")
+    return primary, wrist
+
+
+@dataclass(frozen=True)
+class RldsJob:
+    """One checked dataset to export (`prepare_rlds`); `build_rlds` writes several in one child process."""
+
+    name: str
+    spec: dict = field(repr=False)  # what the child reads: root, cameras, keys, episodes
+    episodes: tuple[RldsEpisode, ...] = field(repr=False)
+
+
+def prepare_rlds(
+    dataset_root: str | Path,
+    name: str,
+    variant: str = "D",
+    records: Sequence[EpisodeLabels] | None = None,
+    *,
+    labels_path: Path | None = None,
+    primary: str | None = None,
+    wrist: str | None = None,
+    image_format: str = "png",
+    only: Collection[int] | None = None,
+) -> RldsJob:
+    """Check everything about one export that needs no TensorFlow; RldsError (one line) if anything is wrong."""
+    if not name.isidentifier() or name != name.lower():
+        raise RldsError(f"RLDS name {name!r}: must be a lower-case identifier such as tread_d_h")
+    if image_format not in IMAGE_FORMATS:
+        raise RldsError(f"image format {image_format!r}: not one of {', '.join(IMAGE_FORMATS)}")
+    dataset = LeRobotV3Dataset(dataset_root)
+    if not dataset.episodes:
+        raise RldsError(f"{dataset.root}: no episodes to export")
+    for key in (STATE_KEY, ACTION_KEY):
+        if key not in dataset.numeric_keys:
+            raise RldsError(f"{dataset.root / 'meta/info.json'}: field 'features': no numeric feature {key!r}")
+    primary, wrist = cameras(dataset, primary, wrist)
+    episodes = plan_episodes(dataset, variant, records, labels_path, only)
+    spec = {
+        "root": str(dataset.root.absolute()), "name": name, "variant": variant, "primary": primary, "wrist": wrist,
+        "image_format": image_format, "keys": language_keys(len(episodes[0].instructions)),
+        "episodes": [asdict(e) for e in episodes],
+    }
+    return RldsJob(name, spec, tuple(episodes))
+
+
+def build_rlds(jobs: Sequence[RldsJob], data_dir: str | Path) -> list[RldsResult]:
+    """Write each job as `data_dir/<name>/VERSION`, all in one child process; each replaces its old folder
+    only once every job is built, so a failure leaves `data_dir` as it was."""
+    data_dir = Path(data_dir).absolute()
+    if len({j.name for j in jobs}) != len(jobs):
+        raise RldsError(f"{data_dir}: two exports with the same name ({', '.join(j.name for j in jobs)})")
+    data_dir.mkdir(parents=True, exist_ok=True)
+    results = []
+    with tempfile.TemporaryDirectory(prefix=".rlds.tmp-", dir=data_dir) as stage:
+        reports = _run_child([{**j.spec, "data_dir": stage} for j in jobs])
+        old = Path(tempfile.mkdtemp(prefix=".rlds.old-", dir=data_dir))
+        try:
+            for job in jobs:
+                target = data_dir / job.name
+                if target.exists():
+                    target.rename(old / job.name)
+                os.replace(Path(stage) / job.name, target)
+        finally:
+            shutil.rmtree(old, ignore_errors=True)
+    for job, report in zip(jobs, reports, strict=True):
+        target = data_dir / job.name
+        size = sum(p.stat().st_size for p in target.rglob("*") if p.is_file())
+        padded = sum(1 for e in job.episodes if len(set(e.instructions)) < len(e.instructions))
+        results.append(RldsResult(job.name, data_dir, len(job.episodes), report["steps"], report["val_steps"],
+                                  tuple(job.spec["keys"]), padded, size, report["seconds"]))
+    return results
+
+
+def export_rlds(dataset_root: str | Path, data_dir: str | Path, name: str, variant: str = "D",
+                records: Sequence[EpisodeLabels] | None = None, **options) -> RldsResult:
+    """Write `dataset_root` (a LeRobot v3.0 D, D_A or D_H) as the RLDS dataset `data_dir/name/VERSION`
+    (atomically); `options` as `prepare_rlds`."""
+    return build_rlds([prepare_rlds(dataset_root, name, variant, records, **options)], data_dir)[0]
+
+
+def _run_child(jobs: list[dict]) -> list[dict]:
+    env = {**os.environ, "TF_CPP_MIN_LOG_LEVEL": "2", "CUDA_VISIBLE_DEVICES": os.environ.get("CUDA_VISIBLE_DEVICES", "")}
+    proc = subprocess.run([sys.executable, "-m", "tread_local.export.rlds"], input=json.dumps(jobs), capture_output=True,
+                          text=True, env=env, check=False)
+    if proc.returncode != 0:
+        lines = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()]
+        mine = [ln[len("rlds-error: "):] for ln in lines if ln.startswith("rlds-error: ")]
+        if mine:
+            raise RldsError(mine[-1])
+        if any("No module named 'tensorflow" in ln for ln in lines):
+            raise RldsError("the RLDS export needs TensorFlow and tensorflow-datasets: pip install -e '.[rlds]' "
+                            "(scripts/setup.sh installs requirements-rlds.txt)")
+        raise RldsError(f"RLDS export of {', '.join(j['root'] for j in jobs)} failed (exit {proc.returncode}): {lines[-1] if lines else 'no output'}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+# --------------------------------------------------------------------------------------------
+# The child process: everything that imports TensorFlow
+# --------------------------------------------------------------------------------------------
+
+
+def _build(job: dict) -> dict:
+    import time
+
+    import numpy as np
+    import tensorflow_datasets as tfds
+
+    t0 = time.monotonic()
+    dataset = LeRobotV3Dataset(job["root"])
+    episodes = [RldsEpisode(**{**e, "instructions": tuple(e["instructions"])}) for e in job["episodes"]]
+    primary, wrist, keys = job["primary"], job["wrist"], job["keys"]
+    f = tfds.features
+
+    def image(camera: str) -> object:
+        h, w, c = _hwc(dataset, camera)
+        return f.Image(shape=(h, w, c), dtype=np.uint8, encoding_format=job["image_format"])
+
+    obs = {"image": image(primary), "state": f.Tensor(shape=_shape(dataset, STATE_KEY), dtype=np.float32)}
+    if wrist:
+        obs["wrist_image"] = image(wrist)
+    step = {
+        "observation": f.FeaturesDict(obs),
+        "action": f.Tensor(shape=_shape(dataset, ACTION_KEY), dtype=np.float32),
+        **{key: f.Text() for key in keys},
+        "is_first": f.Scalar(dtype=np.bool_), "is_last": f.Scalar(dtype=np.bool_), "is_terminal": f.Scalar(dtype=np.bool_),
+        "reward": f.Scalar(dtype=np.float32), "discount": f.Scalar(dtype=np.float32),
+    }
+    meta = {k: f.Scalar(dtype=np.int64) for k in ("episode", "source_episode", "start_frame", "end_frame")}
+    features = f.FeaturesDict({"steps": f.Dataset(step), "episode_metadata": f.FeaturesDict(meta)})
+    counted = {"train": 0, "val": 0}
+
+    def examples(split: str, chosen: Sequence[RldsEpisode]):
+        for e in chosen:
+            ep = dataset.episode(e.episode)
+            arrays = dataset.read_arrays(e.episode)
+            n = ep.length
+            frames = {cam: _encoded(dataset, e.episode, cam, n, job["image_format"]) for cam in (primary, wrist) if cam}
+            texts = step_instructions(e.instructions)
+            steps = []
+            for t in range(n):
+                o = {"image": frames[primary][t], "state": arrays[STATE_KEY][t].astype(np.float32)}
+                if wrist:
+                    o["wrist_image"] = frames[wrist][t]
+                last = t == n - 1
+                steps.append({"observation": o, "action": arrays[ACTION_KEY][t].astype(np.float32),
+                              **dict(zip(keys, texts, strict=True)),
+                              "is_first": t == 0, "is_last": last, "is_terminal": last, "reward": float(last), "discount": 1.0})
+            counted[split] += n
+            yield f"{e.episode:07d}", {"steps": steps, "episode_metadata": {
+                "episode": e.episode, "source_episode": e.source_episode, "start_frame": e.start_frame, "end_frame": e.end_frame}}
+
+    tfds.dataset_builders.store_as_tfds_dataset(
+        name=job["name"], version=VERSION, features=features,
+        split_datasets={"train": examples("train", episodes), "val": examples("val", episodes[-1:])},
+        data_dir=job["data_dir"], disable_shuffling=True,
+        description=f"tread-local RLDS export of {job['variant']} ({job['root']}); language keys {', '.join(keys)}",
+    )
+    return {"steps": counted["train"], "val_steps": counted["val"], "seconds": round(time.monotonic() - t0, 3)}
+
+
+def _encoded(dataset: LeRobotV3Dataset, episode: int, camera: str, n: int, fmt: str) -> list[bytes]:
+    """The episode's frames of `camera`, decoded from its mp4 and encoded as PNG / JPEG with OpenCV
+    (tfds' own encoder runs one TensorFlow op per image, about 15x slower)."""
+    import cv2
+
+    want = _hwc(dataset, camera)
+    frames = dataset.decode_frames(episode, camera, range(n))
+    if frames.shape[1:] != want:
+        raise RldsError(f"{dataset.video_file(episode, camera)}: episode {episode}: frames are {frames.shape[1:]}, "
+                        f"but field 'features/{camera}/shape' in meta/info.json says {want}")
+    ext = ".png" if fmt == "png" else ".jpg"
+    out = []
+    for frame in frames:
+        ok, buf = cv2.imencode(ext, frame[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 6] if fmt == "png" else [])  # BGR
+        if not ok:
+            raise RldsError(f"{dataset.video_file(episode, camera)}: episode {episode}: cannot encode a frame as {fmt}")
+        out.append(buf.tobytes())
+    return out
+
+
+def _shape(dataset: LeRobotV3Dataset, key: str) -> tuple[int, ...]:
+    return tuple(int(x) for x in dataset.features[key]["shape"])
+
+
+def _hwc(dataset: LeRobotV3Dataset, camera: str) -> tuple[int, int, int]:
+    ft = dataset.features[camera]
+    shape = [int(x) for x in ft["shape"]]
+    names = ft.get("names") or []
+    if len(shape) == 3 and list(names)[:1] == ["channels"]:  # (C, H, W)
+        return shape[1], shape[2], shape[0]
+    return shape[0], shape[1], shape[2]
+
+
+def _child_main() -> int:
+    import logging
+
+    logging.getLogger("absl").setLevel(logging.ERROR)
+    jobs = json.loads(sys.stdin.read())
+    try:
+        report = [_build(job) for job in jobs]
+    except ValueError as e:  # DatasetError / EpisodeError / RldsError: one line naming the file and episode
+        print(f"rlds-error: {' '.join(str(e).split())}", file=sys.stderr)
+        return 2
+    print(json.dumps(report))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_child_main())

@@ -1,0 +1,1 @@
+"""LoRA fine-tuning of the VLM on tread-local labels: training data, training, merging."""

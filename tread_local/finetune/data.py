@@ -1,0 +1,290 @@
+"""Supervised examples for fine-tuning the VLM, rendered exactly as inference renders its requests.
+
+An example is a stage's own `Request` (built by the stage's `requests`, so the same templates,
+few-shot turns, frames and pixel budgets) and the answer that stage would have accepted: the JSON
+of the labels' final values, validated by the stage's answer schema and passed through the stage's
+own `apply`. `encode` turns it into token ids with `qwen_inputs`, as the transformers engine does;
+the answer tokens (and the end of turn) are the only ones with a loss.
+"""
+
+from __future__ import annotations
+
+import bisect
+import json
+import random
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from tread_local.backends.base import Answer, BackendError, Request
+from tread_local.backends.qwen_inputs import conversation, model_inputs, prompt_text
+from tread_local.cards import ModelCard
+from tread_local.config import RunConfig
+from tread_local.episodes import Episode, EpisodeError
+from tread_local.formats.lerobot_v3 import DatasetError
+from tread_local.labels import STAGES, EpisodeLabels, LabelsError, Segment, Stage, read_labels
+from tread_local.repair import RepairRejected, repair_paraphrases
+from tread_local.runner import effective_sampling
+from tread_local.schemas import segmentation_json, time_grid
+from tread_local.sources import open_source
+from tread_local.stages.base import StageContext, StageError, validate
+from tread_local.stages.decompose import DecomposeStage
+from tread_local.stages.diversify import DiversifyStage
+from tread_local.stages.segment import SegmentStage
+
+IGNORE = -100  # the label of tokens without a loss (torch's cross-entropy ignore_index)
+
+
+class FinetuneDataError(ValueError):
+    """Training data that cannot be built; raised before any model is loaded or trained."""
+
+
+@dataclass(frozen=True)
+class Example:
+    id: str  # the stage's request id: "<stage>/<episode index>/<i>"
+    stage: Stage
+    episode: int
+    request: Request  # exactly what inference sends for it
+    answer: str  # the JSON the stage would have accepted (compact, as the constrained decoder writes it)
+
+
+@dataclass(frozen=True)
+class ExampleSet:
+    examples: list[Example]
+    skipped: list[tuple[str, str]]  # (example id, why): label values no schema-valid answer can say
+    episodes: list[int]  # the done episodes the examples come from
+
+
+def labels_examples(labels_path: Path, run: RunConfig, card: ModelCard, stages: Sequence[Stage] = STAGES) -> ExampleSet:
+    """Examples from the done episodes of a labels.jsonl over the run's source dataset `run.dataset`,
+    with the run's stage settings (few-shot set, k, max_subtasks, time grid, camera) and the card's
+    video and pixel settings. Every frame is read here, so missing media fail now."""
+    unknown = [s for s in stages if s not in STAGES]
+    if unknown or not stages:
+        raise FinetuneDataError(f"field 'data.stages': {unknown or 'empty'}; choose from {', '.join(STAGES)}")
+    if not labels_path.is_file():
+        raise FinetuneDataError(f"{labels_path}: labels file not found")
+    try:
+        records = read_labels(labels_path)
+    except LabelsError as e:
+        raise FinetuneDataError(str(e)) from None
+    done = [r for i, r in sorted(records.items()) if r.status == "done"]
+    if not done:
+        counts = {s: sum(r.status == s for r in records.values()) for s in ("pending", "failed")}
+        raise FinetuneDataError(
+            f"{labels_path}: no done episodes to train on ({len(records)} records: {counts['pending']} pending, "
+            f"{counts['failed']} failed); finish a relabel run (tread relabel) first"
+        )
+    try:
+        by_index = {ep.index: ep for ep in open_source(run.dataset, run.camera)}
+    except (DatasetError, EpisodeError, OSError) as e:
+        raise FinetuneDataError(f"source dataset of {labels_path}: {e}") from None
+    camera = run.camera or next(iter(by_index.values())).cameras[0]
+    ctx = StageContext(run, card, camera, effective_sampling(card, run))
+    try:
+        builders = {"decompose": DecomposeStage, "segment": SegmentStage, "diversify": DiversifyStage}
+        runners = {s: builders[s](ctx) for s in stages}
+    except (FileNotFoundError, ValueError) as e:
+        raise FinetuneDataError(f"stage settings of the run: {e}") from None
+    examples: list[Example] = []
+    skipped: list[tuple[str, str]] = []
+    for rec in done:
+        episode = _source_episode(by_index, rec, labels_path, run)
+        try:
+            for stage in stages:
+                made, why = _STAGE_EXAMPLES[stage](runners[stage], episode, rec)
+                examples += made
+                skipped += why
+        except (EpisodeError, BackendError, OSError) as e:  # unreadable or missing frames, bad pixels
+            raise FinetuneDataError(f"episode {rec.episode_index} of {labels_path}: {e}") from None
+    if not examples:
+        raise FinetuneDataError(f"{labels_path}: no usable examples in {len(done)} done episodes ({skipped[:3]})")
+    return ExampleSet(examples, skipped, [r.episode_index for r in done])
+
+
+def _source_episode(by_index: dict[int, Episode], rec: EpisodeLabels, labels_path: Path, run: RunConfig) -> Episode:
+    episode = by_index.get(rec.episode_index)
+    if episode is None:
+        raise FinetuneDataError(f"{labels_path}: episode {rec.episode_index} is not in the source dataset {run.dataset}")
+    if episode.length != rec.length or abs(episode.fps - rec.fps) > 1e-6:
+        raise FinetuneDataError(
+            f"{labels_path}: episode {rec.episode_index} has {rec.length} frames at {rec.fps:g} fps in the labels but "
+            f"{episode.length} at {episode.fps:g} fps in {run.dataset}: labels of another dataset?"
+        )
+    return episode
+
+
+def _decompose(stage: DecomposeStage, episode: Episode, rec: EpisodeLabels) -> tuple[list[Example], list[tuple[str, str]]]:
+    assert rec.plan is not None
+    request = stage.requests(episode, rec.model_copy(deep=True))[0]
+    answer = json.dumps({"subtasks": rec.plan}, separators=(",", ":"))
+    why = _rejected(stage, episode, rec.model_copy(deep=True), [answer])
+    return ([], [(request.id, why)]) if why else ([Example(request.id, "decompose", rec.episode_index, request, answer)], [])
+
+
+def _segment(stage: SegmentStage, episode: Episode, rec: EpisodeLabels) -> tuple[list[Example], list[tuple[str, str]]]:
+    assert rec.segments
+    # The plan as the final segments say it: a sub-task that repair dropped (too short) or a human
+    # removed is neither asked for nor answered, so plan and answer agree.
+    labels = rec.model_copy(deep=True, update={"plan": [s.label for s in rec.segments]})
+    request = stage.requests(episode, labels)[0]
+    grid = time_grid(episode.duration, stage.ctx.config.segment.time_resolution_s)
+    times = [(_on_grid(grid, s.start_s), _on_grid(grid, s.end_s)) for s in rec.segments]
+    answer = segmentation_json(labels.plan, times)
+    why = _rejected(stage, episode, labels, [answer])
+    return ([], [(request.id, why)]) if why else ([Example(request.id, "segment", rec.episode_index, request, answer)], [])
+
+
+def _diversify(stage: DiversifyStage, episode: Episode, rec: EpisodeLabels) -> tuple[list[Example], list[tuple[str, str]]]:
+    assert rec.segments
+    made: list[Example] = []
+    skipped: list[tuple[str, str]] = []
+    for i, (seg, request) in enumerate(zip(rec.segments, stage.requests(episode, rec.model_copy(deep=True)), strict=True)):
+        answer = json.dumps({"paraphrases": seg.paraphrases}, separators=(",", ":"))
+        try:  # the stage's own checks, one segment at a time (its apply takes the whole episode)
+            validate(stage.model, Answer(request.id, answer, 0, 0, 0.0), episode, stage.name)
+            repair_paraphrases(seg.label, seg.paraphrases, subtask=i)
+        except (StageError, RepairRejected) as e:
+            skipped.append((request.id, str(e)))
+            continue
+        made.append(Example(request.id, "diversify", rec.episode_index, request, answer))
+    return made, skipped
+
+
+_STAGE_EXAMPLES: dict[str, Any] = {"decompose": _decompose, "segment": _segment, "diversify": _diversify}
+
+
+def _rejected(stage: DecomposeStage | SegmentStage, episode: Episode, labels: EpisodeLabels, answers: list[str]) -> str | None:
+    """Why the stage's `apply` would refuse these answers, or None when it takes them."""
+    try:
+        stage.apply(episode, labels, [Answer(f"{stage.name}/{episode.index}/0", a, 0, 0, 0.0) for a in answers])
+    except StageError as e:
+        return str(e)
+    return None
+
+
+def _on_grid(grid: list[float], seconds: float) -> float:
+    """The allowed answer time nearest to `seconds` (frame times need not lie on the time grid)."""
+    i = bisect.bisect_left(grid, seconds)
+    return min(grid[max(0, i - 1) : i + 1], key=lambda g: abs(g - seconds))
+
+
+# ---------------------------------------------------------------------------------------------
+# Token ids
+
+
+@dataclass(frozen=True)
+class Encoded:
+    """One example as the model's forward takes it (batch dimension 1)."""
+
+    id: str
+    episode: int
+    inputs: dict[str, torch.Tensor]  # input_ids, attention_mask, pixel values and grids of prompt + answer
+    labels: torch.Tensor  # (1, L): the answer's token ids, IGNORE on the prompt
+    prompt_tokens: int
+
+
+def encode(example: Example, processor: Any, card: ModelCard) -> Encoded:
+    """The prompt tokenised exactly as the transformers engine tokenises the request, followed by
+    the answer's tokens and the end of turn (<|im_end|>, where generation stops)."""
+    chat = conversation(example.request)
+    prompt = model_inputs(processor, card, [chat], [prompt_text(processor, chat)])
+    tokenizer = processor.tokenizer
+    answer = tokenizer.encode(example.answer, add_special_tokens=False) + [tokenizer.eos_token_id]
+    n = prompt["input_ids"].shape[1]
+    if n + len(answer) > card.max_model_len:
+        raise FinetuneDataError(
+            f"example {example.id}: {n} prompt + {len(answer)} answer tokens exceed max_model_len {card.max_model_len} "
+            f"of card {card.name!r}"
+        )
+    tail = torch.tensor([answer], dtype=prompt["input_ids"].dtype)
+    inputs = dict(prompt)
+    for key, value in _PER_TOKEN.items():  # the answer is text: attended to, no media token
+        if key in prompt:
+            extra = tail if key == "input_ids" else torch.full_like(tail, 1 if key == "attention_mask" else value)
+            inputs[key] = torch.cat([prompt[key], extra.to(prompt[key].dtype)], dim=1)
+    labels = torch.cat([torch.full((1, n), IGNORE, dtype=tail.dtype), tail], dim=1)
+    return Encoded(example.id, example.episode, inputs, labels, n)
+
+
+# Inputs with one value per token, and the value of padding (input_ids: the tokenizer's pad id).
+_PER_TOKEN = {"input_ids": None, "attention_mask": 0, "mm_token_type_ids": 0}
+
+
+def collate(batch: Sequence[Encoded], pad_token_id: int) -> dict[str, torch.Tensor]:
+    """Right-padded token rows (padding masked and IGNOREd); pixels and grids concatenated in
+    example order, which is how Qwen2.5-VL matches them to its image and video pad tokens."""
+    width = max(e.labels.shape[1] for e in batch)
+
+    def pad(t: torch.Tensor, value: int) -> torch.Tensor:
+        return torch.nn.functional.pad(t, (0, width - t.shape[1]), value=value)
+
+    out = {"labels": torch.cat([pad(e.labels, IGNORE) for e in batch])}
+    for key, value in _PER_TOKEN.items():
+        if key in batch[0].inputs:
+            out[key] = torch.cat([pad(e.inputs[key], pad_token_id if value is None else value) for e in batch])
+    for key in sorted({k for e in batch for k in e.inputs} - set(_PER_TOKEN)):
+        parts = [e.inputs[key] for e in batch if key in e.inputs]
+        out[key] = torch.cat([p if isinstance(p, torch.Tensor) else torch.tensor(p) for p in parts])
+    return out
+
+
+def split_episodes(episodes: Sequence[int], eval_fraction: float, seed: int) -> tuple[set[int], set[int]]:
+    """(train, eval) episode indices: a seeded shuffle, at least one eval episode when the
+    fraction is above 0. Whole episodes go to one side, so eval never sees a trained episode."""
+    order = sorted(episodes)
+    random.Random(seed).shuffle(order)
+    n_eval = 0 if eval_fraction == 0 else max(1, round(eval_fraction * len(order)))
+    if eval_fraction > 0 and n_eval >= len(order):
+        raise FinetuneDataError(
+            f"{len(order)} done episode{'s' * (len(order) != 1)} cannot be split into train and eval "
+            f"(field 'data.eval_fraction' = {eval_fraction}); label more episodes or set it to 0"
+        )
+    return set(order[n_eval:]), set(order[:n_eval])
+
+
+_OPENERS = ("Now", "Next", "Carefully", "Then", "Slowly", "Gently", "Please", "Steadily", "Quickly", "Calmly")
+
+
+def ground_truth_labels(root: Path, k: int = 3) -> dict[int, EpisodeLabels]:
+    """Done labels.jsonl records for a sample dataset (tread sample-data) from its ground truth,
+    as a reviewer would have left them: plan, exact segments and k templated paraphrases."""
+    from tread_local.sample_data import load_ground_truth
+
+    records: dict[int, EpisodeLabels] = {}
+    for index, gt in load_ground_truth(root).items():
+        fps = gt.segments[-1].end_frame / gt.segments[-1].end_s
+        segments = [
+            Segment(
+                label=s.label,
+                start_s=s.start_s,
+                end_s=s.end_s,
+                start_frame=s.start_frame,
+                end_frame=s.end_frame,
+                paraphrases=(paraphrases := [f"{p} {s.label}"[:80] for p in _OPENERS[:k]]),
+                chosen=paraphrases[0],
+            )
+            for s in gt.segments
+        ]
+        records[index] = EpisodeLabels(
+            episode_index=index, instruction=gt.instruction, fps=round(fps, 6), length=gt.length, status="done",
+            plan=gt.plan, segments=segments,
+        )
+    return records
+
+
+__all__ = [
+    "IGNORE",
+    "Encoded",
+    "Example",
+    "ExampleSet",
+    "FinetuneDataError",
+    "collate",
+    "encode",
+    "ground_truth_labels",
+    "labels_examples",
+    "split_episodes",
+]

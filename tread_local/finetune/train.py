@@ -1,0 +1,403 @@
+"""LoRA fine-tuning (peft) of the card's Qwen2.5-VL on examples from a labels.jsonl.
+
+Settings come from one YAML file (finetune/*.yaml) validated by `FinetuneConfig`. Every input is
+checked and every example built and tokenised before the model is loaded, so bad input fails in
+seconds. The output folder holds the final adapter (`adapter/`), checkpoints (`checkpoint-<step>/`),
+`metrics.jsonl` (one line per optimiser step and per evaluation) and the resolved config.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from tread_local.cards import CardError, ModelCard, load_card, weights_error
+from tread_local.config import ConfigError, RunConfig, _set_dotted, load_config
+from tread_local.finetune.data import IGNORE, Encoded, ExampleSet, FinetuneDataError, collate, encode, labels_examples, split_episodes
+from tread_local.labels import STAGES, Stage, dump_json
+
+ADAPTER_DIR = "adapter"  # the final adapter inside the output folder
+METRICS_FILE = "metrics.jsonl"
+INFO_FILE = "tread_adapter.json"  # beside adapter_config.json: which card and examples it was trained for
+STATE_FILE = "training_state.pt"  # optimiser, schedule and random state, for --resume
+CONFIG_FILE = "finetune.yaml"  # the run's resolved settings, in its output folder
+
+# The language model's linear layers. Names are matched under model.language_model only, unless
+# lora.train_vision is set: the vision tower's MLP uses the same names (gate/up/down_proj).
+TEXT_MODULES = ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"]
+VISION_MODULES = ["qkv", "proj"]  # Qwen2.5-VL vision blocks' attention (their MLP: TEXT_MODULES' names)
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class ModelSettings(_Section):
+    card: str = "tiny-qwen2.5-vl"  # a name in model_cards/ or a path to a card YAML: base weights, pixels, video fps
+    weights: str | None = None  # overrides the card's weights
+
+
+class DataSettings(_Section):
+    labels: Path | None = None  # a labels.jsonl (`--labels` overrides)
+    # The run's config YAML: its stage settings (few-shot set, k, max_subtasks, time grid, camera)
+    # and dataset render the examples. Default: the defaults, with `dataset` below.
+    run_config: Path | None = None
+    dataset: Path | None = None  # the labels' source dataset; default: the run config's, else "<x>" for "<x>.tread/labels.jsonl"
+    stages: list[Stage] = Field(default_factory=lambda: list(STAGES))  # which stages' examples to train on
+    eval_fraction: float = Field(0.1, ge=0.0, lt=1.0)  # of the done episodes, held out (whole episodes) for eval loss
+
+
+class LoraSettings(_Section):
+    r: int = Field(16, ge=1)  # rank
+    alpha: float = Field(32.0, gt=0.0)  # scaling = alpha / r
+    dropout: float = Field(0.05, ge=0.0, lt=1.0)
+    target_modules: list[str] = Field(default_factory=lambda: list(TEXT_MODULES))  # linear layer names (last name part)
+    train_vision: bool = False  # also put adapters on the vision tower (the same names, plus qkv/proj if listed)
+
+
+class TrainSettings(_Section):
+    steps: int = Field(100, ge=1)  # optimiser steps
+    batch_size: int = Field(1, ge=1)  # examples per micro-batch
+    grad_accum: int = Field(8, ge=1)  # micro-batches per optimiser step
+    lr: float = Field(1e-4, gt=0.0)
+    warmup_steps: int = Field(0, ge=0)  # linear warm-up, then constant (schedule: constant) or cosine to 0
+    schedule: Literal["constant", "cosine"] = "cosine"
+    weight_decay: float = Field(0.0, ge=0.0)
+    max_grad_norm: float | None = Field(1.0, gt=0.0)  # None: no clipping
+    dtype: Literal["float32", "bfloat16", "float16", "card"] = "bfloat16"  # weights' dtype while training; card: the card's
+    device: str = "cuda"  # "cpu" for the smoke path
+    threads: int | None = Field(None, ge=1)  # torch CPU threads (None: torch's default)
+    eval_every: int = Field(50, ge=1)  # steps between evaluations (also at step 0 and at the end)
+    save_every: int | None = Field(None, ge=1)  # steps between checkpoints (None: only the final adapter)
+    seed: int = 0  # adapter init, example order, eval split
+
+
+class FinetuneConfig(_Section):
+    model: ModelSettings = ModelSettings()
+    data: DataSettings = DataSettings()
+    lora: LoraSettings = LoraSettings()
+    train: TrainSettings = TrainSettings()
+    output_dir: Path | None = None  # default: <labels folder>/finetune/<config file name>
+
+
+def load_finetune_config(path: Path | None, overrides: dict[str, Any] | None = None) -> FinetuneConfig:
+    """A finetune YAML (relative paths in it resolve against its folder) with dotted overrides."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        try:
+            data = yaml.safe_load(path.read_text()) or {}
+        except FileNotFoundError:
+            raise ConfigError(f"{path}: finetune config file not found") from None
+        except yaml.YAMLError as e:
+            raise ConfigError(f"{path}: not valid YAML: {e}") from None
+        if not isinstance(data, dict):
+            raise ConfigError(f"{path}: a finetune config must be a mapping of settings")
+        for section, key in (("data", "labels"), ("data", "run_config"), ("data", "dataset"), (None, "output_dir")):
+            node = data.get(section, {}) if section else data
+            if isinstance(node, dict) and isinstance(node.get(key), str) and not Path(node[key]).expanduser().is_absolute():
+                node[key] = str(path.parent / node[key])
+    for key, value in (overrides or {}).items():
+        _set_dotted(data, key, value)
+    try:
+        return FinetuneConfig.model_validate(data)
+    except ValidationError as e:
+        where = str(path) if path else "finetune config"
+        raise ConfigError("\n".join(f"{where}: field '{'.'.join(map(str, err['loc']))}': {err['msg']}" for err in e.errors())) from None
+
+
+def training_card(cfg: FinetuneConfig) -> ModelCard:
+    card = load_card(cfg.model.card)
+    card = card.model_copy(update={"weights": cfg.model.weights}) if cfg.model.weights else card
+    if card.adapter is not None:
+        raise CardError(f"card {card.name!r} already names an adapter ({card.adapter}); train on a card without one (or a merged checkpoint)")
+    return card
+
+
+def run_config(cfg: FinetuneConfig, labels: Path) -> RunConfig:
+    """The relabel run's settings that render the examples (stage settings, camera, dataset)."""
+    overrides: dict[str, Any] = {"dataset": str(cfg.data.dataset)} if cfg.data.dataset else {}
+    if cfg.data.run_config is None and not overrides:
+        if labels.parent.suffix != ".tread":
+            raise ConfigError(
+                f"{labels}: cannot tell its source dataset; set data.dataset (or data.run_config) in the finetune config"
+            )
+        overrides["dataset"] = str(labels.parent.with_suffix(""))
+    return load_config(cfg.data.run_config, overrides)
+
+
+@dataclass(frozen=True)
+class PreparedData:
+    card: ModelCard
+    examples: ExampleSet
+    train: list[Encoded]
+    eval: list[Encoded]
+    processor: Any
+
+
+def prepare(cfg: FinetuneConfig, labels: Path) -> PreparedData:
+    """Every check and every example, tokenised; no model weights are loaded."""
+    from transformers import AutoProcessor
+
+    card = training_card(cfg)
+    examples = labels_examples(labels, run_config(cfg, labels), card, cfg.data.stages)
+    train_eps, eval_eps = split_episodes(examples.episodes, cfg.data.eval_fraction, cfg.train.seed)
+    try:
+        processor = AutoProcessor.from_pretrained(card.weights_path(), revision=card.revision, local_files_only=True)
+    except (OSError, ValueError) as e:
+        raise CardError(weights_error(card, e)) from e
+    encoded = [encode(e, processor, card) for e in examples.examples]
+    train = [e for e in encoded if e.episode in train_eps]
+    held_out = [e for e in encoded if e.episode in eval_eps]
+    if not train:
+        raise FinetuneDataError(f"{labels}: no training examples left after holding out {len(eval_eps)} episodes for eval")
+    return PreparedData(card, examples, train, held_out, processor)
+
+
+def load_model(card: ModelCard, dtype: str, device: str) -> Any:
+    from transformers import Qwen2_5_VLForConditionalGeneration
+
+    try:
+        model = Qwen2_5_VLForConditionalGeneration.from_pretrained(
+            card.weights_path(), revision=card.revision, dtype=getattr(torch, card.dtype if dtype == "card" else dtype), local_files_only=True
+        )
+    except (OSError, ValueError) as e:
+        raise CardError(weights_error(card, e)) from e
+    return model.to(device)
+
+
+def target_pattern(lora: LoraSettings) -> str:
+    """peft's target_modules as one regex over full module names (the vision tower excluded unless asked)."""
+    names = "|".join(sorted(set(lora.target_modules)))
+    where = r"model\.(language_model|visual)" if lora.train_vision else r"model\.language_model"
+    return rf"^{where}\..*\.({names})$"
+
+
+def with_lora(model: Any, lora: LoraSettings, seed: int) -> Any:
+    from peft import LoraConfig, get_peft_model
+
+    torch.manual_seed(seed)  # LoRA's A matrices start random; B starts at 0, so step 0 is the base model
+    config = LoraConfig(r=lora.r, lora_alpha=lora.alpha, lora_dropout=lora.dropout, target_modules=target_pattern(lora), bias="none")
+    try:
+        return get_peft_model(model, config)
+    except ValueError as e:  # no module matched
+        raise ConfigError(f"field 'lora.target_modules' {lora.target_modules}: {e}") from None
+
+
+def batch_loss(model: Any, batch: dict[str, torch.Tensor], device: str) -> tuple[torch.Tensor, int]:
+    """Mean cross-entropy over the batch's answer tokens, and how many there are.
+
+    Logits are computed only where some row predicts an answer token (`logits_to_keep`): the
+    prompt, most of a stage-2 sequence, would otherwise cost a vocabulary-wide row per token."""
+    batch = {k: v.to(device) for k, v in batch.items()}
+    target = batch.pop("labels")[:, 1:]  # position k predicts token k + 1
+    keep = (target != IGNORE).any(dim=0).nonzero().squeeze(1)
+    logits = model(**batch, logits_to_keep=keep).logits
+    target = target[:, keep]
+    loss = torch.nn.functional.cross_entropy(logits.float().flatten(0, 1), target.flatten(), ignore_index=IGNORE)
+    return loss, int((target != IGNORE).sum())
+
+
+def evaluate(model: Any, data: Sequence[Encoded], batch_size: int, pad_token_id: int, device: str) -> float:
+    """Token-weighted mean loss over `data` (dropout off)."""
+    was_training = model.training
+    model.eval()
+    total, tokens = 0.0, 0
+    with torch.no_grad():
+        for i in range(0, len(data), batch_size):
+            loss, n = batch_loss(model, collate(data[i : i + batch_size], pad_token_id), device)
+            total, tokens = total + float(loss) * n, tokens + n
+    model.train(was_training)
+    return total / max(tokens, 1)
+
+
+def _batches(data: Sequence[Encoded], size: int, rng: random.Random) -> Iterator[list[Encoded]]:
+    """Endless micro-batches: a fresh shuffle each pass; at most len(data) examples per batch."""
+    while True:
+        order = list(data)
+        rng.shuffle(order)
+        for i in range(0, len(order), size):
+            yield order[i : i + size]
+
+
+def _lr_factor(step: int, settings: TrainSettings) -> float:
+    if step < settings.warmup_steps:
+        return (step + 1) / settings.warmup_steps
+    if settings.schedule == "constant":
+        return 1.0
+    progress = (step - settings.warmup_steps) / max(1, settings.steps - settings.warmup_steps)
+    return 0.5 * (1 + math.cos(math.pi * progress))
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    output_dir: Path
+    adapter: Path
+    train_examples: int
+    eval_examples: int
+    skipped: list[tuple[str, str]]
+    metrics: list[dict[str, Any]]
+    model: Any  # the trained peft model, in eval mode
+
+
+def default_output(cfg: FinetuneConfig, labels: Path, name: str) -> Path:
+    return cfg.output_dir or labels.parent / "finetune" / name
+
+
+def train(
+    cfg: FinetuneConfig, labels: Path, output_dir: Path, log: Callable[[str], None] = lambda _: None, resume: bool = False
+) -> TrainResult:
+    """Train a LoRA adapter and write it, its checkpoints and metrics into `output_dir`.
+
+    `resume`: continue from the folder's latest saved state (a checkpoint or the final adapter:
+    weights, optimiser, schedule, random state, position in the example order), with the same
+    settings except, possibly, more `train.steps`. A folder holding a run is refused otherwise."""
+    settings = cfg.train
+    if settings.threads is not None:
+        torch.set_num_threads(settings.threads)
+    if settings.device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError("field 'train.device' is cuda but no CUDA device is available; use train.device=cpu for the smoke path")
+    saved = _latest_state(output_dir, cfg) if resume else None
+    if not resume and (output_dir / METRICS_FILE).exists():
+        raise ConfigError(f"{output_dir}: already holds a training run; continue it with --resume, or choose another --output")
+    data = prepare(cfg, labels)
+    log(f"examples: {len(data.train)} train, {len(data.eval)} eval, {len(data.examples.skipped)} skipped "
+        f"(from {len(data.examples.episodes)} done episodes)")
+    output_dir.mkdir(parents=True, exist_ok=True)
+    (output_dir / CONFIG_FILE).write_text(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
+    metrics_path = output_dir / METRICS_FILE
+    first = 1 if saved is None else saved[1] + 1
+    metrics = [] if saved is None else [m for m in _read_metrics(metrics_path) if m["step"] < first]
+    metrics_path.write_text("".join(json.dumps(m) + "\n" for m in metrics))  # what came after the saved state is redone
+
+    def record(entry: dict[str, Any]) -> None:
+        metrics.append(entry)
+        with metrics_path.open("a") as f:
+            f.write(json.dumps(entry) + "\n")
+
+    pad = data.processor.tokenizer.pad_token_id
+    model = with_lora(load_model(data.card, settings.dtype, settings.device), cfg.lora, settings.seed)
+    model.train()
+    trainable = [p for p in model.parameters() if p.requires_grad]
+    optimiser = torch.optim.AdamW(trainable, lr=settings.lr, weight_decay=settings.weight_decay)
+    schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda step: _lr_factor(step, settings))
+    batches = _batches(data.train, settings.batch_size, random.Random(settings.seed))
+    if saved is not None:
+        _restore(saved[0], model, optimiser, schedule, settings.device)
+        for _ in range(saved[1] * settings.grad_accum):  # the same example order as an uninterrupted run
+            next(batches)
+        log(f"resumed from {saved[0]} (step {saved[1]})")
+    log(f"trainable parameters: {sum(p.numel() for p in trainable)} of {sum(p.numel() for p in model.parameters())}")
+    if data.eval and saved is None:
+        record({"step": 0, "eval_loss": evaluate(model, data.eval, settings.batch_size, pad, settings.device)})
+        log(f"step 0: eval loss {metrics[-1]['eval_loss']:.4f}")
+    for step in range(first, settings.steps + 1):
+        started = time.perf_counter()
+        losses, tokens = [], 0
+        for _ in range(settings.grad_accum):
+            loss, n = batch_loss(model, collate(next(batches), pad), settings.device)
+            (loss / settings.grad_accum).backward()
+            losses.append(float(loss.detach()))
+            tokens += n
+        norm = torch.nn.utils.clip_grad_norm_(trainable, settings.max_grad_norm or float("inf"))
+        lr = schedule.get_last_lr()[0]
+        optimiser.step()
+        schedule.step()
+        optimiser.zero_grad(set_to_none=True)
+        # loss: before this step's update (the mean of its micro-batches)
+        entry = {"step": step, "loss": sum(losses) / len(losses), "lr": lr, "grad_norm": float(norm), "answer_tokens": tokens,
+                 "seconds": time.perf_counter() - started}
+        record(entry)
+        log(f"step {step}/{settings.steps}: loss {entry['loss']:.4f}, lr {lr:.2e}, {entry['seconds']:.2f} s")
+        if data.eval and (step % settings.eval_every == 0 or step == settings.steps):
+            record({"step": step, "eval_loss": evaluate(model, data.eval, settings.batch_size, pad, settings.device)})
+            log(f"step {step}: eval loss {metrics[-1]['eval_loss']:.4f}")
+        if settings.save_every and step % settings.save_every == 0 and step != settings.steps:
+            save_adapter(model, output_dir / f"checkpoint-{step}", data, step, optimiser, schedule)
+    adapter = save_adapter(model, output_dir / ADAPTER_DIR, data, settings.steps, optimiser, schedule)
+    return TrainResult(output_dir, adapter, len(data.train), len(data.eval), data.examples.skipped, metrics, model.eval())
+
+
+def save_adapter(model: Any, folder: Path, data: PreparedData, step: int, optimiser: Any, schedule: Any) -> Path:
+    """The adapter (peft's files), the processor it was trained with, what it was trained on, and
+    the training state a resumed run starts from."""
+    model.save_pretrained(str(folder))
+    data.processor.save_pretrained(str(folder))
+    torch.save(
+        {"step": step, "optimiser": optimiser.state_dict(), "schedule": schedule.state_dict(), "torch_rng": torch.get_rng_state()},
+        folder / STATE_FILE,
+    )
+    dump_json(folder / INFO_FILE, {
+        "card": data.card.name,
+        "weights": data.card.weights_path(),
+        "step": step,
+        "train_examples": len(data.train),
+        "eval_examples": len(data.eval),
+        "stages": sorted({e.stage for e in data.examples.examples}),
+    })
+    return folder
+
+
+def _latest_state(output_dir: Path, cfg: FinetuneConfig) -> tuple[Path, int]:
+    """The saved folder with the highest step, after checking the run's settings are the same."""
+    if not (output_dir / CONFIG_FILE).is_file():
+        raise ConfigError(f"{output_dir}: no training run to resume (no {CONFIG_FILE})")
+    before = FinetuneConfig.model_validate(yaml.safe_load((output_dir / CONFIG_FILE).read_text()))
+    if before.model_dump(exclude={"train": {"steps"}}) != cfg.model_dump(exclude={"train": {"steps"}}):
+        raise ConfigError(f"{output_dir}: its run had other settings ({output_dir / CONFIG_FILE}); only train.steps may change on --resume")
+    states = [(json.loads((f / INFO_FILE).read_text())["step"], f) for f in output_dir.iterdir() if (f / STATE_FILE).is_file()]
+    if not states:
+        raise ConfigError(f"{output_dir}: no saved state to resume from (set train.save_every for checkpoints)")
+    step, folder = max(states)
+    if step > cfg.train.steps:
+        raise ConfigError(f"{output_dir}: already trained {step} steps, more than train.steps = {cfg.train.steps}")
+    return folder, step
+
+
+def _restore(folder: Path, model: Any, optimiser: Any, schedule: Any, device: str) -> None:
+    from peft import set_peft_model_state_dict
+    from safetensors.torch import load_file
+
+    set_peft_model_state_dict(model, load_file(str(folder / "adapter_model.safetensors"), device=device))
+    state = torch.load(folder / STATE_FILE, map_location=device, weights_only=False)
+    optimiser.load_state_dict(state["optimiser"])
+    schedule.load_state_dict(state["schedule"])
+    torch.set_rng_state(state["torch_rng"].cpu())
+
+
+def _read_metrics(path: Path) -> list[dict[str, Any]]:
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
+
+
+def merge(adapter: Path, output: Path, card: ModelCard) -> Path:
+    """A full checkpoint with the adapter merged into the card's weights (what vLLM can load)."""
+    from peft import PeftModel
+    from transformers import AutoProcessor
+
+    if not (adapter / "adapter_config.json").is_file():
+        raise FileNotFoundError(f"{adapter}: no LoRA adapter here (no adapter_config.json)")
+    base = load_model(card, "card", "cpu")
+    merged = PeftModel.from_pretrained(base, str(adapter), is_trainable=False).merge_and_unload()
+    merged.save_pretrained(str(output))
+    AutoProcessor.from_pretrained(card.weights_path(), revision=card.revision, local_files_only=True).save_pretrained(str(output))
+    return output
+
+
+def adapter_card(adapter: Path, card: str | None = None) -> ModelCard:
+    """The card an adapter was trained on (from its tread_adapter.json), or the one named."""
+    info = adapter / INFO_FILE
+    if card is None:
+        if not info.is_file():
+            raise FileNotFoundError(f"{adapter}: no {INFO_FILE}; name the base model with --card")
+        data = json.loads(info.read_text())
+        return load_card(data["card"]).model_copy(update={"weights": data["weights"]})
+    return load_card(card)
