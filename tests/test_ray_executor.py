@@ -4,6 +4,7 @@ and its shard resumed, and a rerun runs no finished shard again."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import sys
@@ -114,6 +115,13 @@ def test_two_workers_with_the_tiny_model_equal_a_local_run(ray_cluster, sample_d
     assert _keys(on_ray.output_dir) == _keys(local.output_dir)  # shard caches merged: the same answers
     assert len(summary.workers) == 2 and sum(w.episodes for w in summary.workers) == summary.total.episodes == 4
     assert all(w.tokens > 0 and w.seconds > 0 for w in summary.workers)
+    # utilisation: the share of each worker's time spent on the engine's answers; the total's is over both workers
+    assert all(0 < w.busy_seconds <= w.seconds and w.utilisation == w.busy_seconds / w.seconds for w in summary.workers)
+    total = summary.total
+    assert total.slots == 2 and total.busy_seconds == sum(w.busy_seconds for w in summary.workers)
+    assert 0 < total.utilisation == min(total.busy_seconds / (2 * total.seconds), 1.0)
+    written = json.loads((on_ray.output_dir / "summary.json").read_text())["throughput"]
+    assert [w["utilisation"] for w in written["workers"]] == [w.utilisation for w in summary.workers]
 
 
 def test_a_worker_killed_mid_shard_is_restarted_and_a_rerun_redoes_no_shard(ray_cluster, sample_dataset, tmp_path):

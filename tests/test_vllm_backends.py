@@ -37,7 +37,6 @@ from tread_local.serve import server_command
 from tread_local.sources.lerobot_v3 import open_lerobot_v3
 from tread_local.stages.base import StageContext
 from tread_local.stages.decompose import DecomposeStage
-from tread_local.stages.segment import SegmentStage
 
 CARD = "tiny-qwen2.5-vl"
 # Seeded sampling, as in test_pipeline: plans of several sub-tasks exercise more of the pipeline.

@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from tread_local.paths import PROMPTS_DIR
+
+SettingsT = TypeVar("SettingsT", bound=BaseModel)
 
 
 class _Section(BaseModel):
@@ -141,26 +144,38 @@ def parse_override(text: str) -> tuple[str, Any]:
     return key.strip(), yaml.safe_load(raw)
 
 
-def load_config(path: Path | None = None, overrides: dict[str, Any] | None = None) -> RunConfig:
-    """Read a YAML config (relative paths in it resolve against its folder), apply overrides, validate."""
+def load_settings(
+    model: type[SettingsT], path: Path | None, overrides: dict[str, Any] | None, relative: Sequence[str], what: str = "config"
+) -> SettingsT:
+    """Read a YAML settings file (`what`: how errors name it), resolve the dotted `relative` path
+    fields against its folder, apply dotted overrides, validate with `model`."""
     data: dict[str, Any] = {}
     if path is not None:
         try:
             data = yaml.safe_load(path.read_text()) or {}
         except FileNotFoundError:
-            raise ConfigError(f"{path}: config file not found") from None
+            raise ConfigError(f"{path}: {what} file not found") from None
         except yaml.YAMLError as e:
             raise ConfigError(f"{path}: not valid YAML: {e}") from None
         if not isinstance(data, dict):
-            raise ConfigError(f"{path}: a config must be a mapping of settings")
-        for key in ("dataset", "output"):
-            if isinstance(data.get(key), str) and not Path(data[key]).expanduser().is_absolute():
-                data[key] = str(path.parent / data[key])
+            raise ConfigError(f"{path}: a {what} must be a mapping of settings")
+        for key in relative:
+            *parents, leaf = key.split(".")
+            node: Any = data
+            for name in parents:
+                node = node.get(name) if isinstance(node, dict) else None
+            if isinstance(node, dict) and isinstance(node.get(leaf), str) and not Path(node[leaf]).expanduser().is_absolute():
+                node[leaf] = str(path.parent / node[leaf])
     for key, value in (overrides or {}).items():
         _set_dotted(data, key, value)
     try:
-        return RunConfig.model_validate(data)
+        return model.model_validate(data)
     except ValidationError as e:
-        where = str(path) if path else "config"
+        where = str(path) if path else what
         lines = [f"{where}: field '{'.'.join(map(str, err['loc']))}': {err['msg']}" for err in e.errors()]
         raise ConfigError("\n".join(lines)) from None
+
+
+def load_config(path: Path | None = None, overrides: dict[str, Any] | None = None) -> RunConfig:
+    """Read a run config YAML (its dataset and output paths resolve against its folder), apply overrides, validate."""
+    return load_settings(RunConfig, path, overrides, ("dataset", "output"))

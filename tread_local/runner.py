@@ -43,11 +43,20 @@ class Throughput:
     episodes: int = 0  # episodes it had work for (some requested stage unfinished)
     seconds: float = 0.0  # wall time spent on them
     tokens: int = 0  # prompt + completion tokens its engine produced answers for (cache hits excluded)
+    busy_seconds: float = 0.0  # of `seconds`, the time spent waiting for the backend's answers
+    slots: int = 1  # workers whose time `seconds` covers (the total: all of them, side by side)
 
     def to_dict(self) -> dict[str, object]:
         per_s = (lambda n: n / self.seconds) if self.seconds > 0 else (lambda n: 0.0)
         return {"worker": self.worker, "episodes": self.episodes, "seconds": self.seconds, "tokens": self.tokens,
-                "episodes_per_s": per_s(self.episodes), "tokens_per_s": per_s(self.tokens)}
+                "busy_seconds": self.busy_seconds, "episodes_per_s": per_s(self.episodes), "tokens_per_s": per_s(self.tokens),
+                "utilisation": self.utilisation}
+
+    @property
+    def utilisation(self) -> float:
+        """Share of the workers' time spent answering (the engine busy, or requests in flight), not
+        reading data, building prompts, repairing or writing: low values mean the engine waits."""
+        return min(self.busy_seconds / (self.seconds * self.slots), 1.0) if self.seconds > 0 else 0.0
 
 
 @dataclass
@@ -144,8 +153,11 @@ class Runner:
         if self._cache is not None:
             self._cache.close()
 
-    def run(self, stages: Sequence[Stage] = STAGES, export: bool = True, retry_failed: bool = False) -> RunSummary:
-        """Run the stages, holding the output folder's lock (a second run on it is refused)."""
+    def run(self, stages: Sequence[Stage] = STAGES, export: bool = True, retry_failed: bool = False, lock: bool = True) -> RunSummary:
+        """Run the stages, holding the output folder's lock (a second run on it is refused);
+        `lock=False` when the caller holds it already (the Ray executor's merge pass)."""
+        if not lock:
+            return self._run(stages, export, retry_failed)
         with output_lock(self.out):
             return self._run(stages, export, retry_failed)
 
@@ -172,7 +184,7 @@ class Runner:
             summary.vlm_seconds[name] = self._run_stage(stage, episodes, records, answerer)
             summary.stage_seconds[name] = time.perf_counter() - t0 - (self._load_seconds - loaded_before)
         summary.backend_load_seconds = self._load_seconds
-        mine = Throughput("local", worked, sum(summary.stage_seconds.values()), answerer.sent_tokens)
+        mine = Throughput("local", worked, sum(summary.stage_seconds.values()), answerer.sent_tokens, sum(summary.vlm_seconds.values()))
         summary.workers, summary.total = self.throughput or ([mine], replace(mine, worker="total"))
         summary.cache_hits, summary.cache_misses = self._cache.hits - hits, self._cache.misses - misses
         for rec in records.values():
@@ -302,7 +314,7 @@ def summary_table(summary: RunSummary) -> Table:
     for w in [*summary.workers, summary.total] if summary.total.episodes else []:
         rates = w.to_dict()
         table.add_row(f"throughput {w.worker}", f"{w.episodes} episodes in {w.seconds:.1f} s: {rates['episodes_per_s']:.2f} episodes/s, "
-                      f"{rates['tokens_per_s']:.0f} tokens/s")
+                      f"{rates['tokens_per_s']:.0f} tokens/s, engine busy {w.utilisation:.0%}")
     for x in summary.exports:
         table.add_row(x.name, f"{x.path}: {x.episodes} episodes, {x.frames} frames, {x.size_ratio:.1%} of source size")
     return table

@@ -195,7 +195,9 @@ def _throughput(results: list[ShardResult], wall: float) -> tuple[list[Throughpu
     for r in results:
         w = workers.setdefault(r.worker, Throughput(r.worker))
         w.episodes, w.seconds, w.tokens = w.episodes + r.throughput.episodes, w.seconds + r.throughput.seconds, w.tokens + r.throughput.tokens
-    total = Throughput("total", sum(w.episodes for w in workers.values()), wall, sum(w.tokens for w in workers.values()))
+        w.busy_seconds += r.throughput.busy_seconds
+    total = Throughput("total", sum(w.episodes for w in workers.values()), wall, sum(w.tokens for w in workers.values()),
+                       sum(w.busy_seconds for w in workers.values()), max(len(workers), 1))
     return sorted(workers.values(), key=lambda w: w.worker), total
 
 
@@ -211,7 +213,7 @@ def run_on_ray(
     `make_backend(config)` builds each worker's engine (default: the registry, like a local run;
     it is pickled to the workers)."""
     out, console = config.output_dir, console or Console(stderr=True)
-    with output_lock(out):
+    with output_lock(out):  # held to the end, the merge pass included
         episodes = [ep.index for ep in load_episodes(config)]
         shards = plan_shards(episodes, config.executor.shard_size)
         records = read_labels(out / "labels.jsonl")
@@ -221,18 +223,18 @@ def run_on_ray(
         results, wall = _run_shards(config, todo, stages, retry_failed, make_backend, console) if todo else ([], 0.0)
         merge_labels(shards, out)
         merge_caches(todo, out)
-    # The merge pass: the ordinary Runner over the merged folder finds every stage finished, so it
-    # asks nothing; it marks episodes done, exports and writes summary.json as a local run does.
-    runner = Runner(config, console, backend=_NoEngine())
-    runner.throughput = _throughput(results, wall)
-    try:
-        summary = runner.run(stages, export=export, retry_failed=False)
-    finally:
-        runner.close()
-    # The workers' engine starts and cache use, not the merge pass's (none): summary.json again.
-    summary.backend_load_seconds = sum(r.load_seconds for r in results)
-    summary.cache_hits, summary.cache_misses = sum(r.cache_hits for r in results), sum(r.cache_misses for r in results)
-    dump_json(out / "summary.json", {**summary.to_dict(), "shards": {"planned": len(shards), "run": [r.shard for r in results]}})
+        # The merge pass: the ordinary Runner over the merged folder finds every stage finished, so it
+        # asks nothing; it marks episodes done, exports and writes summary.json as a local run does.
+        runner = Runner(config, console, backend=_NoEngine())
+        runner.throughput = _throughput(results, wall)
+        try:
+            summary = runner.run(stages, export=export, retry_failed=False, lock=False)
+        finally:
+            runner.close()
+        # The workers' engine starts and cache use, not the merge pass's (none): summary.json again.
+        summary.backend_load_seconds = sum(r.load_seconds for r in results)
+        summary.cache_hits, summary.cache_misses = sum(r.cache_hits for r in results), sum(r.cache_misses for r in results)
+        dump_json(out / "summary.json", {**summary.to_dict(), "shards": {"planned": len(shards), "run": [r.shard for r in results]}})
     console.print(f"ray executor: {len(results)} of {len(shards)} shards run ({len(shards) - len(todo)} finished before); "
                   f"workers: engine start {summary.backend_load_seconds:.1f} s, {summary.cache_hits} answered from cache, "
                   f"{summary.cache_misses} sent (the table's backend and cache rows are the merge pass's)")

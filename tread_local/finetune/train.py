@@ -1,4 +1,5 @@
-"""LoRA fine-tuning (peft) of the card's Qwen2.5-VL on examples from a labels.jsonl.
+"""LoRA fine-tuning (peft) of the card's Qwen2.5-VL on examples from a labels.jsonl (or, with
+train.method full, of all its language-model weights).
 
 Settings come from one YAML file (finetune/*.yaml) validated by `FinetuneConfig`. Every input is
 checked and every example built and tokenised before the model is loaded, so bad input fails in
@@ -19,14 +20,15 @@ from typing import Any, Literal
 
 import torch
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field
 
 from tread_local.cards import CardError, ModelCard, load_card, weights_error
-from tread_local.config import ConfigError, RunConfig, _set_dotted, load_config
+from tread_local.config import ConfigError, RunConfig, load_config, load_settings
 from tread_local.finetune.data import IGNORE, Encoded, ExampleSet, FinetuneDataError, collate, encode, labels_examples, split_episodes
 from tread_local.labels import STAGES, Stage, dump_json
 
 ADAPTER_DIR = "adapter"  # the final adapter inside the output folder
+MODEL_DIR = "model"  # train.method full: the final checkpoint inside the output folder (load it as a card's weights)
 METRICS_FILE = "metrics.jsonl"
 INFO_FILE = "tread_adapter.json"  # beside adapter_config.json: which card and examples it was trained for
 STATE_FILE = "training_state.pt"  # optimiser, schedule and random state, for --resume
@@ -66,6 +68,10 @@ class LoraSettings(_Section):
 
 
 class TrainSettings(_Section):
+    # lora: adapters (the lora section). full: every language-model weight (the tied embedding too),
+    # the vision tower frozen; for a random base (the tiny model) that LoRA cannot reach. Writes a
+    # whole checkpoint (model/) instead of an adapter.
+    method: Literal["lora", "full"] = "lora"
     steps: int = Field(100, ge=1)  # optimiser steps
     batch_size: int = Field(1, ge=1)  # examples per micro-batch
     grad_accum: int = Field(8, ge=1)  # micro-batches per optimiser step
@@ -92,27 +98,7 @@ class FinetuneConfig(_Section):
 
 def load_finetune_config(path: Path | None, overrides: dict[str, Any] | None = None) -> FinetuneConfig:
     """A finetune YAML (relative paths in it resolve against its folder) with dotted overrides."""
-    data: dict[str, Any] = {}
-    if path is not None:
-        try:
-            data = yaml.safe_load(path.read_text()) or {}
-        except FileNotFoundError:
-            raise ConfigError(f"{path}: finetune config file not found") from None
-        except yaml.YAMLError as e:
-            raise ConfigError(f"{path}: not valid YAML: {e}") from None
-        if not isinstance(data, dict):
-            raise ConfigError(f"{path}: a finetune config must be a mapping of settings")
-        for section, key in (("data", "labels"), ("data", "run_config"), ("data", "dataset"), (None, "output_dir")):
-            node = data.get(section, {}) if section else data
-            if isinstance(node, dict) and isinstance(node.get(key), str) and not Path(node[key]).expanduser().is_absolute():
-                node[key] = str(path.parent / node[key])
-    for key, value in (overrides or {}).items():
-        _set_dotted(data, key, value)
-    try:
-        return FinetuneConfig.model_validate(data)
-    except ValidationError as e:
-        where = str(path) if path else "finetune config"
-        raise ConfigError("\n".join(f"{where}: field '{'.'.join(map(str, err['loc']))}': {err['msg']}" for err in e.errors())) from None
+    return load_settings(FinetuneConfig, path, overrides, ("data.labels", "data.run_config", "data.dataset", "output_dir"), "finetune config")
 
 
 def training_card(cfg: FinetuneConfig) -> ModelCard:
@@ -193,6 +179,14 @@ def with_lora(model: Any, lora: LoraSettings, seed: int) -> Any:
         raise ConfigError(f"field 'lora.target_modules' {lora.target_modules}: {e}") from None
 
 
+def language_model_only(model: Any) -> Any:
+    """train.method full: the language model's weights (and the output layer) trainable, the vision tower frozen."""
+    model.requires_grad_(False)
+    model.model.language_model.requires_grad_(True)
+    model.lm_head.requires_grad_(True)  # tied to the embedding in the tiny model; its own weight otherwise
+    return model
+
+
 def batch_loss(model: Any, batch: dict[str, torch.Tensor], device: str) -> tuple[torch.Tensor, int]:
     """Mean cross-entropy over the batch's answer tokens, and how many there are.
 
@@ -241,7 +235,7 @@ def _lr_factor(step: int, settings: TrainSettings) -> float:
 @dataclass(frozen=True)
 class TrainResult:
     output_dir: Path
-    adapter: Path
+    adapter: Path  # the final adapter; with train.method full, the final checkpoint (model/)
     train_examples: int
     eval_examples: int
     skipped: list[tuple[str, str]]
@@ -285,14 +279,15 @@ def train(
             f.write(json.dumps(entry) + "\n")
 
     pad = data.processor.tokenizer.pad_token_id
-    model = with_lora(load_model(data.card, settings.dtype, settings.device), cfg.lora, settings.seed)
+    base = load_model(data.card, settings.dtype, settings.device)
+    model = with_lora(base, cfg.lora, settings.seed) if settings.method == "lora" else language_model_only(base)
     model.train()
     trainable = [p for p in model.parameters() if p.requires_grad]
     optimiser = torch.optim.AdamW(trainable, lr=settings.lr, weight_decay=settings.weight_decay)
     schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda step: _lr_factor(step, settings))
     batches = _batches(data.train, settings.batch_size, random.Random(settings.seed))
     if saved is not None:
-        _restore(saved[0], model, optimiser, schedule, settings.device)
+        _restore(saved[0], model, optimiser, schedule, settings.device, settings.method)
         for _ in range(saved[1] * settings.grad_accum):  # the same example order as an uninterrupted run
             next(batches)
         log(f"resumed from {saved[0]} (step {saved[1]})")
@@ -323,7 +318,8 @@ def train(
             log(f"step {step}: eval loss {metrics[-1]['eval_loss']:.4f}")
         if settings.save_every and step % settings.save_every == 0 and step != settings.steps:
             save_adapter(model, output_dir / f"checkpoint-{step}", data, step, optimiser, schedule)
-    adapter = save_adapter(model, output_dir / ADAPTER_DIR, data, settings.steps, optimiser, schedule)
+    final = output_dir / (ADAPTER_DIR if settings.method == "lora" else MODEL_DIR)
+    adapter = save_adapter(model, final, data, settings.steps, optimiser, schedule)
     return TrainResult(output_dir, adapter, len(data.train), len(data.eval), data.examples.skipped, metrics, model.eval())
 
 
@@ -363,11 +359,16 @@ def _latest_state(output_dir: Path, cfg: FinetuneConfig) -> tuple[Path, int]:
     return folder, step
 
 
-def _restore(folder: Path, model: Any, optimiser: Any, schedule: Any, device: str) -> None:
+def _restore(folder: Path, model: Any, optimiser: Any, schedule: Any, device: str, method: str = "lora") -> None:
     from peft import set_peft_model_state_dict
     from safetensors.torch import load_file
 
-    set_peft_model_state_dict(model, load_file(str(folder / "adapter_model.safetensors"), device=device))
+    if method == "full":
+        missing, unexpected = model.load_state_dict(load_file(str(folder / "model.safetensors"), device=device), strict=False)
+        if unexpected or any(k != "lm_head.weight" for k in missing):  # a tied output layer is not saved
+            raise ConfigError(f"{folder}: checkpoint does not match the model ({missing[:3]} missing, {unexpected[:3]} unexpected)")
+    else:
+        set_peft_model_state_dict(model, load_file(str(folder / "adapter_model.safetensors"), device=device))
     state = torch.load(folder / STATE_FILE, map_location=device, weights_only=False)
     optimiser.load_state_dict(state["optimiser"])
     schedule.load_state_dict(state["schedule"])
