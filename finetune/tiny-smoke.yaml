@@ -10,6 +10,7 @@ lora:
   alpha: 16
   dropout: 0.0
 train:
+  method: lora          # full: every language-model weight instead (LoRA cannot make the random base segment; scripts/bench_finetune.py)
   steps: 6
   batch_size: 2
   grad_accum: 1

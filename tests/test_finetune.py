@@ -21,7 +21,7 @@ from tread_local.cards import load_card
 from tread_local.cli import app
 from tread_local.config import ConfigError, load_config
 from tread_local.finetune.data import IGNORE, FinetuneDataError, collate, ground_truth_labels, labels_examples
-from tread_local.finetune.train import ADAPTER_DIR, METRICS_FILE, evaluate, load_finetune_config, load_model, merge, prepare, train
+from tread_local.finetune.train import ADAPTER_DIR, METRICS_FILE, MODEL_DIR, evaluate, load_finetune_config, load_model, merge, prepare, train
 from tread_local.labels import read_labels, write_labels
 from tread_local.runner import Runner, effective_card
 
@@ -293,3 +293,23 @@ def test_labels_no_schema_valid_answer_can_say_are_skipped_with_the_reason(sampl
     assert set(why) == {"diversify/0/1", "decompose/1/0"}
     assert "paraphrases" in why["diversify/0/1"] and "subtasks" in why["decompose/1/0"]
     assert len(result.examples) == len(labels_examples(labels, run, load_card(CARD)).examples) - 2
+
+
+def test_full_fine_tuning_trains_the_language_model_and_loads_as_weights(tiny_model, sample_dataset, labels, probe, engine, tmp_path):
+    """train.method full (for a random base LoRA cannot reach): the language model's weights move,
+    the vision tower's do not, and the saved checkpoint is a card's weights for the transformers backend."""
+    cfg = smoke(sample_dataset, **{
+        "data.stages": ["decompose"], "data.eval_fraction": 0.0, "train.method": "full", "train.batch_size": 64,
+        "train.steps": 3, "train.lr": 1e-3, "train.save_every": None,
+    })
+    result = train(cfg, labels, tmp_path / "full")
+    losses = [m["loss"] for m in result.metrics if "loss" in m]
+    assert losses[-1] < losses[0] - 0.05, losses
+    assert result.adapter == tmp_path / "full" / MODEL_DIR and (result.adapter / "model.safetensors").is_file()
+    base = load_model(load_card(CARD), "float32", "cpu").state_dict()
+    trained = result.model.state_dict()
+    assert (trained["model.language_model.layers.0.self_attn.q_proj.weight"] - base["model.language_model.layers.0.self_attn.q_proj.weight"]).abs().max() > 1e-4
+    assert all(torch.equal(trained[k], v) for k, v in base.items() if k.startswith("model.visual."))
+    inputs = engine._inputs([probe])
+    loaded = TransformersBackend(load_card(CARD).model_copy(update={"weights": str(result.adapter)}))
+    torch.testing.assert_close(_logits(loaded._model, inputs), _logits(result.model, inputs), atol=1e-4, rtol=1e-4)
