@@ -34,6 +34,8 @@ OutputOpt = Annotated[Path | None, typer.Option("--output", "-o", help="Output f
 CardOpt = Annotated[str | None, typer.Option("--card", help="Model card name or YAML path.")]
 SetOpt = Annotated[list[str] | None, typer.Option("--set", "-s", help="Override a setting: KEY=VALUE (dotted keys, YAML values).")]
 RetryOpt = Annotated[bool, typer.Option("--retry-failed", help="Run failed episodes again.")]
+GroundTruthOpt = Annotated[Path | None, typer.Option("--ground-truth", "-g", help="Segments JSONL (default: <dataset>/ground_truth.jsonl if present).")]
+ParaphrasesOpt = Annotated[bool, typer.Option("--paraphrases/--no-paraphrases", help="Score paraphrases with all-MiniLM-L6-v2.")]
 
 
 def _config(config: Path | None, dataset: Path | None, output: Path | None, card: str | None, sets: list[str] | None) -> RunConfig:
@@ -179,9 +181,9 @@ def eval_cmd(
     dataset: DatasetOpt = None,
     output: OutputOpt = None,
     set_: SetOpt = None,
-    ground_truth: Annotated[Path | None, typer.Option("--ground-truth", "-g", help="Segments JSONL (default: <dataset>/ground_truth.jsonl).")] = None,
+    ground_truth: GroundTruthOpt = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="Where to write the record (default: <output>/eval.json).")] = None,
-    paraphrases: Annotated[bool, typer.Option("--paraphrases/--no-paraphrases", help="Score paraphrases with all-MiniLM-L6-v2.")] = True,
+    paraphrases: ParaphrasesOpt = True,
 ) -> None:
     """Measure a run's labels against ground truth, beside uniform and kinematic baselines (no VLM calls)."""
     from tread_local.eval.run import run_eval
@@ -208,8 +210,8 @@ def report_cmd(
     output: OutputOpt = None,
     set_: SetOpt = None,
     report_dir: Annotated[Path | None, typer.Option("--report-dir", "-r", help="Report folder (default: <output>/report).")] = None,
-    ground_truth: Annotated[Path | None, typer.Option("--ground-truth", "-g", help="Segments JSONL (default: <dataset>/ground_truth.jsonl if present).")] = None,
-    paraphrases: Annotated[bool, typer.Option("--paraphrases/--no-paraphrases", help="Score paraphrases with all-MiniLM-L6-v2.")] = True,
+    ground_truth: GroundTruthOpt = None,
+    paraphrases: ParaphrasesOpt = True,
     previews: Annotated[bool, typer.Option("--previews/--no-previews", help="Write an mp4 preview of every segment.")] = True,
 ) -> None:
     """Write a static HTML report of a run: film strips, timelines, paraphrases, repairs, failures, eval metrics (no VLM calls)."""

@@ -163,12 +163,12 @@ class Snap:
 
 
 def refine_starts(
-    starts: list[int], arrays: dict[str, np.ndarray], *, fps: float, length: int, window_s: float, min_frames: int
+    starts: list[int], found: list[Candidate], *, fps: float, length: int, window_s: float, min_frames: int
 ) -> tuple[list[int], list[Snap]]:
     """Kinematic boundary refinement of a segmentation given by its segments' start frames (the
-    first is 0): each inner boundary snapped by `snap_boundaries` within window_s seconds
-    (rounded to frames). Returns the new start frames and the boundaries that moved."""
-    found = candidates(arrays, fps, length)
+    first is 0): each inner boundary snapped by `snap_boundaries` to one of the episode's
+    `candidates` within window_s seconds (rounded to frames). Returns the new start frames and the
+    boundaries that moved."""
     moved = snap_boundaries(starts[1:], found, length=length, window=round(window_s * fps), min_frames=min_frames)
     snaps = [Snap(k, old, new, c.kind) for k, (old, (new, c)) in enumerate(zip(starts[1:], moved, strict=True), start=1) if c and new != old]
     return [starts[0], *(new for new, _ in moved)], snaps

@@ -10,26 +10,22 @@
 
 from __future__ import annotations
 
-import numpy as np
-
 from tread_local.eval.metrics import Ranges, ranges_from_boundaries, uniform_ranges
-from tread_local.kinematics import candidates, kinematic_boundaries, refine_starts
+from tread_local.kinematics import Candidate, kinematic_boundaries, refine_starts
 
 __all__ = ["kinematic", "refined", "uniform"]
 
-
-def uniform(length: int, parts: int) -> list[tuple[int, int]]:
-    return uniform_ranges(length, parts)
+uniform = uniform_ranges  # (length, parts) -> ranges
 
 
-def kinematic(arrays: dict[str, np.ndarray], *, fps: float, length: int, parts: int, min_frames: int) -> list[tuple[int, int]]:
-    found = candidates(arrays, fps, length)
+def kinematic(found: list[Candidate], *, length: int, parts: int, min_frames: int) -> list[tuple[int, int]]:
+    """`parts` ranges cut at the episode's kinematic candidates (`kinematics.candidates`)."""
     return ranges_from_boundaries(kinematic_boundaries(found, length=length, parts=parts, min_frames=min_frames), length)
 
 
 def refined(
-    ranges: Ranges, arrays: dict[str, np.ndarray], *, fps: float, length: int, window_s: float, min_frames: int
+    ranges: Ranges, found: list[Candidate], *, fps: float, length: int, window_s: float, min_frames: int
 ) -> tuple[list[tuple[int, int]], int]:
     """The refined ranges and how many boundaries moved."""
-    starts, snaps = refine_starts([s for s, _ in ranges], arrays, fps=fps, length=length, window_s=window_s, min_frames=min_frames)
+    starts, snaps = refine_starts([s for s, _ in ranges], found, fps=fps, length=length, window_s=window_s, min_frames=min_frames)
     return ranges_from_boundaries(starts[1:], length), len(snaps)

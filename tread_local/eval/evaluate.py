@@ -31,6 +31,7 @@ from tread_local.eval.metrics import (
     mean_iou,
 )
 from tread_local.eval.paraphrase import NEAR_DUPLICATE_COSINE, Encoder, score_segment
+from tread_local.kinematics import candidates
 from tread_local.labels import STAGES, EpisodeLabels
 from tread_local.repair import min_frames as min_frames_of
 
@@ -41,15 +42,16 @@ REFINE_RULE = "kinematic_snap"  # a refinement, not a repair of a bad answer: no
 def _episode_methods(rec: EpisodeLabels, truth: list[tuple[int, int]], arrays: dict[str, np.ndarray], *, window_s: float, min_frames: int) -> tuple[dict[str, list[tuple[int, int]]], int]:
     assert rec.segments
     vlm = [(s.start_frame, s.end_frame) for s in rec.segments]
-    refined, moved = baselines.refined(vlm, arrays, fps=rec.fps, length=rec.length, window_s=window_s, min_frames=min_frames)
-    kin = {"fps": rec.fps, "length": rec.length, "min_frames": min_frames}
+    found = candidates(arrays, rec.fps, rec.length)  # once: the refinement and both kinematic baselines use them
+    refined, moved = baselines.refined(vlm, found, fps=rec.fps, length=rec.length, window_s=window_s, min_frames=min_frames)
+    kin = {"length": rec.length, "min_frames": min_frames}
     return {
         "vlm": vlm,
         "vlm_refined": refined,
         "uniform@pred": baselines.uniform(rec.length, len(vlm)),
         "uniform@true": baselines.uniform(rec.length, len(truth)),
-        "kinematic@pred": baselines.kinematic(arrays, parts=len(vlm), **kin),
-        "kinematic@true": baselines.kinematic(arrays, parts=len(truth), **kin),
+        "kinematic@pred": baselines.kinematic(found, parts=len(vlm), **kin),
+        "kinematic@true": baselines.kinematic(found, parts=len(truth), **kin),
     }, moved
 
 
@@ -166,7 +168,8 @@ def evaluate(
             "paraphrases": paraphrases.get(rec.episode_index),
         })
     count_ok = [e["plan_parts"] == e["true_parts"] for e in per_episode]
-    vlm, refined = (_pool([e["methods"][m] for e in per_episode]) for m in ("vlm", "vlm_refined"))
+    pooled = {m: _pool([e["methods"][m] for e in per_episode]) for m in METHODS}
+    vlm, refined = pooled["vlm"], pooled["vlm_refined"]
     before, after = vlm["boundary_error_frames"], refined["boundary_error_frames"]
     return {
         "ground_truth": str(truth.path),
@@ -183,7 +186,7 @@ def evaluate(
             "done_without_truth": [r.episode_index for r in done if r.episode_index not in truth.episodes],
             "truth_not_done": sorted(set(truth.episodes) - {r.episode_index for r in done}),
         },
-        "methods": {m: _pool([e["methods"][m] for e in per_episode]) for m in METHODS},
+        "methods": pooled,
         "refinement": {
             "window_s": window_s,
             "boundaries": boundaries,

@@ -29,11 +29,9 @@ from __future__ import annotations
 import json
 import math
 import re
-import shutil
-import tempfile
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from tread_local.export.mix import MIXTURE_FILE
@@ -46,6 +44,7 @@ from tread_local.export.rlds import (
     language_keys,
     prepare_rlds,
 )
+from tread_local.formats.lerobot_v3 import staged_dir
 from tread_local.labels import EpisodeLabels, dump_json, read_labels, write_atomic
 
 OCTO_MAX_TOKENS = 16  # octo's text_processor: HFTokenizer("t5-base", max_length=16, truncation=True)
@@ -222,22 +221,14 @@ def write_octo_hook(
         too_long += _too_long(counter, name, episodes, language_keys(len(episodes[0].instructions)))
 
     t0 = time.monotonic()
-    with tempfile.TemporaryDirectory(prefix=".rlds.tmp-", dir=mixdir) as stage:
+    target = mixdir / RLDS_DIR
+    with staged_dir(target) as stage:  # the whole rlds/ folder is replaced, or kept as it was
         try:
             built = build_rlds(list(jobs.values()), stage)
         except RldsError as e:
             raise OctoHookError(str(e)) from None
-        target = mixdir / RLDS_DIR
-        old = None
-        if target.exists():
-            old = Path(tempfile.mkdtemp(prefix=".rlds.old-", dir=mixdir))
-            target.rename(old / RLDS_DIR)
-        Path(stage).rename(target)
-        Path(stage).mkdir()  # for TemporaryDirectory's clean-up
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
     seconds = time.monotonic() - t0
-    results = {k: RldsResult(**{**r.__dict__, "data_dir": target}) for k, r in zip(jobs, built, strict=True)}
+    results = {k: replace(r, data_dir=target) for k, r in zip(jobs, built, strict=True)}
 
     weights = [float(mixture["weights"][k]) for k in ("D", variant)]
     kwargs_list = [_dataset_kwargs(results[k], target) for k in ("D", variant)]

@@ -67,7 +67,7 @@ from tread_local.formats.lerobot_v3 import (
     LeRobotV3Dataset,
     _parent_made,
     _place_file,
-    _staged_dir,
+    staged_dir,
     _write_json,
 )
 
@@ -143,7 +143,7 @@ def write_v21(source_root: str | Path, out_root: str | Path, *, video: VideoMode
     features = _features(source, encoding)
     task_of = dict(enumerate(source.tasks))
 
-    with _staged_dir(out_root) as stage:
+    with staged_dir(out_root) as stage:
         encoded: dict[tuple[str, str, int, int], Path] = {}  # (camera, source mp4, first frame, length) -> staged mp4
         episodes_lines, stats_lines = [], []
         frames = linked = 0

@@ -632,7 +632,7 @@ def _parent_made(path: Path) -> Path:
 
 
 @contextlib.contextmanager
-def _staged_dir(out_root: Path) -> Iterator[Path]:
+def staged_dir(out_root: Path) -> Iterator[Path]:
     """An empty folder beside out_root that replaces it on success and is removed on failure.
 
     Readers see either the old dataset or the complete new one: the swap is two renames on one
@@ -702,7 +702,7 @@ def write_dataset(
     if first is None:
         raise DatasetError(f"{root}: no episodes to write")
     features = _new_features(root, first, fps, encoder)
-    with _staged_dir(root) as stage:
+    with staged_dir(root) as stage:
         builder = _DatasetBuilder(stage, fps, features)
         try:
             for e, episode in enumerate(itertools.chain([first], stream)):
@@ -900,7 +900,7 @@ def write_subepisodes(
         for key in source.video_keys
     }
 
-    with _staged_dir(out_root) as stage:
+    with staged_dir(out_root) as stage:
         builder = _DatasetBuilder(stage, source.fps, source.features)
         placed: set[str] = set()  # video relpaths already in the stage
         linked: set[Path] = set()  # staged files that share their bytes with the source

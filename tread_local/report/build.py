@@ -10,7 +10,7 @@ Layout of the report folder:
     plots/*.svg                 matplotlib plots
     eval.json                   the eval record the metrics were read from (eval/evaluate.py)
     report.json                 what was built (marks the folder as a report: only such a folder is replaced)
-The folder is built beside its destination and renamed into place (formats.lerobot_v3._staged_dir),
+The folder is built beside its destination and renamed into place (formats.lerobot_v3.staged_dir),
 so a reader sees the old report or the complete new one.
 """
 
@@ -31,7 +31,7 @@ from tread_local.eval.ground_truth import Truth, load_truth
 from tread_local.eval.metrics import TOLERANCES_S
 from tread_local.eval.paraphrase import Encoder, score_segment
 from tread_local.eval.tables import LABELS, summary_lines
-from tread_local.formats.lerobot_v3 import _staged_dir
+from tread_local.formats.lerobot_v3 import staged_dir
 from tread_local.labels import EpisodeLabels, LabelsError, read_labels
 from tread_local.report import plots
 from tread_local.report.media import (
@@ -160,7 +160,7 @@ def build_report(
     order = sorted(records)
     pages = {i: f"episodes/{episodes[i].key}.html" for i in order}
     rows, media_errors = [], {}
-    with _staged_dir(out) as stage:
+    with staged_dir(out) as stage:
         (stage / "episodes").mkdir()
         (stage / "plots").mkdir()
         episode_tpl = env.get_template("episode.html")

@@ -10,7 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from tread_local.backends.base import Answer, Message, Request
 from tread_local.episodes import Episode
-from tread_local.kinematics import refine_starts
+from tread_local.kinematics import candidates, refine_starts
 from tread_local.labels import EpisodeLabels, Segment
 from tread_local.prompts import load_prompt
 from tread_local.repair import FrameRange, Repair, RepairRejected, frame_to_seconds, min_frames, repair_segments
@@ -133,7 +133,7 @@ def kinematic_refinement(ranges: list[FrameRange], episode: Episode, window_s: f
     """refine.kinematic: the repaired ranges with their boundaries snapped to the episode's gripper
     events / speed minima within window_s (tread_local/kinematics.py), each move a recorded repair."""
     starts, snaps = refine_starts(
-        [r.start for r in ranges], episode.arrays(), fps=episode.fps, length=episode.length, window_s=window_s, min_frames=shortest
+        [r.start for r in ranges], candidates(episode.arrays(), episode.fps, episode.length), fps=episode.fps, length=episode.length, window_s=window_s, min_frames=shortest
     )
     ends = [*starts[1:], episode.length]
     refined = [FrameRange(r.subtask, s, e) for r, s, e in zip(ranges, starts, ends, strict=True)]
