@@ -8,6 +8,8 @@ are built exactly as for reviewed labels), then relabels the held-out episodes' 
 transformers backend and greedy decoding, given the TRUE plan (stage 1 is written from the ground
 truth, so only segmentation is measured), once with the base model and once with the trained one,
 and scores both with `tread_local.eval.evaluate` (boundary error, F1@0.5 s) against ground truth.
+A third column relabels the same held-out episodes with every frame blanked (one grey value): what
+the trained model scores without seeing the robot (the plan, the duration and the prompt only).
 
     .venv/bin/python scripts/bench_finetune.py [--train 200] [--eval 20] [--steps 600] [--method full|lora]
 
@@ -18,12 +20,14 @@ in a folder (a rerun there reuses the datasets and the base model's answers from
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from rich.console import Console
 from rich.table import Table
@@ -57,9 +61,10 @@ SMOKE = Path(__file__).resolve().parent.parent / "finetune" / "tiny-smoke.yaml"
 TRAIN_SEED, EVAL_SEED = 101, 202  # the few-shot set is other episodes again (prompts/fewshot/default)
 
 
-def make_dataset(root: Path, episodes: int, seed: int, max_seconds: float | None) -> tuple[Path, float]:
+def make_dataset(root: Path, episodes: int, seed: int, max_seconds: float | None, blank: bool = False) -> tuple[Path, float]:
     """A sample dataset (the agent camera only: the one the VLM is shown) of `episodes` episodes,
-    each at most `max_seconds` long (longer ones are skipped, more generated)."""
+    each at most `max_seconds` long (longer ones are skipped, more generated); `blank`: every
+    frame one grey value (same episodes, actions and ground truth)."""
     t0 = time.perf_counter()
     if (root / GROUND_TRUTH_FILE).is_file() and len(load_ground_truth(root)) == episodes:  # --work: made by an earlier run
         return root, 0.0
@@ -69,6 +74,8 @@ def make_dataset(root: Path, episodes: int, seed: int, max_seconds: float | None
         made = sample_episodes(episodes=n, seed=seed, fps=10, cameras=(AGENT_CAMERA,))
         kept = [e for e in made if max_seconds is None or e.duration <= max_seconds][:episodes]
         n *= 2
+    if blank:
+        kept = [dataclasses.replace(e, frames={k: np.full_like(v, 128) for k, v in e.frames.items()}) for e in kept]
     write_sample_dataset(root, kept)
     return root, time.perf_counter() - t0
 
@@ -174,6 +181,7 @@ def main() -> None:
         work = args.work or Path(tmp)
         train_root, train_s = make_dataset(work / "train", args.train, TRAIN_SEED, args.max_seconds)
         eval_root, eval_s = make_dataset(work / "heldout", args.eval, EVAL_SEED, args.max_seconds)
+        blank_root, _ = make_dataset(work / "heldout-blank", args.eval, EVAL_SEED, args.max_seconds, blank=True)
         console.print(f"sample data: {args.train} train episodes in {train_s:.0f} s, {args.eval} held-out in {eval_s:.0f} s")
         run = run_yaml(work, args.few_shot)
         labels = train_root.with_name("train.tread") / "labels.jsonl"
@@ -206,26 +214,32 @@ def main() -> None:
         # With --work, a rerun's base answers come from the request cache in eval-base/.
         base, base_s, base_failed, base_retried = relabel_segment(run, eval_root, work / "eval-base", args.threads, 4)
         tuned, tuned_s, tuned_failed, tuned_retried = relabel_segment(run, eval_root, work / f"eval-{out.name}", args.threads, 4, **trained)
+        blind, blind_s, blind_failed, blind_retried = relabel_segment(
+            run, blank_root, work / f"eval-blank-{out.name}", args.threads, 4, **trained)
         metrics = _read_metrics(out / METRICS_FILE)
         examples = sum(1 for m in metrics if "loss" in m) * args.batch_size * args.grad_accum
 
     total = time.perf_counter() - started
-    b, t = base["methods"], tuned["methods"]
+    b, t, z = base["methods"], tuned["methods"], blind["methods"]
     table = Table(title=f"bench_finetune: stage 2 on {args.eval} held-out sample episodes, true plan, greedy, tiny model ({args.method})")
     table.add_column("metric")
-    for name in ("base (random)", f"trained ({args.method})", "uniform@true (oracle count)"):
+    for name in ("base (random)", f"trained ({args.method})", "trained, blank video", "uniform@true (oracle count)"):
         table.add_column(name, justify="right")
+    columns = (b["vlm"], t["vlm"], z["vlm"], t["uniform@true"])
+
+    def metric(name: str, get: Any, spec: str) -> tuple[str, ...]:
+        return (name, *(fmt(get(c), spec) for c in columns))
+
     rows = [
-        ("episodes segmented (failed)", f"{b['vlm']['episodes']} ({base_failed})", f"{t['vlm']['episodes']} ({tuned_failed})", "-"),
-        ("first answers rejected (asked again)", str(base_retried), str(tuned_retried), "-"),
-        ("boundary error, frames", fmt(b["vlm"]["boundary_error_frames"]), fmt(t["vlm"]["boundary_error_frames"]),
-         fmt(t["uniform@true"]["boundary_error_frames"])),
-        ("boundary error, s", fmt(b["vlm"]["boundary_error_s"], ".3f"), fmt(t["vlm"]["boundary_error_s"], ".3f"),
-         fmt(t["uniform@true"]["boundary_error_s"], ".3f")),
-        ("F1@0.5 s", fmt(b["vlm"]["f1"]["0.5"], ".3f"), fmt(t["vlm"]["f1"]["0.5"], ".3f"), fmt(t["uniform@true"]["f1"]["0.5"], ".3f")),
-        ("F1@1 s", fmt(b["vlm"]["f1"]["1"], ".3f"), fmt(t["vlm"]["f1"]["1"], ".3f"), fmt(t["uniform@true"]["f1"]["1"], ".3f")),
-        ("mean IoU", fmt(b["vlm"]["iou"], ".3f"), fmt(t["vlm"]["iou"], ".3f"), fmt(t["uniform@true"]["iou"], ".3f")),
-        (f"stage-2 seconds ({args.eval} eps; 0: from the request cache of an earlier --work run)", f"{base_s:.0f}", f"{tuned_s:.0f}", "-"),
+        ("episodes segmented (failed)", *(f"{c['episodes']} ({f})" for c, f in zip(columns[:3], (base_failed, tuned_failed, blind_failed), strict=True)), "-"),
+        ("first answers rejected (asked again)", str(base_retried), str(tuned_retried), str(blind_retried), "-"),
+        metric("boundary error, frames", lambda c: c["boundary_error_frames"], ".2f"),
+        metric("boundary error, s", lambda c: c["boundary_error_s"], ".3f"),
+        metric("F1@0.5 s", lambda c: c["f1"]["0.5"], ".3f"),
+        metric("F1@1 s", lambda c: c["f1"]["1"], ".3f"),
+        metric("mean IoU", lambda c: c["iou"], ".3f"),
+        (f"stage-2 seconds ({args.eval} eps; 0: from the request cache of an earlier --work run)", f"{base_s:.0f}", f"{tuned_s:.0f}",
+         f"{blind_s:.0f}", "-"),
     ]
     for row in rows:
         table.add_row(*row)

@@ -40,6 +40,17 @@ def sample_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return generate_sample_dataset(tmp_path_factory.mktemp("sample") / "sample", episodes=4, seed=0)
 
 
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """Training modules on 2 shared cores: one torch thread contends least (restored afterwards)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 def free_port() -> int:
     import socket
 

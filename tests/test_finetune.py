@@ -12,7 +12,7 @@ import torch
 from safetensors import safe_open
 from typer.testing import CliRunner
 
-from tread_local.backends.base import Answer, AnswerCallback, Backend, Request
+from tread_local.backends.base import Answer, AnswerCallback, Backend, BackendError, Request
 from tread_local.backends.hf import TransformersBackend
 from tread_local.backends.qwen_inputs import conversation
 from tread_local.backends.registry import create_backend
@@ -29,13 +29,7 @@ SMOKE = Path(__file__).resolve().parent.parent / "finetune" / "tiny-smoke.yaml"
 CARD = "tiny-qwen2.5-vl"
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """2 shared cores: one torch thread contends least (restored afterwards)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
@@ -200,8 +194,6 @@ def test_transformers_backend_with_the_adapter(trained, probe, engine, sample_da
     run = load_config(None, {"dataset": str(sample_dataset), "model": {"adapter": str(result.adapter)}})
     assert effective_card(run).adapter == str(result.adapter)
     assert model_identity(effective_card(run)) != model_identity(load_card(CARD))
-    with pytest.raises(ValueError, match="tread finetune merge"):
-        create_backend("vllm", card)
     # The merged checkpoint loads in the transformers backend and answers like the adapter.
     merged = merge(result.adapter, tmp_path / "merged", load_card(CARD))
     from_merged = TransformersBackend(load_card(CARD).model_copy(update={"weights": str(merged)}))
@@ -313,3 +305,91 @@ def test_full_fine_tuning_trains_the_language_model_and_loads_as_weights(tiny_mo
     inputs = engine._inputs([probe])
     loaded = TransformersBackend(load_card(CARD).model_copy(update={"weights": str(result.adapter)}))
     torch.testing.assert_close(_logits(loaded._model, inputs), _logits(result.model, inputs), atol=1e-4, rtol=1e-4)
+
+
+def _greedy(llm, prompt: dict, lora=None) -> tuple[list[int], list[float]]:
+    """Eight unconstrained greedy tokens and their log-probabilities, straight from vllm.LLM."""
+    from vllm import SamplingParams
+
+    (out,) = llm.generate([prompt], SamplingParams(temperature=0.0, max_tokens=8, logprobs=1), use_tqdm=False, lora_request=lora)
+    completion = out.outputs[0]
+    return list(completion.token_ids), [lp[t].logprob for t, lp in zip(completion.token_ids, completion.logprobs, strict=True)]
+
+
+def test_vllm_engine_and_server_apply_the_adapter_like_the_merged_checkpoint(trained, probe, sample_dataset, labels, tmp_path):
+    """vLLM's LoRA support: the engine sends the card's adapter with every request (a LoRARequest),
+    `tread serve` serves it by name (--lora-modules) and the openai backend asks for that name.
+    Both answer as the merged checkpoint does in the vLLM engine, and not as the base model."""
+    from conftest import VLLM_TEST_ARGS, free_port
+
+    from tread_local.backends.openai_server import OpenAIServerBackend
+    from tread_local.backends.vllm_engine import VllmBackend, lora_name
+    from tread_local.serve import start_server
+
+    _, result = trained
+    run = load_config(None, {"dataset": str(sample_dataset)})
+    requests = [probe, next(e.request for e in labels_examples(labels, run, load_card(CARD), ["decompose"]).examples)]
+    adapted = load_card(CARD).model_copy(update={"adapter": str(result.adapter)})
+    local = {"separate_engine_process": False, "enforce_eager": True, "distributed_executor_backend": "uni"}
+
+    engine = create_backend("vllm", adapted, local)
+    try:
+        prompt = engine._prompt(probe)
+        base, with_lora = _greedy(engine._llm, prompt), _greedy(engine._llm, prompt, engine._lora)
+        answers = [a.text for a in engine.generate(requests)]
+    finally:
+        engine.close()
+    assert all(a.startswith("{") for a in answers), answers
+    merged = merge(result.adapter, tmp_path / "merged", load_card(CARD))
+    engine = VllmBackend(load_card(CARD).model_copy(update={"weights": str(merged)}), **local)
+    try:
+        from_merged = _greedy(engine._llm, engine._prompt(probe))
+        assert [a.text for a in engine.generate(requests)] == answers
+    finally:
+        engine.close()
+    assert with_lora[0] == from_merged[0]
+    np.testing.assert_allclose(with_lora[1], from_merged[1], atol=1e-3)
+    assert base != with_lora  # the adapter changes the model's next-token distribution
+
+    server = start_server(adapted, port=free_port(), extra_args=VLLM_TEST_ARGS, log=tmp_path / "server.log")
+    try:
+        client = OpenAIServerBackend(adapted, url=server.url)
+        assert client.model == lora_name(adapted)
+        assert [a.text for a in client.generate(requests)] == answers
+        with pytest.raises(BackendError, match="--adapter"):  # a server without this adapter is refused
+            OpenAIServerBackend(adapted.model_copy(update={"adapter": str(tmp_path / "another-adapter")}), url=server.url)
+    finally:
+        server.stop()
+
+
+def test_two_processes_train_as_one_process_with_twice_the_accumulation(tiny_model, sample_dataset, labels, tmp_path):
+    """Data parallel through accelerate (two CPU processes under torchrun, gloo): each step's
+    gradients are averaged over both processes' micro-batches, so the losses, the eval loss and
+    the adapter are those of one process accumulating both; only the main process writes."""
+    import json
+    import subprocess
+    import sys
+
+    from conftest import free_port
+
+    sets = {"data.stages": ["decompose", "diversify"], "train.steps": 2, "train.batch_size": 2, "train.lr": 1e-2,
+            "train.eval_every": 2, "train.save_every": None}
+    one = train(smoke(sample_dataset, **sets, **{"train.grad_accum": 2}), labels, tmp_path / "one")
+    tread = Path(sys.executable).with_name("tread")
+    argv = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", str(free_port()), str(tread),
+            "finetune", "train", "--config", str(SMOKE), "--labels", str(labels), "--output", str(tmp_path / "two"),
+            "--set", f"data.dataset={sample_dataset}", "--set", "train.grad_accum=1",
+            *[a for k, v in sets.items() for a in ("--set", f"{k}={json.dumps(v)}")]]
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    said = done.stdout + done.stderr
+    assert "2 processes" in said and said.count("adapter: ") == 1, said[-3000:]
+    two = [json.loads(line) for line in (tmp_path / "two" / METRICS_FILE).read_text().splitlines()]
+    assert len(two) == len(one.metrics)
+    for a, b in zip(one.metrics, two, strict=True):
+        assert {k: pytest.approx(v, rel=1e-4) for k, v in a.items() if k not in ("seconds", "grad_norm")} == {
+            k: v for k, v in b.items() if k not in ("seconds", "grad_norm")}
+    both = _tensors(one.adapter), _tensors(tmp_path / "two" / ADAPTER_DIR)
+    assert both[0].keys() == both[1].keys()
+    for key, value in both[0].items():
+        torch.testing.assert_close(both[1][key], value, atol=1e-5, rtol=1e-4)

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -64,8 +65,9 @@ class ModelCard(BaseModel):
     family: Literal["qwen2_5_vl"] = "qwen2_5_vl"
     weights: str  # a hub id (resolved from the local hub cache only) or a local folder; "~" and $TREAD_HOME expand
     revision: str | None = None
-    # A LoRA adapter folder (peft; what `tread finetune train` writes) applied on top of `weights`.
-    # Only the transformers backend loads one; for vLLM, merge it first (`tread finetune merge`).
+    # A LoRA adapter folder (peft; what `tread finetune train` writes) applied on top of `weights`:
+    # the transformers backend merges it in memory, the vLLM engine and `tread serve` load it with
+    # vLLM's LoRA support (or merge it into a checkpoint with `tread finetune merge`).
     adapter: str | None = None
     dtype: Literal["bfloat16", "float16", "float32"] = "bfloat16"
     max_model_len: int = Field(ge=512)
@@ -88,6 +90,17 @@ class ModelCard(BaseModel):
 
     def adapter_path(self) -> Path | None:
         return None if self.adapter is None else Path(self.adapter.replace("$TREAD_HOME", str(home()))).expanduser()
+
+    def adapter_config(self) -> dict[str, Any]:
+        """The adapter's peft settings (adapter_config.json); a clear CardError when there is none."""
+        path = self.adapter_path()
+        config = None if path is None else path / "adapter_config.json"
+        if config is None or not config.is_file():
+            raise CardError(f"card {self.name!r}: no LoRA adapter at {path} (field 'adapter'; no adapter_config.json there)")
+        try:
+            return json.loads(config.read_text())
+        except json.JSONDecodeError as e:
+            raise CardError(f"card {self.name!r}: {config} is not JSON ({e})") from None
 
 
 TINY_CARD = "tiny-qwen2.5-vl"

@@ -268,6 +268,7 @@ def serve_cmd(
     ctx: typer.Context,
     card: Annotated[str, typer.Option("--card", help="Model card name or YAML path.")] = "tiny-qwen2.5-vl",
     weights: Annotated[str | None, typer.Option(help="Overrides the card's weights (local folder or cached hub id).")] = None,
+    adapter: Annotated[str | None, typer.Option(help="A LoRA adapter folder (tread finetune train) to serve beside the base model.")] = None,
     host: Annotated[str, typer.Option(help="Address to listen on.")] = "127.0.0.1",
     port: Annotated[int, typer.Option(help="Port to listen on.")] = 8000,
     ready_timeout: Annotated[float, typer.Option(help="Seconds to wait for the server to be ready.")] = 900.0,
@@ -279,14 +280,14 @@ def serve_cmd(
 
     try:
         c = load_card(card)
-        if weights:
-            c = c.model_copy(update={"weights": weights})
+        c = c.model_copy(update={k: v for k, v in (("weights", weights), ("adapter", adapter)) if v})
         _say(" ".join(server_command(c, host, port, ctx.args)))
         server = start_server(c, host, port, ctx.args, ready_timeout_s=ready_timeout)
     except (CardError, ServerError) as e:
         raise _fail(e) from None
+    adapter_set = "" if c.adapter is None else f" --set model.adapter={c.adapter_path()}"
     _say(f"serving card {c.name!r} at {server.url} (PID {server.pid}); relabel through it with "
-        f"--set backend.name=openai --set backend.options.url={server.url}")
+        f"--set backend.name=openai --set backend.options.url={server.url}{adapter_set}")
     signal.signal(signal.SIGTERM, lambda *_: server.stop())
     try:
         server.process.wait()
@@ -489,21 +490,28 @@ app.add_typer(finetune_app, name="finetune")
 def finetune_train_cmd(
     config: Annotated[Path, typer.Option("--config", "-c", help="Finetune YAML, e.g. finetune/lora.yaml or finetune/tiny-smoke.yaml.")],
     labels: Annotated[Path | None, typer.Option("--labels", "-l", help="A labels.jsonl (overrides data.labels).")] = None,
-    output: Annotated[Path | None, typer.Option("--output", "-o", help="Output folder (default: <labels folder>/finetune/<config name>).")] = None,
+    captions: Annotated[Path | None, typer.Option("--captions", help="A captions JSONL (overrides data.captions).")] = None,
+    output: Annotated[Path | None, typer.Option("--output", "-o", help="Output folder (default: <labels or captions folder>/finetune/<config name>).")] = None,
     set_: SetOpt = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue the run in the output folder from its latest saved state.")] = False,
 ) -> None:
-    """Train a LoRA adapter on the done episodes of a labels.jsonl; writes adapter/, checkpoints and metrics.jsonl."""
-    from tread_local.finetune.train import default_output, load_finetune_config, train
+    """Train a LoRA adapter on the done episodes of a labels.jsonl and/or a captions JSONL; writes adapter/, checkpoints and metrics.jsonl."""
+    from tread_local.finetune.train import (
+        data_file,
+        default_output,
+        load_finetune_config,
+        train,
+    )
 
     try:
-        cfg = load_finetune_config(config, dict(parse_override(s) for s in set_ or []))
+        overrides = dict(parse_override(s) for s in set_ or [])
+        cfg = load_finetune_config(config, overrides | ({"data.captions": str(captions)} if captions else {}))
         path = labels or cfg.data.labels
-        if path is None:
-            raise ConfigError("no labels: give --labels or set data.labels in the finetune config")
-        result = train(cfg, path, output or default_output(cfg, path, config.stem), log=_say, resume=resume)
+        result = train(cfg, path, output or default_output(cfg, data_file(cfg, path), config.stem), log=_say, resume=resume)
     except USER_ERRORS as e:
         raise _fail(e) from None
+    if not result.main_process:  # accelerate launch: the main process reports
+        return
     _say(f"adapter: {result.adapter} ({result.train_examples} train / {result.eval_examples} eval examples); "
         f"metrics: {result.output_dir / 'metrics.jsonl'}; use it with --set model.adapter={result.adapter}")
     for example, why in result.skipped:

@@ -21,7 +21,7 @@ class _Section(BaseModel):
 class ModelSection(_Section):
     card: str = "tiny-qwen2.5-vl"  # a name in model_cards/ or a path to a card YAML
     weights: str | None = None  # overrides the card's weights (local folder or hub id)
-    adapter: str | None = None  # overrides the card's LoRA adapter folder (transformers backend)
+    adapter: str | None = None  # overrides the card's LoRA adapter folder (a peft adapter; every backend applies it)
 
 
 class BackendSection(_Section):
@@ -92,7 +92,7 @@ class ExecutorSection(_Section):
     # GPUs per actor (vLLM tensor parallel size); None: the card's tensor_parallel on a cluster with GPUs, else 0.
     gpus_per_worker: int | None = Field(None, ge=0)
     cpus_per_worker: float = Field(1.0, gt=0.0)  # Ray CPU resources per actor
-    max_retries: int = Field(3, ge=0)  # restarts of a lost actor (its shard is resumed there)
+    max_retries: int = Field(3, ge=0)  # per shard: retries (on another worker) after its worker died; per actor: Ray restarts
 
 
 class RunConfig(_Section):

@@ -60,6 +60,18 @@ class Throughput:
 
 
 @dataclass
+class WorkersReport:
+    """What an executor's workers did this run (the Ray executor's actors), reported by the pass that
+    merges their outputs instead of its own numbers (it asks nothing)."""
+
+    workers: list[Throughput]
+    total: Throughput  # all workers, wall time of their run
+    load_seconds: float  # engine starts, summed over the workers
+    cache_hits: int
+    cache_misses: int
+
+
+@dataclass
 class RunSummary:
     episodes: int = 0
     done: int = 0
@@ -135,9 +147,9 @@ class Runner:
         self.out = config.output_dir
         self.labels_path = self.out / "labels.jsonl"
         self._cache: RequestCache | None = None
-        # Set by an executor that ran the stages elsewhere (Ray): its workers' and total throughput,
-        # reported instead of this process's own.
-        self.throughput: tuple[list[Throughput], Throughput] | None = None
+        # Set by an executor that ran the stages elsewhere (Ray): its workers' throughput, engine
+        # starts and cache use, reported (table and summary.json) instead of this process's own.
+        self.elsewhere: WorkersReport | None = None
 
     @property
     def backend(self) -> Backend:
@@ -185,8 +197,12 @@ class Runner:
             summary.stage_seconds[name] = time.perf_counter() - t0 - (self._load_seconds - loaded_before)
         summary.backend_load_seconds = self._load_seconds
         mine = Throughput("local", worked, sum(summary.stage_seconds.values()), answerer.sent_tokens, sum(summary.vlm_seconds.values()))
-        summary.workers, summary.total = self.throughput or ([mine], replace(mine, worker="total"))
+        summary.workers, summary.total = [mine], replace(mine, worker="total")
         summary.cache_hits, summary.cache_misses = self._cache.hits - hits, self._cache.misses - misses
+        if self.elsewhere is not None:
+            e = self.elsewhere
+            summary.workers, summary.total, summary.backend_load_seconds = e.workers, e.total, e.load_seconds
+            summary.cache_hits, summary.cache_misses = e.cache_hits, e.cache_misses
         for rec in records.values():
             if rec.status == "pending" and all(rec.finished(s) for s in STAGES):
                 rec.status = "done"

@@ -90,3 +90,14 @@ def paraphrases_model(k: int) -> type[_Answer]:
         __base__=_Answer,
         paraphrases=(list[Label], Field(min_length=k, max_length=k)),
     )
+
+
+# A caption: starts with a letter or digit, at most 300 characters of text and plain punctuation
+# (no quotes, backslashes or control characters, as for labels).
+CAPTION_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9 ,.;:!?'()/%&+-]{0,299}$"
+
+
+class Caption(_Answer):
+    """A captioning request's answer: one caption of an image or a video clip."""
+
+    caption: Annotated[str, Field(pattern=CAPTION_PATTERN)]

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
-from tread_local.backends.vllm_engine import engine_settings
+from tread_local.backends.vllm_engine import engine_settings, lora_name
 from tread_local.cards import ModelCard, weights_error
 
 
@@ -28,13 +28,19 @@ class ServerError(RuntimeError):
 
 def server_command(card: ModelCard, host: str = "127.0.0.1", port: int = 8000, extra_args: list[str] | None = None) -> list[str]:
     """The vLLM server's command line: the card's engine settings as flags; it serves the card's
-    name and its weights' name (what `vllm serve <weights>` would), and reports cached tokens."""
+    name and its weights' name (what `vllm serve <weights>` would), and the card's LoRA adapter
+    under `lora_name(card)`; it reports cached tokens."""
     settings = engine_settings(card)
     argv = [sys.executable, "-m", "vllm.entrypoints.openai.api_server", "--host", host, "--port", str(port)]
     argv += ["--served-model-name", card.name, *([card.weights] if card.weights != card.name else [])]
     for key, value in settings.items():
-        if value is not None:
-            argv += [f"--{key.replace('_', '-')}", json.dumps(value) if isinstance(value, dict) else str(value)]
+        flag = f"--{key.replace('_', '-')}"
+        if isinstance(value, bool):
+            argv += [flag if value else f"--no-{flag[2:]}"]
+        elif value is not None:
+            argv += [flag, json.dumps(value) if isinstance(value, dict) else str(value)]
+    if card.adapter is not None:  # served beside the base model, under the name the openai backend asks for
+        argv += ["--lora-modules", f"{lora_name(card)}={card.adapter_path()}"]
     # Keep every frame of a video: tread-local has sampled them. vLLM's Qwen2-VL loader resamples
     # at `fps` (default 2) and ignores num_frames; other loaders take num_frames. Usage then also
     # says how many prompt tokens the prefix cache served.

@@ -18,7 +18,7 @@ from transformers import AutoProcessor, GenerationConfig, Qwen2_5_VLForCondition
 from tread_local.backends.base import Answer, AnswerCallback, Backend, BackendError, Request
 from tread_local.backends.grammar import AllowedTokens, GrammarError, JsonGrammar
 from tread_local.backends.qwen_inputs import conversation, model_inputs, prompt_text
-from tread_local.cards import ModelCard, weights_error
+from tread_local.cards import CardError, ModelCard, weights_error
 
 log = logging.getLogger(__name__)
 
@@ -138,9 +138,11 @@ def _with_adapter(model: Any, card: ModelCard) -> Any:
     """The base model with the card's LoRA adapter merged in (in memory): as fast as the base."""
     from peft import PeftModel
 
+    try:
+        card.adapter_config()
+    except CardError as e:
+        raise BackendError(str(e)) from None
     path = card.adapter_path()
-    if path is None or not (path / "adapter_config.json").is_file():
-        raise BackendError(f"card {card.name!r}: no LoRA adapter at {path} (field 'adapter'; no adapter_config.json there)")
     try:
         return PeftModel.from_pretrained(model, str(path), is_trainable=False).merge_and_unload()
     except (OSError, ValueError, RuntimeError, KeyError) as e:

@@ -45,6 +45,7 @@ from tread_local.backends.base import (
     Video,
 )
 from tread_local.backends.qwen_inputs import conversation
+from tread_local.backends.vllm_engine import lora_name
 from tread_local.cards import ModelCard
 
 log = logging.getLogger(__name__)
@@ -69,11 +70,16 @@ class OpenAIServerBackend(Backend):
         retries: int = 3,
         server_wait_s: float = 600.0,
     ) -> None:
-        """`url`: the server's OpenAI API root (ending in /v1); `model`: the served model name
+        """`url`: the server's OpenAI API root (ending in /v1; a list in the config is the ray executor's
+        pool of servers, one per worker); `model`: the served model name
         (default: whichever of the card's name and weights the server serves); `concurrency`:
         requests in flight at once; `timeout_s`: per request; `retries`: the client's, after the
         first try; `server_wait_s`: how long a request then keeps waiting, with backoff, for a
         server that is down or failing (0: stop at once)."""
+        if isinstance(url, list):  # a pool of servers: the ray executor gives each worker one of them
+            raise ValueError(  # noqa: TRY004 - a config error, reported as the others are
+                f"field 'backend.options.url': a list of servers ({url!r}) is for the ray executor, whose worker n "
+                "talks to url[n % len(url)]; a local run talks to one server: give one URL, or set executor.kind=ray")
         if concurrency < 1:
             raise ValueError(f"concurrency must be at least 1, got {concurrency} (field 'backend.options.concurrency')")
         if server_wait_s < 0:
@@ -94,19 +100,28 @@ class OpenAIServerBackend(Backend):
         except openai.APIConnectionError as e:
             raise BackendError(
                 f"no OpenAI-compatible server answers at {self.url} ({_why(e)}); start one with "
-                f"`tread serve --card {self.card.name}` or set backend.options.url"
+                f"`{self._serve_command()}` or set backend.options.url"
             ) from None
         except openai.APIStatusError as e:
             raise BackendError(f"the server at {self.url} refused to list its models: {_why(e)}") from None
-        wanted = [model] if model else [self.card.name, self.card.weights, self.card.weights_path()]
+        if model:
+            wanted = [model]
+        elif self.card.adapter is not None:  # the adapter is served under its own name (tread serve)
+            wanted = [lora_name(self.card)]
+        else:
+            wanted = [self.card.name, self.card.weights, self.card.weights_path()]
         for name in wanted:
             if name in served:
                 return name
         raise BackendError(
             f"the server at {self.url} serves {served}, not {' or '.join(map(repr, dict.fromkeys(wanted)))} "
-            f"(card {self.card.name!r}); start it with `tread serve --card {self.card.name}`, or set "
+            f"(card {self.card.name!r}); start it with `{self._serve_command()}`, or set "
             "backend.options.model to the served name if it is the same model"
         )
+
+    def _serve_command(self) -> str:
+        adapter = "" if self.card.adapter is None else f" --adapter {self.card.adapter_path()}"
+        return f"tread serve --card {self.card.name}{adapter}"
 
     def generate(self, requests: list[Request], *, on_answer: AnswerCallback | None = None) -> list[Answer]:
         """Up to `concurrency` requests in flight; `on_answer` is called in this thread as each

@@ -18,10 +18,5 @@ BACKENDS: dict[str, str] = {
 def create_backend(name: str, card: ModelCard, options: dict[str, Any] | None = None) -> Backend:
     if name not in BACKENDS:
         raise ValueError(f"unknown backend {name!r} (field 'backend'); known: {', '.join(BACKENDS)}")
-    if card.adapter is not None and name != "transformers":
-        raise ValueError(
-            f"card {card.name!r} names the adapter {card.adapter}, which only the transformers backend loads so far; "
-            f"for backend {name!r}, write a merged checkpoint with `tread finetune merge` and point model.weights at it"
-        )
     module, cls = BACKENDS[name].split(":")
     return getattr(import_module(module), cls)(card, **(options or {}))

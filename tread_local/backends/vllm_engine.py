@@ -1,6 +1,7 @@
 """The vLLM engine in this process: every request of a batch is submitted at once and vLLM
 schedules them together (continuous batching, automatic prefix caching of the shared few-shot
 prefix). Answers are constrained by vLLM's structured outputs with the request's own JSON schema.
+A card's LoRA adapter goes with every request (vLLM's LoRA support: `enable_lora`, a LoRARequest).
 
 `vllm` is imported only when this backend is chosen. vLLM starts a separate engine process by
 default; scripts that build this backend then need an `if __name__ == "__main__":` guard
@@ -9,6 +10,7 @@ default; scripts that build this backend then need an `if __name__ == "__main__"
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
 import time
@@ -45,7 +47,30 @@ def engine_settings(card: ModelCard) -> dict[str, Any]:
         "mm_processor_kwargs": processor_kwargs(card),
         "structured_outputs_config": card.structured_outputs.model_dump(),
         "seed": card.sampling.seed,
-    }
+    } | lora_settings(card)
+
+
+LORA_RANKS = (1, 8, 16, 32, 64, 128, 256, 320, 512)  # the values vLLM takes for max_lora_rank
+
+
+def lora_settings(card: ModelCard) -> dict[str, Any]:
+    """vLLM's LoRA engine arguments for the card's adapter (none without one): room for one
+    adapter of its rank (the smallest max_lora_rank vLLM allows at or above it)."""
+    if card.adapter is None:
+        return {}
+    config = card.adapter_config()
+    rank = max([int(config.get("r", 8)), *map(int, (config.get("rank_pattern") or {}).values())])
+    allowed = [r for r in LORA_RANKS if r >= rank]
+    if not allowed:
+        raise ValueError(f"card {card.name!r}: the adapter's rank {rank} is above vLLM's largest max_lora_rank {LORA_RANKS[-1]}")
+    return {"enable_lora": True, "max_lora_rank": allowed[0], "max_loras": 1}
+
+
+def lora_name(card: ModelCard) -> str:
+    """The name the card's adapter is served and requested under: the card's, tagged with its folder."""
+    path = card.adapter_path()
+    assert path is not None, "lora_name needs a card with an adapter"
+    return f"{card.name}+lora-{hashlib.sha256(str(path.resolve()).encode()).hexdigest()[:8]}"
 
 
 def sampling_params(sampling: SamplingSettings, schema: dict[str, Any]) -> Any:
@@ -84,6 +109,7 @@ class VllmBackend(Backend):
             self._llm = LLM(**settings, **engine_args)
         except (OSError, ValueError, RuntimeError) as e:
             raise BackendError(weights_error(card, e)) from e
+        self._lora = None if card.adapter is None else self._load_lora(card)
 
     def generate(self, requests: list[Request], *, on_answer: AnswerCallback | None = None) -> list[Answer]:
         if not requests:
@@ -94,7 +120,7 @@ class VllmBackend(Backend):
 
         started = time.perf_counter()
         try:
-            outputs = self._llm.generate(prompts, params, use_tqdm=False)
+            outputs = self._llm.generate(prompts, params, use_tqdm=False, lora_request=self._lora)
         except (VLLMClientError, ValueError) as e:  # one request vLLM refuses (e.g. too long) fails the call
             if len(requests) == 1:
                 answers = [Answer.refused(requests[0].id, f"vLLM refused the request: {e}")]
@@ -115,6 +141,19 @@ class VllmBackend(Backend):
             for i, answer in enumerate(answers):
                 on_answer(i, answer)
         return answers
+
+    def _load_lora(self, card: ModelCard) -> Any:
+        """The adapter's LoRARequest, loaded now so that an adapter vLLM cannot apply fails at start."""
+        from vllm.lora.request import LoRARequest
+
+        request = LoRARequest(lora_name(card), 1, str(card.adapter_path()))
+        try:
+            self._llm.llm_engine.add_lora(request)
+        except Exception as e:  # vLLM raises several kinds here (ValueError, RuntimeError, its own)
+            self.close()
+            raise BackendError(f"card {card.name!r}: vLLM cannot load the adapter in {card.adapter_path()} "
+                               f"({type(e).__name__}: {e}); `tread finetune merge` writes a checkpoint instead") from e
+        return request
 
     def _prompt(self, request: Request) -> dict[str, Any]:
         chat = conversation(request)

@@ -3,8 +3,10 @@
 An example is a stage's own `Request` (built by the stage's `requests`, so the same templates,
 few-shot turns, frames and pixel budgets) and the answer that stage would have accepted: the JSON
 of the labels' final values, validated by the stage's answer schema and passed through the stage's
-own `apply`. `encode` turns it into token ids with `qwen_inputs`, as the transformers engine does;
-the answer tokens (and the end of turn) are the only ones with a loss.
+own `apply`. A captions JSONL adds captioning examples: the request the caption prompt
+(prompts/caption/) makes of the image or video clip, answered with the caption as the `Caption`
+schema writes it. `encode` turns an example into token ids with `qwen_inputs`, as the transformers
+engine does; the answer tokens (and the end of turn) are the only ones with a loss.
 """
 
 from __future__ import annotations
@@ -15,25 +17,46 @@ import random
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
+import av
+import numpy as np
 import torch
+from PIL import Image as PILImage
+from pydantic import BaseModel, ConfigDict, ValidationError
 
-from tread_local.backends.base import Answer, BackendError, Request
+from tread_local.backends.base import (
+    Answer,
+    BackendError,
+    Image,
+    Message,
+    Part,
+    Request,
+    Video,
+)
 from tread_local.backends.qwen_inputs import conversation, model_inputs, prompt_text
 from tread_local.cards import ModelCard
 from tread_local.config import RunConfig
-from tread_local.episodes import Episode, EpisodeError
-from tread_local.formats.lerobot_v3 import DatasetError
-from tread_local.labels import STAGES, EpisodeLabels, LabelsError, Segment, Stage, read_labels
+from tread_local.episodes import Episode, EpisodeError, FrameReader
+from tread_local.formats.lerobot_v3 import DatasetError, decode_nearest
+from tread_local.labels import (
+    STAGES,
+    EpisodeLabels,
+    LabelsError,
+    Segment,
+    Stage,
+    read_labels,
+)
+from tread_local.prompts import PromptTemplate, load_prompt
 from tread_local.repair import RepairRejected, repair_paraphrases
 from tread_local.runner import effective_sampling
-from tread_local.schemas import segmentation_json, time_grid
+from tread_local.schemas import Caption, json_schema, segmentation_json, time_grid
 from tread_local.sources import open_source
 from tread_local.stages.base import StageContext, StageError, validate
 from tread_local.stages.decompose import DecomposeStage
 from tread_local.stages.diversify import DiversifyStage
 from tread_local.stages.segment import SegmentStage
+from tread_local.video import episode_video
 
 IGNORE = -100  # the label of tokens without a loss (torch's cross-entropy ignore_index)
 
@@ -44,9 +67,9 @@ class FinetuneDataError(ValueError):
 
 @dataclass(frozen=True)
 class Example:
-    id: str  # the stage's request id: "<stage>/<episode index>/<i>"
-    stage: Stage
-    episode: int
+    id: str  # the stage's request id: "<stage>/<episode index>/<i>"; a caption's: "caption/<line number>/0"
+    stage: Stage | Literal["caption"]  # the stage that sends the request, or "caption" (a captions JSONL line)
+    episode: int  # the episode index; a caption's line number. The eval split holds these out whole
     request: Request  # exactly what inference sends for it
     answer: str  # the JSON the stage would have accepted (compact, as the constrained decoder writes it)
 
@@ -55,7 +78,7 @@ class Example:
 class ExampleSet:
     examples: list[Example]
     skipped: list[tuple[str, str]]  # (example id, why): label values no schema-valid answer can say
-    episodes: list[int]  # the done episodes the examples come from
+    episodes: list[int]  # the done episodes the examples come from (none for captions)
 
 
 def labels_examples(labels_path: Path, run: RunConfig, card: ModelCard, stages: Sequence[Stage] = STAGES) -> ExampleSet:
@@ -82,6 +105,8 @@ def labels_examples(labels_path: Path, run: RunConfig, card: ModelCard, stages: 
         by_index = {ep.index: ep for ep in open_source(run.dataset, run.camera)}
     except (DatasetError, EpisodeError, OSError) as e:
         raise FinetuneDataError(f"source dataset of {labels_path}: {e}") from None
+    if not by_index:
+        raise FinetuneDataError(f"{run.dataset}: the source dataset of {labels_path} has no episodes")
     camera = run.camera or next(iter(by_index.values())).cameras[0]
     ctx = StageContext(run, card, camera, effective_sampling(card, run))
     try:
@@ -232,18 +257,140 @@ def collate(batch: Sequence[Encoded], pad_token_id: int) -> dict[str, torch.Tens
     return out
 
 
-def split_episodes(episodes: Sequence[int], eval_fraction: float, seed: int) -> tuple[set[int], set[int]]:
-    """(train, eval) episode indices: a seeded shuffle, at least one eval episode when the
-    fraction is above 0. Whole episodes go to one side, so eval never sees a trained episode."""
+def split_episodes(
+    episodes: Sequence[int], eval_fraction: float, seed: int, what: str = "done episode"
+) -> tuple[set[int], set[int]]:
+    """(train, eval) episode indices (or caption line numbers: `what` names them in errors): a
+    seeded shuffle, at least one eval episode when the fraction is above 0. Whole episodes go to
+    one side, so eval never sees a trained episode."""
     order = sorted(episodes)
     random.Random(seed).shuffle(order)
     n_eval = 0 if eval_fraction == 0 else max(1, round(eval_fraction * len(order)))
     if eval_fraction > 0 and n_eval >= len(order):
         raise FinetuneDataError(
-            f"{len(order)} done episode{'s' * (len(order) != 1)} cannot be split into train and eval "
-            f"(field 'data.eval_fraction' = {eval_fraction}); label more episodes or set it to 0"
+            f"{len(order)} {what}{'s' * (len(order) != 1)} cannot be split into train and eval "
+            f"(field 'data.eval_fraction' = {eval_fraction}); add more {what}s or set it to 0"
         )
     return set(order[n_eval:]), set(order[:n_eval])
+
+
+# ---------------------------------------------------------------------------------------------
+# Captions JSONL
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp")
+VIDEO_SUFFIXES = (".mp4", ".mkv", ".mov", ".webm", ".avi")
+_CLIP_CAMERA = "video"  # the one camera of a caption's video clip, seen as an episode
+
+
+class CaptionLine(BaseModel):
+    """One line of a captions JSONL: an image or a video clip, and its caption."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    media: Path  # an image (IMAGE_SUFFIXES) or a video (VIDEO_SUFFIXES); relative to the JSONL's folder
+    frames: tuple[int, int] | None = None  # video only: the clip, frames [start, end) (0-based, end exclusive); default: all
+    text: str  # the caption, the answer: the `Caption` schema must accept it
+
+
+def captions_examples(path: Path, card: ModelCard) -> ExampleSet:
+    """One captioning example per line of a captions JSONL (blank lines skipped; line numbers
+    count from 1): the caption prompt with the image at the card's image pixel budget, or the clip
+    sampled at the card's video fps and pixel budget as stage 2 samples an episode. Every caption,
+    media file and frame is checked and read here; bad input raises FinetuneDataError naming
+    file:line and the field."""
+    lines = _caption_lines(path)
+    prompt = load_prompt("caption")
+    return ExampleSet([_caption_example(path, n, line, prompt, card) for n, line in lines], [], [])
+
+
+def _caption_lines(path: Path) -> list[tuple[int, CaptionLine]]:
+    if not path.is_file():
+        raise FinetuneDataError(f"{path}: captions file not found")
+    lines: list[tuple[int, CaptionLine]] = []
+    for n, raw in enumerate(path.read_text().splitlines(), start=1):
+        if raw.strip():
+            try:
+                lines.append((n, CaptionLine.model_validate_json(raw)))
+            except ValidationError as e:
+                err = e.errors()[0]
+                raise FinetuneDataError(f"{path}:{n}: field '{'.'.join(map(str, err['loc'])) or '(line)'}': {err['msg']}") from None
+    if not lines:
+        raise FinetuneDataError(f"{path}: no captions (the file is empty); one JSON object per line: media, text, frames")
+    return lines
+
+
+def _caption_example(path: Path, n: int, line: CaptionLine, prompt: PromptTemplate, card: ModelCard) -> Example:
+    where = f"{path}:{n}"
+    answer = json.dumps({"caption": line.text}, separators=(",", ":"))
+    try:
+        Caption.model_validate_json(answer)
+    except ValidationError as e:
+        raise FinetuneDataError(f"{where}: field 'text': {e.errors()[0]['msg']}; the caption answer schema refuses {line.text[:100]!r}") from None
+    media = line.media if line.media.is_absolute() else path.parent / line.media
+    if not media.is_file():
+        raise FinetuneDataError(f"{where}: field 'media': file not found: {media}")
+    suffix = media.suffix.lower()
+    if suffix not in IMAGE_SUFFIXES + VIDEO_SUFFIXES:
+        raise FinetuneDataError(f"{where}: field 'media': {media} is neither an image ({', '.join(IMAGE_SUFFIXES)}) nor a video ({', '.join(VIDEO_SUFFIXES)})")
+    if suffix in IMAGE_SUFFIXES and line.frames is not None:
+        raise FinetuneDataError(f"{where}: field 'frames': {media} is an image; a frame range is for videos only")
+    try:
+        part: Part
+        part, duration = (_image(media), None) if suffix in IMAGE_SUFFIXES else _clip(media, line.frames, card, where, n)
+    except (OSError, av.FFmpegError, EpisodeError) as e:  # unreadable image or video
+        raise FinetuneDataError(f"{where}: field 'media': cannot read {media}: {e}") from None
+    user = Message("user", (part, prompt.render_user(duration=duration)))
+    request = Request(f"caption/{n}/0", (Message("system", (prompt.render_system(),)), user), json_schema(Caption), card.sampling)
+    return Example(request.id, "caption", n, request, answer)
+
+
+def _image(media: Path) -> Image:
+    with PILImage.open(media) as image:
+        return Image(np.array(image.convert("RGB")))  # a writable copy, as decoded video frames are
+
+
+def _clip(media: Path, frames: tuple[int, int] | None, card: ModelCard, where: str, n: int) -> tuple[Video, float]:
+    """The clip (an episode numbered by its line `n`) as stage 2 sends an episode (`episode_video`),
+    and its duration in seconds."""
+    fps, total, first_time = _video_stream(media)
+    start, end = frames or (0, total)
+    if not 0 <= start < end <= total:
+        raise FinetuneDataError(
+            f"{where}: field 'frames': [{start}, {end}) is not a clip of {media}, which has {total} frames "
+            f"(a range is [start, end): 0 <= start < end <= {total})"
+        )
+    clip = Episode(str(media), n, "", fps, end - start, (_CLIP_CAMERA,), _clip_reader(media, fps, first_time + start / fps), dict)
+    video, _ = episode_video(clip, _CLIP_CAMERA, card.video)
+    return video, clip.duration
+
+
+def _video_stream(media: Path) -> tuple[float, int, float]:
+    """(fps, number of frames, first frame's time in seconds) of a video file's first video stream."""
+    with av.open(str(media)) as container:
+        if not container.streams.video:
+            raise EpisodeError("no video stream")
+        stream = container.streams.video[0]
+        rate = stream.average_rate or stream.guessed_rate
+        if not rate:
+            raise EpisodeError("the video stream has no frame rate")
+        frames = stream.frames or sum(1 for packet in container.demux(stream) if packet.size)
+        first = float(stream.start_time * stream.time_base) if stream.start_time is not None else 0.0
+    return float(rate), frames, first
+
+
+def _clip_reader(media: Path, fps: float, start_time: float) -> FrameReader:
+    """Frame i of the clip: the video's frame nearest to start_time + i / fps (the LeRobot reader's decoder)."""
+
+    def read(camera: str, indices: Sequence[int]) -> np.ndarray:
+        wanted = sorted(set(indices))
+        frames = decode_nearest(media, [start_time + i / fps for i in wanted], fps)
+        missing = [i for i, f in zip(wanted, frames, strict=True) if f is None]
+        if missing:
+            raise EpisodeError(f"no frame of the clip at its frame {missing[0]} ({len(missing)} missing)")
+        by_index = dict(zip(wanted, frames, strict=True))
+        return np.stack([by_index[i] for i in indices])
+
+    return read
 
 
 _OPENERS = ("Now", "Next", "Carefully", "Then", "Slowly", "Gently", "Please", "Steadily", "Quickly", "Calmly")
@@ -278,10 +425,12 @@ def ground_truth_labels(root: Path, k: int = 3) -> dict[int, EpisodeLabels]:
 
 __all__ = [
     "IGNORE",
+    "CaptionLine",
     "Encoded",
     "Example",
     "ExampleSet",
     "FinetuneDataError",
+    "captions_examples",
     "collate",
     "encode",
     "ground_truth_labels",

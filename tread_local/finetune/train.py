@@ -9,6 +9,7 @@ seconds. The output folder holds the final adapter (`adapter/`), checkpoints (`c
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import random
@@ -24,7 +25,18 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from tread_local.cards import CardError, ModelCard, load_card, weights_error
 from tread_local.config import ConfigError, RunConfig, load_config, load_settings
-from tread_local.finetune.data import IGNORE, Encoded, ExampleSet, FinetuneDataError, collate, encode, labels_examples, split_episodes
+from tread_local.finetune.data import (
+    IGNORE,
+    Encoded,
+    Example,
+    ExampleSet,
+    FinetuneDataError,
+    captions_examples,
+    collate,
+    encode,
+    labels_examples,
+    split_episodes,
+)
 from tread_local.labels import STAGES, Stage, dump_json
 
 ADAPTER_DIR = "adapter"  # the final adapter inside the output folder
@@ -33,6 +45,7 @@ METRICS_FILE = "metrics.jsonl"
 INFO_FILE = "tread_adapter.json"  # beside adapter_config.json: which card and examples it was trained for
 STATE_FILE = "training_state.pt"  # optimiser, schedule and random state, for --resume
 CONFIG_FILE = "finetune.yaml"  # the run's resolved settings, in its output folder
+TRAINABLE_MODEL_TYPE = "qwen2_5_vl"  # config.json model_type of the weights this trains (Qwen2.5-VL)
 
 # The language model's linear layers. Names are matched under model.language_model only, unless
 # lora.train_vision is set: the vision tower's MLP uses the same names (gate/up/down_proj).
@@ -51,12 +64,16 @@ class ModelSettings(_Section):
 
 class DataSettings(_Section):
     labels: Path | None = None  # a labels.jsonl (`--labels` overrides)
+    # A captions JSONL (`--captions` overrides): one {"media", "frames", "text"} per line
+    # (tread_local/finetune/data.py, CaptionLine). labels, captions or both; eval_fraction of its
+    # lines is held out (whole lines) like episodes.
+    captions: Path | None = None
     # The run's config YAML: its stage settings (few-shot set, k, max_subtasks, time grid, camera)
     # and dataset render the examples. Default: the defaults, with `dataset` below.
     run_config: Path | None = None
     dataset: Path | None = None  # the labels' source dataset; default: the run config's, else "<x>" for "<x>.tread/labels.jsonl"
     stages: list[Stage] = Field(default_factory=lambda: list(STAGES))  # which stages' examples to train on
-    eval_fraction: float = Field(0.1, ge=0.0, lt=1.0)  # of the done episodes, held out (whole episodes) for eval loss
+    eval_fraction: float = Field(0.1, ge=0.0, lt=1.0)  # of the done episodes (and caption lines), held out whole for eval loss
 
 
 class LoraSettings(_Section):
@@ -81,7 +98,9 @@ class TrainSettings(_Section):
     weight_decay: float = Field(0.0, ge=0.0)
     max_grad_norm: float | None = Field(1.0, gt=0.0)  # None: no clipping
     dtype: Literal["float32", "bfloat16", "float16", "card"] = "bfloat16"  # weights' dtype while training; card: the card's
-    device: str = "cuda"  # "cpu" for the smoke path
+    # cuda: this process's GPU, or one per process under `accelerate launch` (data parallel: each
+    # optimiser step takes grad_accum micro-batches per process). cpu: the smoke path.
+    device: Literal["cuda", "cpu"] = "cuda"
     threads: int | None = Field(None, ge=1)  # torch CPU threads (None: torch's default)
     eval_every: int = Field(50, ge=1)  # steps between evaluations (also at step 0 and at the end)
     save_every: int | None = Field(None, ge=1)  # steps between checkpoints (None: only the final adapter)
@@ -98,7 +117,7 @@ class FinetuneConfig(_Section):
 
 def load_finetune_config(path: Path | None, overrides: dict[str, Any] | None = None) -> FinetuneConfig:
     """A finetune YAML (relative paths in it resolve against its folder) with dotted overrides."""
-    return load_settings(FinetuneConfig, path, overrides, ("data.labels", "data.run_config", "data.dataset", "output_dir"), "finetune config")
+    return load_settings(FinetuneConfig, path, overrides, ("data.labels", "data.captions", "data.run_config", "data.dataset", "output_dir"), "finetune config")
 
 
 def training_card(cfg: FinetuneConfig) -> ModelCard:
@@ -106,7 +125,24 @@ def training_card(cfg: FinetuneConfig) -> ModelCard:
     card = card.model_copy(update={"weights": cfg.model.weights}) if cfg.model.weights else card
     if card.adapter is not None:
         raise CardError(f"card {card.name!r} already names an adapter ({card.adapter}); train on a card without one (or a merged checkpoint)")
+    model_type = _model_type(card)
+    if model_type != TRAINABLE_MODEL_TYPE:
+        raise CardError(
+            f"card {card.name!r}: weights at {card.weights_path()} are a {model_type} model; tread finetune trains Qwen2.5-VL "
+            f"(config.json model_type {TRAINABLE_MODEL_TYPE!r}, Qwen2_5_VLForConditionalGeneration)"
+        )
     return card
+
+
+def _model_type(card: ModelCard) -> str:
+    """The model_type of the card's weights (their config.json; no weights are read)."""
+    from transformers import PretrainedConfig
+
+    try:
+        config, _ = PretrainedConfig.get_config_dict(card.weights_path(), revision=card.revision, local_files_only=True)
+    except (OSError, ValueError) as e:
+        raise CardError(weights_error(card, e)) from e
+    return str(config.get("model_type", "unknown (no model_type in config.json)"))
 
 
 def run_config(cfg: FinetuneConfig, labels: Path) -> RunConfig:
@@ -130,23 +166,45 @@ class PreparedData:
     processor: Any
 
 
-def prepare(cfg: FinetuneConfig, labels: Path) -> PreparedData:
-    """Every check and every example, tokenised; no model weights are loaded."""
+def data_file(cfg: FinetuneConfig, labels: Path | None) -> Path:
+    """The labels file, else the captions file (the default output folder is beside it)."""
+    path = labels or cfg.data.captions
+    if path is None:
+        raise ConfigError("no training data: give --labels or --captions (or set data.labels / data.captions in the finetune config)")
+    return path
+
+
+def prepare(cfg: FinetuneConfig, labels: Path | None) -> PreparedData:
+    """Every check and every example, tokenised; no model weights are loaded. The eval split holds
+    out whole done episodes of the labels and, separately, whole lines of the captions."""
     from transformers import AutoProcessor
 
+    data_file(cfg, labels)
     card = training_card(cfg)
-    examples = labels_examples(labels, run_config(cfg, labels), card, cfg.data.stages)
-    train_eps, eval_eps = split_episodes(examples.episodes, cfg.data.eval_fraction, cfg.train.seed)
+    splits: list[tuple[ExampleSet, list[Example], list[Example]]] = []
+    if labels is not None:
+        labelled = labels_examples(labels, run_config(cfg, labels), card, cfg.data.stages)
+        splits.append((labelled, *_split(labelled.examples, labelled.episodes, cfg, "done episode")))
+    if cfg.data.captions is not None:
+        captioned = captions_examples(cfg.data.captions, card)
+        splits.append((captioned, *_split(captioned.examples, [e.episode for e in captioned.examples], cfg, "caption line")))
     try:
         processor = AutoProcessor.from_pretrained(card.weights_path(), revision=card.revision, local_files_only=True)
     except (OSError, ValueError) as e:
         raise CardError(weights_error(card, e)) from e
-    encoded = [encode(e, processor, card) for e in examples.examples]
-    train = [e for e in encoded if e.episode in train_eps]
-    held_out = [e for e in encoded if e.episode in eval_eps]
+    train = [encode(e, processor, card) for _, part, _ in splits for e in part]
+    held_out = [encode(e, processor, card) for _, _, part in splits for e in part]
     if not train:
-        raise FinetuneDataError(f"{labels}: no training examples left after holding out {len(eval_eps)} episodes for eval")
+        raise FinetuneDataError(f"{data_file(cfg, labels)}: no training examples left after holding out {len(held_out)} for eval")
+    sets = [s for s, _, _ in splits]
+    examples = ExampleSet([e for s in sets for e in s.examples], [w for s in sets for w in s.skipped], [i for s in sets for i in s.episodes])
     return PreparedData(card, examples, train, held_out, processor)
+
+
+def _split(examples: list[Example], units: list[int], cfg: FinetuneConfig, what: str) -> tuple[list[Example], list[Example]]:
+    """(train, eval) examples: `units` (episodes or caption lines) split by `split_episodes`."""
+    train_units, eval_units = split_episodes(units, cfg.data.eval_fraction, cfg.train.seed, what)
+    return [e for e in examples if e.episode in train_units], [e for e in examples if e.episode in eval_units]
 
 
 def load_model(card: ModelCard, dtype: str, device: str) -> Any:
@@ -201,16 +259,20 @@ def batch_loss(model: Any, batch: dict[str, torch.Tensor], device: str) -> tuple
     return loss, int((target != IGNORE).sum())
 
 
-def evaluate(model: Any, data: Sequence[Encoded], batch_size: int, pad_token_id: int, device: str) -> float:
-    """Token-weighted mean loss over `data` (dropout off)."""
+def evaluate(model: Any, data: Sequence[Encoded], batch_size: int, pad_token_id: int, device: Any, accelerator: Any = None) -> float:
+    """Token-weighted mean loss over `data` (dropout off); under `accelerator`, each process
+    scores its share of the batches and the sums are added up."""
+    rank, world = (0, 1) if accelerator is None else (accelerator.process_index, accelerator.num_processes)
     was_training = model.training
     model.eval()
     total, tokens = 0.0, 0
     with torch.no_grad():
-        for i in range(0, len(data), batch_size):
+        for i in range(rank * batch_size, len(data), world * batch_size):
             loss, n = batch_loss(model, collate(data[i : i + batch_size], pad_token_id), device)
             total, tokens = total + float(loss) * n, tokens + n
     model.train(was_training)
+    if accelerator is not None:
+        total, tokens = accelerator.reduce(torch.tensor([total, float(tokens)], device=device), reduction="sum").tolist()
     return total / max(tokens, 1)
 
 
@@ -241,6 +303,7 @@ class TrainResult:
     skipped: list[tuple[str, str]]
     metrics: list[dict[str, Any]]
     model: Any  # the trained peft model, in eval mode
+    main_process: bool = True  # False in the other processes of `accelerate launch` (the main one wrote everything)
 
 
 def default_output(cfg: FinetuneConfig, labels: Path, name: str) -> Path:
@@ -248,88 +311,112 @@ def default_output(cfg: FinetuneConfig, labels: Path, name: str) -> Path:
 
 
 def train(
-    cfg: FinetuneConfig, labels: Path, output_dir: Path, log: Callable[[str], None] = lambda _: None, resume: bool = False
+    cfg: FinetuneConfig, labels: Path | None, output_dir: Path, log: Callable[[str], None] = lambda _: None, resume: bool = False
 ) -> TrainResult:
     """Train a LoRA adapter and write it, its checkpoints and metrics into `output_dir`.
 
     `resume`: continue from the folder's latest saved state (a checkpoint or the final adapter:
     weights, optimiser, schedule, random state, position in the example order), with the same
     settings except, possibly, more `train.steps`. A folder holding a run is refused otherwise."""
+    from accelerate import Accelerator
+
     settings = cfg.train
     if settings.threads is not None:
         torch.set_num_threads(settings.threads)
-    if settings.device.startswith("cuda") and not torch.cuda.is_available():
+    if settings.device == "cuda" and not torch.cuda.is_available():
         raise ConfigError("field 'train.device' is cuda but no CUDA device is available; use train.device=cpu for the smoke path")
+    accelerator = Accelerator(cpu=settings.device == "cpu")  # one process, or one of `accelerate launch`'s
+    main, world, device = accelerator.is_main_process, accelerator.num_processes, accelerator.device
+    if not main:
+        log = lambda _: None  # the main process speaks and writes for all
     saved = _latest_state(output_dir, cfg) if resume else None
     if not resume and (output_dir / METRICS_FILE).exists():
         raise ConfigError(f"{output_dir}: already holds a training run; continue it with --resume, or choose another --output")
     data = prepare(cfg, labels)
     log(f"examples: {len(data.train)} train, {len(data.eval)} eval, {len(data.examples.skipped)} skipped "
         f"(from {len(data.examples.episodes)} done episodes)")
-    output_dir.mkdir(parents=True, exist_ok=True)
-    (output_dir / CONFIG_FILE).write_text(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
     metrics_path = output_dir / METRICS_FILE
     first = 1 if saved is None else saved[1] + 1
     metrics = [] if saved is None else [m for m in _read_metrics(metrics_path) if m["step"] < first]
-    metrics_path.write_text("".join(json.dumps(m) + "\n" for m in metrics))  # what came after the saved state is redone
+    if main:
+        output_dir.mkdir(parents=True, exist_ok=True)
+        (output_dir / CONFIG_FILE).write_text(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
+        metrics_path.write_text("".join(json.dumps(m) + "\n" for m in metrics))  # what came after the saved state is redone
 
     def record(entry: dict[str, Any]) -> None:
         metrics.append(entry)
-        with metrics_path.open("a") as f:
-            f.write(json.dumps(entry) + "\n")
+        if main:
+            with metrics_path.open("a") as f:
+                f.write(json.dumps(entry) + "\n")
 
     pad = data.processor.tokenizer.pad_token_id
-    base = load_model(data.card, settings.dtype, settings.device)
+    base = load_model(data.card, settings.dtype, device)
     model = with_lora(base, cfg.lora, settings.seed) if settings.method == "lora" else language_model_only(base)
     model.train()
     trainable = [p for p in model.parameters() if p.requires_grad]
     optimiser = torch.optim.AdamW(trainable, lr=settings.lr, weight_decay=settings.weight_decay)
-    schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda step: _lr_factor(step, settings))
+    schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda step: _lr_factor(step, settings))  # stepped here, once per step
+    # Every process draws the same micro-batch stream; process r takes every world-th of each
+    # step's grad_accum * world micro-batches, so N processes train as one with N times grad_accum.
     batches = _batches(data.train, settings.batch_size, random.Random(settings.seed))
     if saved is not None:
-        _restore(saved[0], model, optimiser, schedule, settings.device, settings.method)
-        for _ in range(saved[1] * settings.grad_accum):  # the same example order as an uninterrupted run
+        _restore(saved[0], model, optimiser, schedule, device, settings.method, world)
+        for _ in range(saved[1] * settings.grad_accum * world):  # the same example order as an uninterrupted run
             next(batches)
         log(f"resumed from {saved[0]} (step {saved[1]})")
-    log(f"trainable parameters: {sum(p.numel() for p in trainable)} of {sum(p.numel() for p in model.parameters())}")
+    log(f"trainable parameters: {sum(p.numel() for p in trainable)} of {sum(p.numel() for p in model.parameters())}"
+        + (f"; {world} processes" if world > 1 else ""))
+    model, optimiser = accelerator.prepare(model, optimiser)  # data parallel under accelerate launch; as is otherwise
     if data.eval and saved is None:
-        record({"step": 0, "eval_loss": evaluate(model, data.eval, settings.batch_size, pad, settings.device)})
+        record({"step": 0, "eval_loss": evaluate(model, data.eval, settings.batch_size, pad, device, accelerator)})
         log(f"step 0: eval loss {metrics[-1]['eval_loss']:.4f}")
     for step in range(first, settings.steps + 1):
         started = time.perf_counter()
-        losses, tokens = [], 0
-        for _ in range(settings.grad_accum):
-            loss, n = batch_loss(model, collate(next(batches), pad), settings.device)
-            (loss / settings.grad_accum).backward()
-            losses.append(float(loss.detach()))
-            tokens += n
-        norm = torch.nn.utils.clip_grad_norm_(trainable, settings.max_grad_norm or float("inf"))
+        mine = [next(batches) for _ in range(settings.grad_accum * world)][accelerator.process_index :: world]
+        sums = torch.zeros(2, device=device)  # this process's micro-batch losses and answer tokens
+        for k, batch in enumerate(mine):
+            with contextlib.nullcontext() if k == len(mine) - 1 else accelerator.no_sync(model):  # gradients meet once per step
+                loss, n = batch_loss(model, collate(batch, pad), device)
+                accelerator.backward(loss / settings.grad_accum)
+            sums += torch.tensor([float(loss.detach()), n], device=device)
+        loss_sum, tokens = accelerator.reduce(sums, reduction="sum").tolist()
+        norm = accelerator.clip_grad_norm_(trainable, settings.max_grad_norm or float("inf"))
         lr = schedule.get_last_lr()[0]
         optimiser.step()
         schedule.step()
         optimiser.zero_grad(set_to_none=True)
-        # loss: before this step's update (the mean of its micro-batches)
-        entry = {"step": step, "loss": sum(losses) / len(losses), "lr": lr, "grad_norm": float(norm), "answer_tokens": tokens,
-                 "seconds": time.perf_counter() - started}
+        # loss: before this step's update (the mean of its micro-batches, over every process)
+        entry = {"step": step, "loss": loss_sum / (settings.grad_accum * world), "lr": lr, "grad_norm": float(norm),
+                 "answer_tokens": int(tokens), "seconds": time.perf_counter() - started}
         record(entry)
         log(f"step {step}/{settings.steps}: loss {entry['loss']:.4f}, lr {lr:.2e}, {entry['seconds']:.2f} s")
         if data.eval and (step % settings.eval_every == 0 or step == settings.steps):
-            record({"step": step, "eval_loss": evaluate(model, data.eval, settings.batch_size, pad, settings.device)})
+            record({"step": step, "eval_loss": evaluate(model, data.eval, settings.batch_size, pad, device, accelerator)})
             log(f"step {step}: eval loss {metrics[-1]['eval_loss']:.4f}")
         if settings.save_every and step % settings.save_every == 0 and step != settings.steps:
-            save_adapter(model, output_dir / f"checkpoint-{step}", data, step, optimiser, schedule)
+            _save(accelerator, model, output_dir / f"checkpoint-{step}", data, step, optimiser, schedule)
     final = output_dir / (ADAPTER_DIR if settings.method == "lora" else MODEL_DIR)
-    adapter = save_adapter(model, final, data, settings.steps, optimiser, schedule)
-    return TrainResult(output_dir, adapter, len(data.train), len(data.eval), data.examples.skipped, metrics, model.eval())
+    adapter = _save(accelerator, model, final, data, settings.steps, optimiser, schedule)
+    model = accelerator.unwrap_model(model)
+    return TrainResult(output_dir, adapter, len(data.train), len(data.eval), data.examples.skipped, metrics, model.eval(), main)
 
 
-def save_adapter(model: Any, folder: Path, data: PreparedData, step: int, optimiser: Any, schedule: Any) -> Path:
+def _save(accelerator: Any, model: Any, folder: Path, data: PreparedData, step: int, optimiser: Any, schedule: Any) -> Path:
+    """save_adapter by the main process, the others waiting for it."""
+    if accelerator.is_main_process:
+        save_adapter(accelerator.unwrap_model(model), folder, data, step, optimiser, schedule, accelerator.num_processes)
+    accelerator.wait_for_everyone()
+    return folder
+
+
+def save_adapter(model: Any, folder: Path, data: PreparedData, step: int, optimiser: Any, schedule: Any, processes: int = 1) -> Path:
     """The adapter (peft's files), the processor it was trained with, what it was trained on, and
-    the training state a resumed run starts from."""
+    the training state a resumed run starts from (`processes`: how many trained it side by side)."""
     model.save_pretrained(str(folder))
     data.processor.save_pretrained(str(folder))
     torch.save(
-        {"step": step, "optimiser": optimiser.state_dict(), "schedule": schedule.state_dict(), "torch_rng": torch.get_rng_state()},
+        {"step": step, "optimiser": optimiser.state_dict(), "schedule": schedule.state_dict(), "torch_rng": torch.get_rng_state(),
+         "processes": processes},
         folder / STATE_FILE,
     )
     dump_json(folder / INFO_FILE, {
@@ -359,17 +446,19 @@ def _latest_state(output_dir: Path, cfg: FinetuneConfig) -> tuple[Path, int]:
     return folder, step
 
 
-def _restore(folder: Path, model: Any, optimiser: Any, schedule: Any, device: str, method: str = "lora") -> None:
+def _restore(folder: Path, model: Any, optimiser: Any, schedule: Any, device: Any, method: str, processes: int) -> None:
     from peft import set_peft_model_state_dict
     from safetensors.torch import load_file
 
+    state = torch.load(folder / STATE_FILE, map_location=device, weights_only=False)
+    if state.get("processes", 1) != processes:  # the example order depends on it
+        raise ConfigError(f"{folder}: saved by a run of {state.get('processes', 1)} processes; resume it with as many, not {processes}")
     if method == "full":
-        missing, unexpected = model.load_state_dict(load_file(str(folder / "model.safetensors"), device=device), strict=False)
+        missing, unexpected = model.load_state_dict(load_file(str(folder / "model.safetensors"), device=str(device)), strict=False)
         if unexpected or any(k != "lm_head.weight" for k in missing):  # a tied output layer is not saved
             raise ConfigError(f"{folder}: checkpoint does not match the model ({missing[:3]} missing, {unexpected[:3]} unexpected)")
     else:
-        set_peft_model_state_dict(model, load_file(str(folder / "adapter_model.safetensors"), device=device))
-    state = torch.load(folder / STATE_FILE, map_location=device, weights_only=False)
+        set_peft_model_state_dict(model, load_file(str(folder / "adapter_model.safetensors"), device=str(device)))
     optimiser.load_state_dict(state["optimiser"])
     schedule.load_state_dict(state["schedule"])
     torch.set_rng_state(state["torch_rng"].cpu())

@@ -223,7 +223,7 @@ class LeRobotV3Dataset:
         start = meta.videos[camera].from_timestamp
         times = [start + i / self.fps for i in wanted]
         try:
-            frames = _decode_nearest(path, times, self.fps)
+            frames = decode_nearest(path, times, self.fps)
         except (av.FFmpegError, _BadStream) as exc:
             raise EpisodeError(f"{path}: episode {index}: cannot decode camera {camera!r}: {exc}") from exc
         missing = [(i, t) for i, t, f in zip(wanted, times, frames, strict=True) if f is None]
@@ -389,7 +389,7 @@ class _BadStream(Exception):
     pass
 
 
-def _decode_nearest(path: Path, times: Sequence[float], fps: float) -> list[np.ndarray | None]:
+def decode_nearest(path: Path, times: Sequence[float], fps: float) -> list[np.ndarray | None]:
     """For each sorted time (seconds), the RGB frame whose pts time is nearest, if within half a
     frame at the dataset's `fps`, which the stream's own frame rate must match."""
     tolerance = 0.5 / fps
