@@ -227,6 +227,8 @@ def test_bad_input_fails_before_training(tiny_model, sample_dataset, labels, tmp
     assert result.exit_code == 2 and "no done episodes" in result.output, result.output
     result = CliRunner().invoke(app, ["finetune", "train", "--config", str(SMOKE), "--labels", str(labels), "--set", "lora.r=0"])
     assert result.exit_code == 2 and "lora.r" in result.output, result.output
+    result = CliRunner().invoke(app, ["finetune", "merge", str(tmp_path / "no-adapter"), "-o", str(tmp_path / "merged"), "--card", CARD])
+    assert result.exit_code == 2 and "no LoRA adapter" in result.output and not (tmp_path / "merged").exists(), result.output
 
 
 def test_eval_loss_is_token_weighted_over_held_out_examples(trained, sample_dataset, labels):

@@ -216,6 +216,12 @@ def test_paper_defaults_and_cli(mixture):
     assert bad.exit_code == 2 and "no mixture file" in bad.output
     with pytest.raises(HookError, match="not one of"):
         lerobot_train_args(mixture, "act")
+    for bad_settings in ({"steps": 0}, {"batch_size": 0}, {"warmup_steps": -1}, {"lr": 0.0}):
+        with pytest.raises(HookError, match="training settings"):
+            TrainSettings(**bad_settings)
+    for hook in ("lerobot", "openpi"):  # both hooks' commands refuse them before writing anything
+        bad = CliRunner().invoke(app, ["hooks", hook, "--mixture", str(mixture), "--steps", "0"])
+        assert bad.exit_code == 2 and "training settings" in bad.output, bad.output
 
 
 def test_the_flag_check_rejects_flags_lerobot_lacks():

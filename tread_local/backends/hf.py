@@ -49,7 +49,7 @@ class TransformersBackend(Backend):
         except (OSError, ValueError) as e:
             raise BackendError(weights_error(card, e)) from e
         if card.adapter is not None:
-            model = _with_adapter(model, card)
+            model = with_adapter(model, card)
         self._tokenizer = self._processor.tokenizer
         self._tokenizer.padding_side = "left"  # batched prompts must end where generation starts
         # The grammar ends answers with the tokenizer's end of turn (<|im_end|>) and generation
@@ -134,7 +134,7 @@ class TransformersBackend(Backend):
         return Answer(request.id, text, prompt_tokens, length, seconds)
 
 
-def _with_adapter(model: Any, card: ModelCard) -> Any:
+def with_adapter(model: Any, card: ModelCard) -> Any:
     """The base model with the card's LoRA adapter merged in (in memory): as fast as the base."""
     from peft import PeftModel
 

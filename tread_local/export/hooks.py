@@ -44,6 +44,10 @@ POLICIES: dict[str, PolicyHook] = {
 }
 
 
+class HookError(ValueError):
+    """Bad hook input (not a materialised mixture, unknown policy, bad settings); one line."""
+
+
 @dataclass(frozen=True)
 class TrainSettings:
     steps: int = 30_000
@@ -56,9 +60,9 @@ class TrainSettings:
     seed: int = 1000
     device: str = "cuda"
 
-
-class HookError(ValueError):
-    """Bad hook input (not a materialised mixture, unknown policy, bad settings); one line."""
+    def __post_init__(self) -> None:
+        if self.steps < 1 or self.batch_size < 1 or self.warmup_steps < 0 or not self.lr > 0:
+            raise HookError(f"training settings: need steps >= 1, batch_size >= 1, warmup_steps >= 0, lr > 0 (got {self})")
 
 
 def check_mixture(mixdir: Path) -> dict[str, object]:
@@ -79,8 +83,6 @@ def lerobot_train_args(
     """The `lerobot-train` arguments (without the program name) for the mixture at `mixdir`."""
     if policy not in POLICIES:
         raise HookError(f"policy {policy!r}: not one of {', '.join(POLICIES)}")
-    if settings.steps < 1 or settings.batch_size < 1 or settings.warmup_steps < 0 or not settings.lr > 0:
-        raise HookError(f"training settings: need steps >= 1, batch_size >= 1, warmup_steps >= 0, lr > 0 (got {settings})")
     hook = POLICIES[policy]
     mixdir = Path(mixdir).absolute()
     output_dir = Path(output_dir).absolute() if output_dir is not None else mixdir.parent / "train" / f"{mixdir.name}_{policy}"

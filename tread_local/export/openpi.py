@@ -164,8 +164,6 @@ def export_openpi(
         raise HookError(f"policy {policy!r}: not one of {', '.join(POLICIES)}")
     if video not in ENCODINGS:
         raise HookError(f"--video {video!r}: not one of {', '.join(ENCODINGS)}")
-    if settings.steps < 1 or settings.batch_size < 1 or settings.warmup_steps < 0 or not settings.lr > 0:
-        raise HookError(f"training settings: need steps >= 1, batch_size >= 1, warmup_steps >= 0, lr > 0 (got {settings})")
     check_mixture(mixdir)
     repo_id = repo_id or f"tread/{mixdir.name}"
     parts = repo_id.split("/")

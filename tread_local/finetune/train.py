@@ -469,14 +469,15 @@ def _read_metrics(path: Path) -> list[dict[str, Any]]:
 
 
 def merge(adapter: Path, output: Path, card: ModelCard) -> Path:
-    """A full checkpoint with the adapter merged into the card's weights (what vLLM can load)."""
-    from peft import PeftModel
+    """A full checkpoint with the adapter merged into the card's weights (what the transformers
+    backend does in memory), written with the card's processor."""
     from transformers import AutoProcessor
 
-    if not (adapter / "adapter_config.json").is_file():
-        raise FileNotFoundError(f"{adapter}: no LoRA adapter here (no adapter_config.json)")
-    base = load_model(card, "card", "cpu")
-    merged = PeftModel.from_pretrained(base, str(adapter), is_trainable=False).merge_and_unload()
+    from tread_local.backends.hf import with_adapter
+
+    adapted = card.model_copy(update={"adapter": str(adapter)})
+    adapted.adapter_config()  # no adapter there: a CardError before the weights load
+    merged = with_adapter(load_model(card, "card", "cpu"), adapted)
     merged.save_pretrained(str(output))
     AutoProcessor.from_pretrained(card.weights_path(), revision=card.revision, local_files_only=True).save_pretrained(str(output))
     return output
