@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tread_local.config import RefineSection, SegmentSection
 from tread_local.episodes import Episode, FrameReader
 from tread_local.eval.evaluate import evaluate
 from tread_local.eval.ground_truth import Truth, TruthEpisode, TruthSegment
@@ -117,7 +118,8 @@ def main() -> None:
     records, episodes, truth = synthetic(args.episodes, args.size)
     made = time.perf_counter() - t0
     t0 = time.perf_counter()
-    record = evaluate(records, truth, lambda i: episodes[i].arrays(), min_segment_s=0.3, window_s=0.5, encode=None)
+    record = evaluate(records, truth, lambda i: episodes[i].arrays(), min_segment_s=SegmentSection().min_segment_s,
+                      window_s=RefineSection().window_s, encode=None)  # a run's defaults
     evaluated = time.perf_counter() - t0
     scratch = None if args.out else Path(tempfile.mkdtemp(prefix="bench-report-"))
     out = args.out or scratch / "report"

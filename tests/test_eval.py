@@ -276,3 +276,16 @@ def test_segments_format_and_sample_format_read_alike(sample_dataset, tmp_path):
     lines = [json.dumps({"episode_index": i, "segments": [s.model_dump() for s in ep.segments]}) for i, ep in sample.episodes.items()]
     own = load_truth(_segments_file(tmp_path, *lines))
     assert own.episodes == sample.episodes and own.lines == sample.lines == {0: 1, 1: 2, 2: 3, 3: 4}
+
+
+def test_no_evaluated_episode_gives_no_scores_rather_than_perfect_ones(shifted_run):
+    """Without ground truth for any labelled episode nothing is scored: F1 is None, not the 1.0 an
+    empty boundary match would give."""
+    from tread_local.eval.evaluate import evaluate
+    from tread_local.eval.ground_truth import Truth
+
+    record = evaluate(read_labels(shifted_run / "labels.jsonl"), Truth(Path(), {}, {}), lambda i: {}, min_segment_s=0.3,
+                      window_s=0.5, encode=None)
+    assert record["episodes"]["evaluated"] == 0
+    for method in record["methods"].values():
+        assert method["episodes"] == 0 and set(method["f1"].values()) == {None} and method["boundary_error_frames"] is None

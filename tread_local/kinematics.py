@@ -31,6 +31,7 @@ from typing import Literal
 
 import numpy as np
 
+REFINE_RULE = "kinematic_snap"  # the repair rule of a boundary snapped to a kinematic event (refine.kinematic)
 STATE_KEY = "observation.state"
 ACTION_KEY = "action"
 REST_FRACTION = 0.01  # a frame is at rest below this share of the episode's peak speed

@@ -195,11 +195,11 @@ class Runner:
             t0, loaded_before = time.perf_counter(), self._load_seconds
             summary.vlm_seconds[name] = self._run_stage(stage, episodes, records, answerer)
             summary.stage_seconds[name] = time.perf_counter() - t0 - (self._load_seconds - loaded_before)
-        summary.backend_load_seconds = self._load_seconds
-        mine = Throughput("local", worked, sum(summary.stage_seconds.values()), answerer.sent_tokens, sum(summary.vlm_seconds.values()))
-        summary.workers, summary.total = [mine], replace(mine, worker="total")
-        summary.cache_hits, summary.cache_misses = self._cache.hits - hits, self._cache.misses - misses
-        if self.elsewhere is not None:
+        if self.elsewhere is None:
+            mine = Throughput("local", worked, sum(summary.stage_seconds.values()), answerer.sent_tokens, sum(summary.vlm_seconds.values()))
+            summary.workers, summary.total, summary.backend_load_seconds = [mine], replace(mine, worker="total"), self._load_seconds
+            summary.cache_hits, summary.cache_misses = self._cache.hits - hits, self._cache.misses - misses
+        else:
             e = self.elsewhere
             summary.workers, summary.total, summary.backend_load_seconds = e.workers, e.total, e.load_seconds
             summary.cache_hits, summary.cache_misses = e.cache_hits, e.cache_misses

@@ -20,6 +20,7 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 from PIL import Image, ImageDraw
@@ -101,6 +102,15 @@ class GroundTruthEpisode(BaseModel):
 
 def load_ground_truth(root: Path) -> dict[int, GroundTruthEpisode]:
     """`root/ground_truth.jsonl` (or a path to such a file itself), keyed by episode index."""
+    return load_episode_lines(root, GroundTruthEpisode)[0]
+
+
+EpisodeT = TypeVar("EpisodeT", bound=BaseModel)
+
+
+def load_episode_lines(root: Path, model: type[EpisodeT]) -> tuple[dict[int, EpisodeT], dict[int, int]]:
+    """A JSONL of one `model` (with an `episode_index`) per line, at `root` or `root/ground_truth.jsonl`:
+    the episodes and the line each is on. Errors name the file, the line and the field."""
     path = Path(root)
     if path.is_dir():
         path = path / GROUND_TRUTH_FILE
@@ -108,31 +118,35 @@ def load_ground_truth(root: Path) -> dict[int, GroundTruthEpisode]:
         lines = path.read_text().splitlines()
     except FileNotFoundError:
         raise GroundTruthError(f"{path}: ground-truth file not found") from None
-    episodes: dict[int, GroundTruthEpisode] = {}
+    except UnicodeDecodeError:
+        raise GroundTruthError(f"{path}: not a text file") from None
+    episodes: dict[int, EpisodeT] = {}
     first_line: dict[int, int] = {}
     for lineno, line in enumerate(lines, start=1):
         if not line.strip():
             continue
         try:
-            episode = GroundTruthEpisode.model_validate(json.loads(line))
+            record = json.loads(line)
         except json.JSONDecodeError as e:
             raise GroundTruthError(f"{path}:{lineno}: not valid JSON: {e.msg} (column {e.colno})") from None
+        if not isinstance(record, dict):
+            raise GroundTruthError(f"{path}:{lineno}: a line must be a JSON object with fields 'episode_index' and 'segments'")
+        try:
+            episode = model.model_validate(record)
         except ValidationError as e:
             problems = "; ".join(
                 f"field '{'.'.join(map(str, err['loc']))}': {err['msg']}" if err["loc"] else err["msg"]
                 for err in e.errors()
             )
             raise GroundTruthError(f"{path}:{lineno}: {problems}") from None
-        if episode.episode_index in episodes:
-            raise GroundTruthError(
-                f"{path}:{lineno}: field 'episode_index': episode {episode.episode_index} "
-                f"already given on line {first_line[episode.episode_index]}"
-            )
-        episodes[episode.episode_index] = episode
-        first_line[episode.episode_index] = lineno
+        index = episode.episode_index  # type: ignore[attr-defined]
+        if index in episodes:
+            raise GroundTruthError(f"{path}:{lineno}: field 'episode_index': episode {index} already given on line {first_line[index]}")
+        episodes[index] = episode
+        first_line[index] = lineno
     if not episodes:
         raise GroundTruthError(f"{path}: no episodes")
-    return episodes
+    return episodes, first_line
 
 
 # ---------------------------------------------------------------------------------------------

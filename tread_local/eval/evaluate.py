@@ -31,12 +31,11 @@ from tread_local.eval.metrics import (
     mean_iou,
 )
 from tread_local.eval.paraphrase import NEAR_DUPLICATE_COSINE, Encoder, score_segment
-from tread_local.kinematics import candidates
+from tread_local.kinematics import REFINE_RULE, candidates  # a refinement, not a repair of a bad answer: not counted in repair shares
 from tread_local.labels import STAGES, EpisodeLabels
 from tread_local.repair import min_frames as min_frames_of
 
 METHODS = ("vlm", "vlm_refined", "uniform@pred", "uniform@true", "kinematic@pred", "kinematic@true")
-REFINE_RULE = "kinematic_snap"  # a refinement, not a repair of a bad answer: not counted in repair shares
 
 
 def _episode_methods(rec: EpisodeLabels, truth: list[tuple[int, int]], arrays: dict[str, np.ndarray], *, window_s: float, min_frames: int) -> tuple[dict[str, list[tuple[int, int]]], int]:
@@ -77,7 +76,7 @@ def _pool(per_episode: list[dict]) -> dict:
     f1 = {}
     for tau in (f"{t:g}" for t in TOLERANCES_S):
         total = sum((BoundaryMatch(**e["matches"][tau]) for e in per_episode), BoundaryMatch(0, 0, 0))
-        f1[tau] = total.f1
+        f1[tau] = total.f1 if per_episode else None  # nothing scored: no F1 (an empty match would say 1.0)
     return {
         "episodes": len(per_episode),
         "mean_parts": float(np.mean([e["parts"] for e in per_episode])) if per_episode else None,

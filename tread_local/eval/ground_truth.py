@@ -19,15 +19,15 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
-    ValidationError,
     field_validator,
     model_validator,
 )
 
 from tread_local.sample_data import (
     GROUND_TRUTH_FILE,
+    GroundTruthEpisode,
     GroundTruthError,
-    load_ground_truth,
+    load_episode_lines,
 )
 
 __all__ = ["GroundTruthError", "TruthEpisode", "TruthSegment", "load_truth"]
@@ -91,50 +91,21 @@ class Truth:
 
 
 def load_truth(path: Path) -> Truth:
-    """A ground-truth file (or a dataset folder holding ground_truth.jsonl), keyed by episode index."""
+    """A ground-truth file (or a dataset folder holding ground_truth.jsonl), keyed by episode index:
+    the sample data's format (with instructions and seconds; its own checks) or plain segments."""
     path = Path(path)
     if path.is_dir():
         path = path / GROUND_TRUTH_FILE
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise GroundTruthError(f"{path}: ground-truth file not found") from None
-    except UnicodeDecodeError:
-        raise GroundTruthError(f"{path}: not a text file") from None
-    numbered = [(n, line) for n, line in enumerate(text.splitlines(), start=1) if line.strip()]
-    if not numbered:
-        raise GroundTruthError(f"{path}: no episodes")
-    records: list[tuple[int, dict]] = []
-    for n, line in numbered:
-        try:
-            record = json.loads(line)
-        except json.JSONDecodeError as e:
-            raise GroundTruthError(f"{path}:{n}: not valid JSON: {e.msg} (column {e.colno})") from None
-        if not isinstance(record, dict):
-            raise GroundTruthError(f"{path}:{n}: a line must be a JSON object with fields 'episode_index' and 'segments'")
-        records.append((n, record))
-    lines: dict[int, int] = {}
-    if "instruction" in records[0][1]:  # the sample data's format: its own loader and checks
-        sample = load_ground_truth(path)
-        episodes = {
-            i: TruthEpisode(episode_index=i, segments=tuple(TruthSegment(label=s.label, start_frame=s.start_frame, end_frame=s.end_frame) for s in gt.segments))
-            for i, gt in sample.items()
-        }
-        for n, record in records:
-            lines.setdefault(record.get("episode_index"), n)
-        return Truth(path, episodes, lines)
-    episodes = {}
-    for n, record in records:
-        try:
-            ep = TruthEpisode.model_validate(record)
-        except ValidationError as e:
-            err = e.errors()[0]
-            where = ".".join(map(str, err["loc"]))
-            raise GroundTruthError(f"{path}:{n}: field '{where}': {err['msg']}" if where else f"{path}:{n}: {err['msg']}") from None
-        if ep.episode_index in episodes:
-            raise GroundTruthError(
-                f"{path}:{n}: field 'episode_index': episode {ep.episode_index} already given on line {lines[ep.episode_index]}"
-            )
-        episodes[ep.episode_index] = ep
-        lines[ep.episode_index] = n
+    try:  # the first record says which format; load_episode_lines reports any problem with the file
+        with path.open() as f:
+            sample_format = "instruction" in json.loads(next((line for line in f if line.strip()), "{}"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, TypeError):
+        sample_format = False
+    if not sample_format:
+        return Truth(path, *load_episode_lines(path, TruthEpisode))
+    sample, lines = load_episode_lines(path, GroundTruthEpisode)
+    episodes = {
+        i: TruthEpisode(episode_index=i, segments=tuple(TruthSegment(label=s.label, start_frame=s.start_frame, end_frame=s.end_frame) for s in gt.segments))
+        for i, gt in sample.items()
+    }
     return Truth(path, episodes, lines)

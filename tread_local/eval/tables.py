@@ -16,7 +16,7 @@ LABELS = {  # "n=VLM": as many parts as the VLM's segments; "n=true": as the gro
 }
 
 
-def _num(x: float | None, fmt: str = ".2f") -> str:
+def num(x: float | None, fmt: str = ".2f") -> str:
     return "-" if x is None else format(x, fmt)
 
 
@@ -28,8 +28,8 @@ def segmentation_table(record: dict) -> Table:
                   caption="err: boundary error (frames, seconds), ordered matching; F1 at tolerance (s); IoU: ordered segment matching")
     for name, m in record["methods"].items():
         table.add_row(
-            LABELS.get(name, name), _num(m["mean_parts"], ".1f"), _num(m["boundary_error_frames"]), _num(m["boundary_error_s"], ".3f"),
-            *(_num(m["f1"][t], ".3f") for t in taus), _num(m["iou"], ".3f"),
+            LABELS.get(name, name), num(m["mean_parts"], ".1f"), num(m["boundary_error_frames"]), num(m["boundary_error_s"], ".3f"),
+            *(num(m["f1"][t], ".3f") for t in taus), num(m["iou"], ".3f"),
         )
     return table
 
@@ -40,12 +40,12 @@ def summary_lines(record: dict) -> list[str]:
     lines = [
         (
             f"kinematic refinement (window {r['window_s']:g} s): moved {r['moved']} of {r['boundaries']} VLM boundaries; "
-            f"boundary error {_num(err['unrefined'])} -> {_num(err['refined'])} frames (change {_num(err['change'], '+.2f')})"
+            f"boundary error {num(err['unrefined'])} -> {num(err['refined'])} frames (change {num(err['change'], '+.2f')})"
             + (f"; labels already hold {r['labels_already_refined']} kinematic_snap repairs" if r["labels_already_refined"] else "")
         ),
         (
-            f"stage-1 plan count accuracy {_num(plan['count_accuracy'], '.3f')} over {plan['episodes']} episodes "
-            f"(mean |plan - true| {_num(plan['mean_abs_count_error'])} sub-tasks)"
+            f"stage-1 plan count accuracy {num(plan['count_accuracy'], '.3f')} over {plan['episodes']} episodes "
+            f"(mean |plan - true| {num(plan['mean_abs_count_error'])} sub-tasks)"
         ),
     ]
     ep = record["episodes"]
@@ -57,7 +57,7 @@ def summary_lines(record: dict) -> list[str]:
 def repairs_table(record: dict) -> Table:
     table = Table("stage", "answers", "repaired", "asked again", "share needing either", title="answers that needed repair")
     for stage, c in record["repairs"].items():
-        table.add_row(stage, str(c["answers"]), str(c["repaired"]), str(c["retried"]), _num(c["share"], ".3f"))
+        table.add_row(stage, str(c["answers"]), str(c["repaired"]), str(c["retried"]), num(c["share"], ".3f"))
     return table
 
 
@@ -67,12 +67,12 @@ def paraphrase_table(record: dict) -> Table | None:
         return None
     table = Table(show_header=False, title=f"paraphrases (all-MiniLM-L6-v2; {p['paraphrases']} paraphrases of {p['segments']} segments)")
     rows = [
-        ("fidelity: cosine to the label (mean)", _num(p["fidelity"], ".3f")),
-        ("diversity: pairwise cosine (mean, lower = more varied)", _num(p["diversity"], ".3f")),
-        ("distinct-1 / distinct-2", f"{_num(p['distinct_1'], '.3f')} / {_num(p['distinct_2'], '.3f')}"),
-        (f"near-duplicate pairs (cosine >= {record['settings']['near_duplicate_cosine']:g})", f"{p['near_duplicate_pairs']} ({_num(p['near_duplicate_share'], '.1%')})"),
-        ("lost the action", _num(p["lost_action_share"], ".1%")),
-        ("lost the object", _num(p["lost_object_share"], ".1%")),
+        ("fidelity: cosine to the label (mean)", num(p["fidelity"], ".3f")),
+        ("diversity: pairwise cosine (mean, lower = more varied)", num(p["diversity"], ".3f")),
+        ("distinct-1 / distinct-2", f"{num(p['distinct_1'], '.3f')} / {num(p['distinct_2'], '.3f')}"),
+        (f"near-duplicate pairs (cosine >= {record['settings']['near_duplicate_cosine']:g})", f"{p['near_duplicate_pairs']} ({num(p['near_duplicate_share'], '.1%')})"),
+        ("lost the action", num(p["lost_action_share"], ".1%")),
+        ("lost the object", num(p["lost_object_share"], ".1%")),
     ]
     for k, v in rows:
         table.add_row(k, v)

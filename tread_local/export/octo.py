@@ -68,6 +68,10 @@ class OctoSettings:
     action_horizon: int = 4  # octo's finetune_config
     window_size: int = 1
 
+    def __post_init__(self) -> None:
+        if self.steps < 1 or self.batch_size < 1 or self.warmup_steps < 0 or not self.lr > 0:
+            raise OctoHookError(f"Octo settings: need steps >= 1, batch_size >= 1, warmup_steps >= 0, lr > 0 (got {self})")
+
 
 # --------------------------------------------------------------------------------------------
 # T5 token counts
@@ -188,8 +192,6 @@ def write_octo_hook(
 ) -> OctoHookResult:
     """Write the RLDS exports, the Octo config and the report for the mixture at `mixdir` (see the module doc)."""
     mixdir = Path(mixdir).absolute()
-    if settings.steps < 1 or settings.batch_size < 1 or settings.warmup_steps < 0 or not settings.lr > 0:
-        raise OctoHookError(f"Octo settings: need steps >= 1, batch_size >= 1, warmup_steps >= 0, lr > 0 (got {settings})")
     mixture = _read_mixture(mixdir)
     variant = mixture["variant"]
     entries = {d["name"]: d for d in mixture["datasets"]}
@@ -231,7 +233,7 @@ def write_octo_hook(
     results = {k: replace(r, data_dir=target) for k, r in zip(jobs, built, strict=True)}
 
     weights = [float(mixture["weights"][k]) for k in ("D", variant)]
-    kwargs_list = [_dataset_kwargs(results[k], target) for k in ("D", variant)]
+    kwargs_list = [_dataset_kwargs(results[k], target, wrist=jobs[k].spec["wrist"] is not None) for k in ("D", variant)]
     config_file = mixdir / CONFIG_FILE
     write_atomic(config_file, config_source(mixdir, mixture, kwargs_list, weights, settings))
     report: dict[str, object] = {
@@ -252,20 +254,15 @@ def write_octo_hook(
     return OctoHookResult(mixdir, config_file, report_file, json.loads(json.dumps(report, default=str)))
 
 
-def _dataset_kwargs(result: RldsResult, data_dir: Path) -> dict[str, object]:
+def _dataset_kwargs(result: RldsResult, data_dir: Path, wrist: bool) -> dict[str, object]:
     return {
         "name": result.name,
         "data_dir": str(data_dir),
-        "image_obs_keys": {"primary": "image", "wrist": "wrist_image" if _has_wrist(result) else None},
+        "image_obs_keys": {"primary": "image", "wrist": "wrist_image" if wrist else None},
         "proprio_obs_key": "state",
         "language_key": LANGUAGE_GLOB,
         "action_proprio_normalization_type": "normal",
     }
-
-
-def _has_wrist(result: RldsResult) -> bool:
-    features = json.loads((result.builder_dir / "features.json").read_text())
-    return "wrist_image" in json.dumps(features)
 
 
 def run_instructions(mixdir: Path) -> str:

@@ -53,6 +53,7 @@ from tread_local.export.norm_stats import OPENPI_KEYS, compute_norm_stats, seria
 from tread_local.export.render import render
 from tread_local.formats.lerobot_v3 import LeRobotV3Dataset
 from tread_local.formats.lerobot_v21 import ENCODINGS, V21Report, write_v21
+from tread_local.formats.openpi_norm import NORM_STATS_FILE
 from tread_local.labels import write_atomic
 
 OPENPI_DIR = "openpi"  # under the mixture folder; HF_LEROBOT_HOME points here
@@ -174,16 +175,17 @@ def export_openpi(
         raise HookError(f"--config-name {name!r}: use letters, digits, '_', '-', '.'")
     dataset = LeRobotV3Dataset(mixdir)
     cameras = _pick_cameras(dataset, image_key, wrist_key)
-    stats = compute_norm_stats(mixdir)  # DatasetError if state / action are missing or not finite
+    written = mixdir / NORM_STATS_FILE  # what `tread mix` wrote with the mixture; computed again only if absent
+    stats = written.read_text() if written.is_file() else serialize(compute_norm_stats(mixdir))  # DatasetError: state / action missing or not finite
     action_dim = int(dataset.features[OPENPI_KEYS["actions"]]["shape"][0])
 
     home = mixdir / OPENPI_DIR
     assets = home / "assets"
     report = write_v21(mixdir, home / repo_id, video=video)
     norm_path = assets / name / repo_id / "norm_stats.json"
-    write_atomic(norm_path, serialize(stats))
-    text = instructions(name, repo_id, home, norm_path, home / f"{name}.py", report)
+    write_atomic(norm_path, stats)
     config_file = home / f"{name}.py"
+    text = instructions(name, repo_id, home, norm_path, config_file, report)
     write_atomic(config_file, config_block(name, repo_id, policy, action_dim, cameras, assets, settings, mixdir, text))
     instructions_file = home / f"{name}.txt"
     write_atomic(instructions_file, text)

@@ -169,7 +169,7 @@ def write_v21(source_root: str | Path, out_root: str | Path, *, video: VideoMode
         _write_jsonl(stage / EPISODES_PATH, episodes_lines)
         _write_jsonl(stage / TASKS_PATH, [{"task_index": i, "task": t} for i, t in task_of.items()])
         _write_jsonl(stage / EPISODES_STATS_PATH, stats_lines)
-        _write_json(stage / STATS_PATH, _v21_stats(_load_json(source.root / "meta/stats.json"), features))
+        _write_json(stage / STATS_PATH, _v21_stats(_load_json(source.root / STATS_PATH), features))
         episodes = len(source.episodes)
         _write_json(stage / INFO_PATH, {
             "codebase_version": CODEBASE_VERSION,

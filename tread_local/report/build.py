@@ -26,13 +26,13 @@ import jinja2
 
 from tread_local.config import RunConfig
 from tread_local.episodes import Episode, EpisodeError
-from tread_local.eval.evaluate import evaluate
 from tread_local.eval.ground_truth import Truth, load_truth
 from tread_local.eval.metrics import TOLERANCES_S
 from tread_local.eval.paraphrase import Encoder, score_segment
-from tread_local.eval.tables import LABELS, summary_lines
+from tread_local.eval.run import evaluate_run
+from tread_local.eval.tables import LABELS, num, summary_lines
 from tread_local.formats.lerobot_v3 import staged_dir
-from tread_local.labels import EpisodeLabels, LabelsError, read_labels
+from tread_local.labels import EpisodeLabels
 from tread_local.report import plots
 from tread_local.report.media import (
     DEFAULT_MEDIA,
@@ -40,8 +40,8 @@ from tread_local.report.media import (
     SegmentMedia,
     episode_media,
 )
+from tread_local.repair import seconds_to_frame
 from tread_local.sample_data import GROUND_TRUTH_FILE
-from tread_local.sources import open_source
 
 REPORT_MARK = "report.json"
 TEMPLATES = Path(__file__).parent / "templates"
@@ -67,7 +67,7 @@ def _environment() -> jinja2.Environment:
         loader=jinja2.FileSystemLoader(TEMPLATES), autoescape=jinja2.select_autoescape(["html"]),
         undefined=jinja2.StrictUndefined, trim_blocks=True, lstrip_blocks=True,
     )
-    env.filters["num"] = lambda x, fmt=".2f": "-" if x is None else format(x, fmt)
+    env.filters["num"] = num
     return env
 
 
@@ -91,8 +91,7 @@ def _timeline(rec: EpisodeLabels, ev: dict | None, truth: Truth | None) -> list[
     if rec.segments:
         rows.append({"name": "predicted", "segments": _track([(s.start_frame, s.end_frame) for s in rec.segments], rec.length, [s.label for s in rec.segments])})
     if rec.answered_times and rec.plan:
-        frames = [(round(a * rec.fps), round(b * rec.fps)) for a, b in rec.answered_times]
-        frames = [(max(0, min(a, rec.length)), max(0, min(b, rec.length))) for a, b in frames]
+        frames = [(seconds_to_frame(a, rec.fps, rec.length), seconds_to_frame(b, rec.fps, rec.length)) for a, b in rec.answered_times]
         rows.append({"name": "as answered", "segments": _track(frames, rec.length, [*rec.plan, *[""] * len(frames)][: len(frames)])})
     if ev is not None and ev["methods"]["vlm_refined"]["ranges"] != ev["methods"]["vlm"]["ranges"]:
         refined = ev["methods"]["vlm_refined"]["ranges"]
@@ -199,11 +198,8 @@ def build_report(
 
 
 def _truth(dataset: Path, ground_truth: Path | None) -> Truth | None:
-    if ground_truth is not None:
-        return load_truth(ground_truth)
-    if dataset.is_dir() and (dataset / GROUND_TRUTH_FILE).is_file():
-        return load_truth(dataset)
-    return None
+    """The given ground truth, else the dataset's ground_truth.jsonl when it has one."""
+    return None if ground_truth is None and not (dataset / GROUND_TRUTH_FILE).is_file() else load_truth(ground_truth or dataset)
 
 
 def report_run(cfg: RunConfig, report_dir: Path | None = None, ground_truth: Path | None = None, *, paraphrases: bool = True,
@@ -213,30 +209,10 @@ def report_run(cfg: RunConfig, report_dir: Path | None = None, ground_truth: Pat
     labels_path = cfg.output_dir / "labels.jsonl"
     if not labels_path.is_file():
         raise ReportError(f"{labels_path}: no labels.jsonl (relabel first, or give the run's --output)")
-    records = read_labels(labels_path)
-    if not records:
-        raise LabelsError(f"{labels_path}: no labels to report")
-    episodes = {ep.index: ep for ep in open_source(cfg.dataset, cfg.camera)}
-    for rec in records.values():
-        if rec.episode_index not in episodes or episodes[rec.episode_index].length != rec.length:
-            raise LabelsError(
-                f"{labels_path}: episode {rec.episode_index} ({rec.length} frames) is not an episode of {cfg.dataset}; "
-                "give the run's --dataset (or --config)"
-            )
-    truth = _truth(Path(cfg.dataset), ground_truth)
-    if truth is not None:
-        truth.check_against({i: ep.length for i, ep in episodes.items()}, cfg.dataset)
-    encode = None
-    if paraphrases:
-        from tread_local.eval.paraphrase import minilm_encoder
-
-        encode = minilm_encoder()
-    record = evaluate(records, truth or Truth(Path(), {}, {}), lambda i: episodes[i].arrays(),
-                      min_segment_s=cfg.segment.min_segment_s, window_s=cfg.refine.window_s, encode=encode)
-    record = {"labels": str(labels_path), "dataset": str(cfg.dataset), **record}
-    if truth is None:
-        record["ground_truth"] = None
+    truth = _truth(cfg.dataset, ground_truth)
+    run = evaluate_run(cfg, truth, paraphrases=paraphrases)
+    records, episodes, record = run.records, run.episodes, run.record
     camera = cfg.camera or next(iter(episodes.values())).cameras[0]
     out = Path(report_dir) if report_dir is not None else cfg.output_dir / "report"
-    return build_report(records, episodes, record, out, camera=camera, truth=truth, encode=encode, media=media,
+    return build_report(records, episodes, record, out, camera=camera, truth=truth, encode=run.encode, media=media,
                         title=f"tread report: {cfg.output_dir.name}")

@@ -10,7 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from tread_local.backends.base import Answer, Message, Request
 from tread_local.episodes import Episode
-from tread_local.kinematics import candidates, refine_starts
+from tread_local.kinematics import REFINE_RULE, candidates, refine_starts
 from tread_local.labels import EpisodeLabels, Segment
 from tread_local.prompts import load_prompt
 from tread_local.repair import FrameRange, Repair, RepairRejected, frame_to_seconds, min_frames, repair_segments
@@ -138,7 +138,7 @@ def kinematic_refinement(ranges: list[FrameRange], episode: Episode, window_s: f
     ends = [*starts[1:], episode.length]
     refined = [FrameRange(r.subtask, s, e) for r, s, e in zip(ranges, starts, ends, strict=True)]
     repairs = [
-        Repair(stage="segment", rule="kinematic_snap", subtask=ranges[s.boundary].subtask, detail=f"start frame {s.old} -> {s.new} ({s.kind})")
+        Repair(stage="segment", rule=REFINE_RULE, subtask=ranges[s.boundary].subtask, detail=f"start frame {s.old} -> {s.new} ({s.kind})")
         for s in snaps
     ]
     return refined, repairs
