@@ -107,7 +107,9 @@ def test_ground_truth_covers_every_frame(episode: SampleEpisode) -> None:
         assert seg.end_s == pytest.approx(seg.end_frame / traj.fps)
     assert all(a.end_frame == b.start_frame for a, b in itertools.pairwise(gt.segments))
     single = len(episode.scene.plan) == 1
-    assert 2.0 <= episode.duration <= (10.0 if single else 20.0)
+    # LIBERO-like lengths. Durations have no hard cap (random speeds and distances); over 255,578
+    # draws of (task, seed, fps) they spanned 2.1-11.0 s for one object and 8.0-20.5 s for two.
+    assert 2.0 <= episode.duration <= (12.0 if single else 22.0)
 
 
 @settings(max_examples=60, deadline=None)
