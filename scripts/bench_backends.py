@@ -25,11 +25,12 @@ from PIL import Image, ImageDraw
 from rich.console import Console
 from rich.table import Table
 
+from tread_local.backends.options import VllmOptions
 from tread_local.backends.vllm_engine import VllmBackend
 from tread_local.cards import ModelCard, load_card
 from tread_local.config import load_config
+from tread_local.executors import local
 from tread_local.labels import STAGES, EpisodeLabels, read_labels
-from tread_local.runner import Runner
 from tread_local.sample_data import generate_sample_dataset
 from tread_local.serve import start_server
 from tread_local.sources.lerobot_v3 import open_lerobot_v3
@@ -46,15 +47,10 @@ def on_cpu() -> bool:
     return not torch.cuda.is_available()
 
 
-def relabel(dataset: Path, out: Path, backend: dict, batch_size: int, engine: VllmBackend | None = None) -> tuple[float, dict[int, EpisodeLabels]]:
-    cfg = load_config(None, {"dataset": str(dataset), "output": str(out), "batch_size": batch_size, "backend": backend})
-    runner = Runner(cfg, Console(stderr=True, quiet=True), backend=engine)
-    try:
-        summary = runner.run(export=False)
-    finally:
-        if engine is None:
-            runner.close()
-    return sum(summary.stage_seconds.values()), read_labels(cfg.output_dir / "labels.jsonl")
+def relabel(dataset: Path, out: Path, backend: dict, in_flight: int, engine: VllmBackend | None = None) -> tuple[float, dict[int, EpisodeLabels]]:
+    cfg = load_config(None, {"dataset": str(dataset), "output": str(out), "in_flight": in_flight, "backend": backend})
+    summary = local.run(cfg, console=Console(stderr=True, quiet=True), backend=engine, export=False)
+    return summary.total.seconds, read_labels(cfg.output_dir / "labels.jsonl")
 
 
 def row(name: str, seconds: float, labels: dict[int, EpisodeLabels]) -> list[str]:
@@ -150,21 +146,20 @@ def main() -> None:
         console.print(f"server ready in {time.perf_counter() - t0:.1f} s")
         try:
             one = {"name": "openai", "options": {"url": server.url, "concurrency": 1}}
-            seconds, labels = relabel(dataset, Path(tmp) / "a", one, batch_size=1)
+            seconds, labels = relabel(dataset, Path(tmp) / "a", one, in_flight=1)
             table.add_row(*row("(a) server, 1 request at a time", seconds, labels))
             reset_prefix_cache(server.url)
             many = {"name": "openai", "options": {"url": server.url, "concurrency": args.concurrency}}
-            seconds, labels = relabel(dataset, Path(tmp) / "b", many, batch_size=args.concurrency)
-            table.add_row(*row(f"(b) server, runner batches of {args.concurrency}", seconds, labels))
+            seconds, labels = relabel(dataset, Path(tmp) / "b", many, in_flight=args.concurrency)
+            table.add_row(*row(f"(b) server, {args.concurrency} in flight", seconds, labels))
         finally:
             server.stop()
         t0 = time.perf_counter()
-        engine_args = {"enforce_eager": True, "distributed_executor_backend": "uni"} if on_cpu() else {}
-        engine = VllmBackend(card, **engine_args)
+        engine = VllmBackend(card, VllmOptions(enforce_eager=True, distributed_executor_backend="uni") if on_cpu() else VllmOptions())
         console.print(f"in-process engine ready in {time.perf_counter() - t0:.1f} s")
         try:
-            seconds, labels = relabel(dataset, Path(tmp) / "c", {"name": "vllm"}, batch_size=args.concurrency, engine=engine)
-            table.add_row(*row(f"(c) in-process engine, batches of {args.concurrency}", seconds, labels))
+            seconds, labels = relabel(dataset, Path(tmp) / "c", {"name": "vllm"}, in_flight=args.concurrency, engine=engine)
+            table.add_row(*row(f"(c) in-process engine, {args.concurrency} in flight", seconds, labels))
         finally:
             engine.close()
         console.print(table)

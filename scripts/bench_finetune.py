@@ -37,6 +37,7 @@ from tread_local.cards import load_card
 from tread_local.config import load_config
 from tread_local.eval.evaluate import evaluate
 from tread_local.eval.ground_truth import load_truth
+from tread_local.executors import local
 from tread_local.finetune.data import ground_truth_labels
 from tread_local.finetune.train import (
     METRICS_FILE,
@@ -45,7 +46,6 @@ from tread_local.finetune.train import (
     train,
 )
 from tread_local.labels import EpisodeLabels, Provenance, read_labels, write_labels
-from tread_local.runner import Runner
 from tread_local.sample_data import (
     AGENT_CAMERA,
     GROUND_TRUTH_FILE,
@@ -112,15 +112,11 @@ def relabel_segment(run: Path, dataset: Path, out: Path, threads: int, batch_siz
     many had their first answer rejected (asked again, sampled)."""
     out.mkdir(parents=True, exist_ok=True)
     write_labels(out / "labels.jsonl", truth_plan_labels(dataset, model.get("card", CARD)))
-    overrides = {"dataset": str(dataset), "output": str(out), "batch_size": 8, "sampling.temperature": 0.0,
+    overrides = {"dataset": str(dataset), "output": str(out), "in_flight": 8, "sampling.temperature": 0.0,
                  "backend.name": "transformers", "backend.options": {"threads": threads, "batch_size": batch_size}}
     cfg = load_config(run, {**overrides, **{f"model.{k}": v for k, v in model.items()}})
-    runner = Runner(cfg, Console(stderr=True, quiet=True))
     t0 = time.perf_counter()
-    try:
-        runner.run(stages=["segment"], export=False)
-    finally:
-        runner.close()
+    local.run(cfg, ["segment"], console=Console(stderr=True, quiet=True), export=False)
     seconds = time.perf_counter() - t0
     records = read_labels(out / "labels.jsonl")
     failed = sum(r.status == "failed" for r in records.values())

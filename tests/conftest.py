@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
-import itertools
-import json
 import os
+from concurrent.futures import Future
 from pathlib import Path
 
 import pytest
 
-from tread_local.backends.base import Answer, AnswerCallback, Backend, Request
+from tread_local.backends.base import Answer, Backend, Request, answered
+from tread_local.backends.dryrun import answer_text
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # tests must never reach a hub
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
@@ -80,10 +80,12 @@ def vllm_server(tiny_model: Path, tmp_path_factory: pytest.TempPathFactory):
 @pytest.fixture(scope="session")
 def vllm_engine(tiny_model: Path):
     """The in-process vLLM engine for the tiny card (its engine core in this process too)."""
+    from tread_local.backends.options import VllmOptions
     from tread_local.backends.vllm_engine import VllmBackend
     from tread_local.cards import load_card
 
-    engine = VllmBackend(load_card("tiny-qwen2.5-vl"), separate_engine_process=False, enforce_eager=True, distributed_executor_backend="uni")
+    options = VllmOptions(separate_engine_process=False, enforce_eager=True, distributed_executor_backend="uni")
+    engine = VllmBackend(load_card("tiny-qwen2.5-vl"), options)
     yield engine
     engine.close()
 
@@ -95,44 +97,25 @@ class CountingBackend(Backend):
 
     def __init__(self, inner: Backend) -> None:
         self.inner, self.requests = inner, []
+        self.capacity = inner.capacity
 
-    def generate(self, requests: list[Request], *, on_answer: AnswerCallback | None = None) -> list[Answer]:
-        self.requests.extend(requests)
-        return self.inner.generate(requests, on_answer=on_answer)
+    def submit(self, request: Request) -> Future[Answer]:
+        self.requests.append(request)
+        return self.inner.submit(request)
 
     def close(self) -> None:
         self.inner.close()
 
 
 class SchemaAnswers(Backend):
-    """Answers every request at once with the simplest answer its JSON schema allows (distinct
-    strings, the first and last allowed time): for tests about data and runs, not about a model."""
+    """Answers every request at once with the dry run's answer (a simple one its JSON schema allows,
+    tread_local/backends/dryrun.py): for tests about data and runs, not about a model."""
 
     name = "schema-answers"
 
     def __init__(self) -> None:
         self.requests: list[Request] = []
 
-    def generate(self, requests: list[Request], *, on_answer: AnswerCallback | None = None) -> list[Answer]:
-        self.requests.extend(requests)
-        answers = [Answer(r.id, json.dumps(_fill(r.schema, r.schema, itertools.count())), 1, 1, 0.0) for r in requests]
-        for i, answer in enumerate(answers):
-            if on_answer:
-                on_answer(i, answer)
-        return answers
-
-
-def _fill(node: dict, root: dict, names: itertools.count) -> object:
-    if "$ref" in node:
-        return _fill(root["$defs"][node["$ref"].rsplit("/", 1)[1]], root, names)
-    if "const" in node:
-        return node["const"]
-    if "enum" in node:
-        return node["enum"][-1] if next(names) % 2 else node["enum"][0]  # a start, then an end
-    if node.get("type") == "object":
-        return {key: _fill(sub, root, names) for key, sub in node["properties"].items()}
-    if node.get("type") == "array":
-        return [_fill(node["items"], root, names) for _ in range(max(node.get("minItems", 1), 1))]
-    if node.get("type") == "string":
-        return f"variant {next(names)} of the answer"
-    raise ValueError(f"no simple answer for schema {node}")
+    def submit(self, request: Request) -> Future[Answer]:
+        self.requests.append(request)
+        return answered(Answer(request.id, answer_text(request), 1, 1, 0.0))

@@ -5,15 +5,16 @@ Nothing that breaks a rule is written silently."""
 from __future__ import annotations
 
 import json
+from concurrent.futures import Future
 
 import pytest
 from conftest import CountingBackend, SchemaAnswers
 
-from tread_local.backends.base import Answer, AnswerCallback, Backend, Request
+from tread_local.backends.base import Answer, Backend, Request, answered
 from tread_local.config import load_config
+from tread_local.executors import local
 from tread_local.labels import read_labels
 from tread_local.repair import RepairRejected, repair_paraphrases, repair_plan
-from tread_local.runner import Runner
 
 PLAN = ["grasp the red block", "place it on the plate"]
 
@@ -47,14 +48,10 @@ class Scripted(Backend):
     def __init__(self, inner: Backend, script: dict[str, str]) -> None:
         self.inner, self.script = inner, script
 
-    def generate(self, requests: list[Request], *, on_answer: AnswerCallback | None = None) -> list[Answer]:
-        real = [r for r in requests if r.id not in self.script]
-        answered = iter(self.inner.generate(real) if real else [])
-        answers = [Answer(r.id, self.script[r.id], 10, 10, 0.0) if r.id in self.script else next(answered) for r in requests]
-        for i, answer in enumerate(answers):
-            if on_answer:
-                on_answer(i, answer)
-        return answers
+    def submit(self, request: Request) -> Future[Answer]:
+        if request.id in self.script:
+            return answered(Answer(request.id, self.script[request.id], 10, 10, 0.0))
+        return self.inner.submit(request)
 
 
 def _plan(subtasks: list[str]) -> str:
@@ -72,7 +69,7 @@ def _paraphrases(*texts: str) -> str:
 def _run(sample_dataset, tmp_path, script: dict[str, str], **overrides):
     cfg = load_config(None, {"dataset": str(sample_dataset), "output": str(tmp_path / "out"), "episodes": [0], "diversify": {"k": 2}} | overrides)
     backend = CountingBackend(Scripted(SchemaAnswers(), script))
-    summary = Runner(cfg, backend=backend).run()
+    summary = local.run(cfg, backend=backend)
     return summary, read_labels(cfg.output_dir / "labels.jsonl")[0], [r.id for r in backend.requests]
 
 

@@ -18,8 +18,8 @@ from conftest import SchemaAnswers
 from test_lerobot_v3 import _set_episode_column
 
 from tread_local.config import load_config
+from tread_local.executors import local
 from tread_local.labels import read_labels
-from tread_local.runner import Runner
 
 AGENT = "observation.images.image"
 WRIST = "observation.images.wrist_image"
@@ -80,7 +80,7 @@ def test_bad_data_row(row, sample_dataset, tmp_path, capsys):
     root = Path(shutil.copytree(sample_dataset, tmp_path / "data"))
     damage(root)
     cfg = load_config(None, {"dataset": str(root), "output": str(tmp_path / "out"), "episodes": [0, 1, 2]})
-    summary = Runner(cfg, backend=SchemaAnswers()).run()  # the data is under test, not the model
+    summary = local.run(cfg, backend=SchemaAnswers())  # the data is under test, not the model
     labels = read_labels(cfg.output_dir / "labels.jsonl")
     assert {i for i, r in labels.items() if r.status == "failed"} == failing
     assert all(labels[i].status == "done" for i in {0, 1, 2} - failing)  # the others complete
@@ -100,16 +100,16 @@ def test_retry_failed_retries_only_the_failed_episodes(sample_dataset, tmp_path)
     _truncate(_video(root, AGENT, 1))
     cfg = load_config(None, {"dataset": str(root), "output": str(tmp_path / "out"), "episodes": [0, 1, 2]})
     backend = SchemaAnswers()
-    first = Runner(cfg, backend=backend).run()
+    first = local.run(cfg, backend=backend)
     assert (first.done, first.failed) == (2, 1)
     before = read_labels(cfg.output_dir / "labels.jsonl")
 
     _video(root, AGENT, 1).write_bytes(good)  # the user repairs the file
     backend.requests.clear()
-    again = Runner(cfg, backend=backend).run()
+    again = local.run(cfg, backend=backend)
     assert (again.done, again.failed) == (2, 1)  # without --retry-failed a failed episode stays failed
     assert backend.requests == []
-    fixed = Runner(cfg, backend=backend).run(retry_failed=True)
+    fixed = local.run(cfg, backend=backend, retry_failed=True)
     assert (fixed.done, fixed.failed) == (3, 0)
     assert {r.id.split("/")[1] for r in backend.requests} == {"1"}  # only the failed episode was asked about
     after = read_labels(cfg.output_dir / "labels.jsonl")

@@ -5,24 +5,20 @@ from __future__ import annotations
 
 import json
 import shutil
+from concurrent.futures import Future
 from pathlib import Path
 
 import pytest
 from test_lerobot_v3 import _set_episode_column
 from typer.testing import CliRunner
 
-from tread_local.backends.base import (
-    Answer,
-    AnswerCallback,
-    Backend,
-    BackendError,
-    Request,
-)
+from tread_local.backends.base import Answer, Backend, BackendError, Request
 from tread_local.backends.registry import create_backend
 from tread_local.cli import app
 from tread_local.config import load_config
+from tread_local.engine import engine_spec
+from tread_local.executors import local
 from tread_local.labels import read_labels
-from tread_local.runner import Runner, effective_card
 
 cli = CliRunner()
 
@@ -104,22 +100,24 @@ class DiesOnSecondCall(Backend):
     def __init__(self, inner: Backend) -> None:
         self.inner, self.calls = inner, 0
 
-    def generate(self, requests: list[Request], *, on_answer: AnswerCallback | None = None) -> list[Answer]:
+    def submit(self, request: Request) -> Future[Answer]:
         self.calls += 1
         if self.calls == 2:
-            raise BackendError("engine died")
-        return self.inner.generate(requests, on_answer=on_answer)
+            failed: Future[Answer] = Future()
+            failed.set_exception(BackendError("engine died"))
+            return failed
+        return self.inner.submit(request)
 
 
 def test_a_dying_backend_keeps_what_was_finished(sample_dataset, tiny_model, tmp_path):
-    cfg = load_config(None, {"dataset": str(sample_dataset), "output": str(tmp_path / "out"), "batch_size": 1, "episodes": [0, 1]})
-    inner = create_backend("transformers", effective_card(cfg))
+    cfg = load_config(None, {"dataset": str(sample_dataset), "output": str(tmp_path / "out"), "in_flight": 1, "episodes": [0, 1]})
+    inner = create_backend("transformers", engine_spec(cfg).card)
     with pytest.raises(BackendError, match="engine died"):
-        Runner(cfg, backend=DiesOnSecondCall(inner)).run()
+        local.run(cfg, backend=DiesOnSecondCall(inner))
     labels = read_labels(cfg.output_dir / "labels.jsonl")
-    assert labels[0].finished("decompose") and not labels[1].finished("decompose")
+    assert labels[0].finished("decompose") and (1 not in labels or not labels[1].finished("decompose"))
     plan0 = labels[0].plan
-    summary = Runner(cfg, backend=inner).run()  # the rerun finishes the job and keeps the stored answer
+    summary = local.run(cfg, backend=inner)  # the rerun finishes the job and keeps the stored answer
     inner.close()
     labels = read_labels(cfg.output_dir / "labels.jsonl")
     assert summary.done == 2 and labels[0].plan == plan0

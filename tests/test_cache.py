@@ -16,8 +16,9 @@ from tread_local.cache import CACHE_FILE, RequestCache, model_identity, request_
 from tread_local.cards import load_card
 from tread_local.cli import app
 from tread_local.config import load_config
+from tread_local.engine import EngineSpec
+from tread_local.executors import local
 from tread_local.labels import read_labels
-from tread_local.runner import Runner
 
 FRAMES = np.random.default_rng(0).integers(0, 255, (4, 32, 32, 3), dtype=np.uint8)
 VIDEO = Video(FRAMES, (0, 5, 10, 15), fps=2.0, source_fps=10.0, total_frames=20)
@@ -77,13 +78,13 @@ def _forget_labels(out):
 def test_a_rerun_without_labels_asks_the_model_nothing(backend, sample_dataset, tmp_path):
     overrides = {"dataset": str(sample_dataset), "output": str(tmp_path / "out"), "episodes": [0, 1], "sampling": {"temperature": 1.0}}
     cfg = load_config(None, overrides)
-    first = Runner(cfg, backend=backend).run()
+    first = local.run(cfg, backend=backend)
     sent = len(backend.requests)
     assert first.cache_misses == sent and first.cache_hits == 0 and first.done == 2
     before = read_labels(cfg.output_dir / "labels.jsonl")
     _forget_labels(cfg.output_dir)
 
-    again = Runner(cfg, backend=backend).run()
+    again = local.run(cfg, backend=backend)
     assert len(backend.requests) == sent, "a stored answer was asked for again"
     assert again.cache_hits == sent and again.cache_misses == 0 and again.done == 2
     after = read_labels(cfg.output_dir / "labels.jsonl")
@@ -93,7 +94,7 @@ def test_a_rerun_without_labels_asks_the_model_nothing(backend, sample_dataset, 
     # More paraphrases: only stage 3's requests change, stages 1 and 2 come from the cache.
     _forget_labels(cfg.output_dir)
     more = load_config(None, overrides | {"diversify": {"k": 4}})
-    third = Runner(more, backend=backend).run()
+    third = local.run(more, backend=backend)
     new = backend.requests[sent:]
     assert new and all(r.id.startswith("diversify/") for r in new)
     assert third.cache_misses == len(new) and third.cache_hits == 2 * len(before)  # stage 1 and 2 of each episode
@@ -105,11 +106,14 @@ def test_a_rerun_without_labels_asks_the_model_nothing(backend, sample_dataset, 
     assert [(h, m) for _, h, m in stats.runs] == [(0, sent), (sent, 0), (third.cache_hits, len(new))]
 
 
-def test_the_backend_is_not_started_when_everything_is_cached(backend, sample_dataset, tmp_path):
+def test_the_backend_is_not_started_when_everything_is_cached(backend, sample_dataset, tmp_path, monkeypatch):
     cfg = load_config(None, {"dataset": str(sample_dataset), "output": str(tmp_path / "out"), "episodes": [2]})
-    Runner(cfg, backend=backend).run()
+    local.run(cfg, backend=backend)
     _forget_labels(cfg.output_dir)
-    runner = Runner(cfg)  # would build a transformers engine on first use
-    summary = runner.run()
-    assert runner._backend is None and summary.done == 1 and summary.backend_load_seconds == 0.0
-    runner.close()
+
+    def no_engine(spec):
+        raise AssertionError(f"the {spec.backend} engine was started")
+
+    monkeypatch.setattr(EngineSpec, "create", no_engine)  # what the run would build its engine with
+    summary = local.run(cfg)
+    assert summary.done == 1 and summary.load_seconds == 0.0 and summary.cache_misses == 0

@@ -1,20 +1,24 @@
 from pathlib import Path
 
 import pytest
+from typer.testing import CliRunner
 
+from tread_local.backends.options import VllmOptions
 from tread_local.cards import CardError, all_cards, load_card
+from tread_local.cli import app
 from tread_local.config import ConfigError, load_config, parse_override
+from tread_local.engine import engine_spec
 from tread_local.prompts import load_prompt
 
 
 def test_relative_paths_resolve_against_the_config_file(tmp_path):
     cfg_file = tmp_path / "runs" / "run.yaml"
     cfg_file.parent.mkdir()
-    cfg_file.write_text("dataset: ../data/libero\nbatch_size: 4\n")
+    cfg_file.write_text("dataset: ../data/libero\nin_flight: 4\n")
     cfg = load_config(cfg_file)
     assert cfg.dataset == tmp_path / "runs" / ".." / "data" / "libero"
     assert cfg.output_dir == cfg.dataset.with_name("libero.tread")
-    assert cfg.batch_size == 4
+    assert cfg.in_flight == 4
 
 
 def test_overrides_use_dotted_keys_and_yaml_values(tmp_path):
@@ -25,10 +29,18 @@ def test_overrides_use_dotted_keys_and_yaml_values(tmp_path):
 @pytest.mark.parametrize(
     ("text", "message"),
     [
-        ("dataset: /x\nbatch_size: 0\n", "field 'batch_size'"),
+        ("dataset: /x\nin_flight: 0\n", "field 'in_flight'"),
+        ("dataset: /x\nbatch_size: 8\n", "field 'batch_size' is now 'in_flight'"),
+        ("dataset: /x\nexecutor: {in_flight: 8}\n", "field 'executor.in_flight' is now 'in_flight'"),
+        ("dataset: /x\nbackend: {name: openai, options: {urll: http://x/v1}}\n", "field 'backend.options.urll': Extra inputs are not permitted"),
+        ("dataset: /x\nbackend: {name: openai, options: {concurrency: 0}}\n", "field 'backend.options.concurrency': Input should be greater"),
+        ("dataset: /x\nbackend: {options: {threads: 0}}\n", "field 'backend.options.threads'"),  # the tiny card's transformers
+        ("dataset: /x\nbackend: {name: vllm, options: {gpu_memory_utilisation: 0.5}}\n", "field 'backend.options.gpu_memory_utilisation'"),
+        ("dataset: /x\nbackend: {name: openai, options: {url: [http://a/v1, http://b/v1]}}\n", "a list of servers .* is for the ray executor"),
+        ("dataset: /x\nmodel: {card: nope}\n", "unknown model card 'nope'"),
         ("dataset: /x\ndiversify: {k: 11}\n", "field 'diversify.k'"),
         ("dataset: /x\nsegmnt: {}\n", "field 'segmnt': Extra inputs"),
-        ("batch_size: 2\n", "field 'dataset': Field required"),
+        ("in_flight: 2\n", "field 'dataset': Field required"),
         ("- a list\n", "must be a mapping"),
         ("dataset: [unclosed\n", "not valid YAML"),
     ],
@@ -39,6 +51,25 @@ def test_config_errors_name_the_file_and_field(tmp_path, text, message):
     with pytest.raises(ConfigError, match=message) as e:
         load_config(f)
     assert str(f) in str(e.value)
+
+
+def test_backend_options_are_typed_per_backend():
+    vllm = engine_spec(load_config(None, {"dataset": "/x", "backend": {"name": "vllm", "options": {
+        "tensor_parallel_size": 2, "engine_args": {"swap_space": 4}}}}))
+    assert isinstance(vllm.options, VllmOptions) and vllm.options.llm_args() == {"tensor_parallel_size": 2, "swap_space": 4}
+    tiny = engine_spec(load_config(None, {"dataset": "/x", "backend": {"options": {"threads": 1}}}))
+    assert tiny.backend == "transformers" and tiny.options.threads == 1  # the card's backend, its options
+    ray = load_config(None, {"dataset": "/x", "executor": {"kind": "ray"}, "backend": {"name": "openai", "options": {"url": ["http://a/v1"]}}})
+    assert engine_spec(ray).options.url == ["http://a/v1"]
+
+
+def test_a_misspelt_backend_option_is_one_line_and_exit_2(tmp_path):
+    result = CliRunner().invoke(app, ["relabel", "--dataset", str(tmp_path / "data"), "--set", "backend.name=openai",
+                                      "--set", "backend.options.urll=http://127.0.0.1:1/v1"])
+    assert result.exit_code == 2, result.output
+    lines = [line for line in result.output.splitlines() if line.strip()]
+    assert lines == ["error: config: field 'backend.options.urll': Extra inputs are not permitted"], result.output
+    assert not (tmp_path / "data.tread").exists()
 
 
 def test_missing_config_file(tmp_path):

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from tread_local.backends.base import Answer, Backend, Request
+from tread_local.backends.base import Answer, Backend, Request, answered
 from tread_local.cli import app
 from tread_local.config import load_config
 from tread_local.eval.ground_truth import GroundTruthError, load_truth
@@ -28,9 +28,9 @@ from tread_local.eval.paraphrase import (
     minilm_encoder,
     score_segment,
 )
+from tread_local.executors import local
 from tread_local.kinematics import candidates, kinematic_boundaries, snap_boundaries
 from tread_local.labels import read_labels
-from tread_local.runner import Runner
 from tread_local.sample_data import load_ground_truth
 
 # --- metrics: hand-made cases -----------------------------------------------------------------
@@ -168,17 +168,13 @@ class ShiftedTruth(Backend):
         label = gt.segments[int(i)].label
         return json.dumps({"paraphrases": [f"now {label}", f"{label} carefully", f"please {label} slowly"]})
 
-    def generate(self, requests, *, on_answer=None):
-        answers = [Answer(r.id, self._text(r), 1, 1, 0.0) for r in requests]
-        for n, a in enumerate(answers):
-            if on_answer:
-                on_answer(n, a)
-        return answers
+    def submit(self, request):
+        return answered(Answer(request.id, self._text(request), 1, 1, 0.0))
 
 
 def _relabel(dataset: Path, out: Path, **overrides) -> Path:
     cfg = load_config(None, {"dataset": str(dataset), "output": str(out), **overrides})
-    Runner(cfg, backend=ShiftedTruth(dataset)).run(export=False)
+    local.run(cfg, backend=ShiftedTruth(dataset), export=False)
     return out
 
 

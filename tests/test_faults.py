@@ -16,15 +16,16 @@ from pathlib import Path
 import pytest
 
 from tread_local.cache import CACHE_FILE, RequestCache
-from tread_local.labels import read_labels
+from tread_local.labels import journal_of, read_labels
 
 TREAD = str(Path(sys.executable).parent / "tread")
+EPISODES = 4  # in the sample dataset (conftest)
 # Not compared: summary.json holds this run's timings; cache.sqlite is compared by its keys below.
 VOLATILE = {"summary.json", "cache.sqlite", "cache.sqlite-wal", "cache.sqlite-shm", ".tread.lock"}
 
 
 def _command(dataset: Path, out: Path) -> list[str]:
-    return [TREAD, "relabel", "--dataset", str(dataset), "--output", str(out), "--set", "batch_size=2",
+    return [TREAD, "relabel", "--dataset", str(dataset), "--output", str(out), "--set", "in_flight=2",
             "--set", "backend.options={threads: 1}"]
 
 
@@ -47,6 +48,11 @@ def _staged(out: Path, name: str) -> bool:
     return any(out.glob(f".{name}.tmp-*"))
 
 
+def _all_journalled(out: Path) -> bool:
+    """Every episode's last stage is in the labels journal, which compaction has not removed yet."""
+    return journal_of(out / "labels.jsonl").exists() and _finished(out, "diversify") == EPISODES
+
+
 # Each kill point: a name and a condition on the output folder, checked every millisecond or so
 # from the moment the run starts; the run is killed as soon as it holds. They follow the pipeline
 # in order, so the chain of reruns passes through every one.
@@ -56,6 +62,7 @@ KILL_POINTS: list[tuple[str, Callable[[Path, int], bool]]] = [
     ("decompose: more answers stored", lambda out, n0: _stored(out) > n0),
     ("segment: first episodes labelled", lambda out, n0: _finished(out, "segment") > 0),
     ("diversify: first episodes labelled", lambda out, n0: _finished(out, "diversify") > 0),
+    ("labels: all journalled, being compacted", lambda out, n0: _all_journalled(out)),
     ("export: D_A being built", lambda out, n0: _staged(out, "D_A")),
     ("export: D_H being built", lambda out, n0: _staged(out, "D_H")),
 ]
@@ -118,6 +125,8 @@ def test_sigkill_at_every_point_then_rerun_gives_the_uninterrupted_outputs(sampl
     replayed = sum(hits for _, hits, _ in stats.runs)
     sent = sum(misses for _, _, misses in stats.runs)
     lost = sent - stats.entries  # sent by a killed run, answer not stored before the kill
-    assert replayed > 0 and 0 <= lost <= 2 * len(KILL_POINTS)  # at most a batch (2) in flight per kill
+    # Each stage result is journalled as its last answer arrives, so few answers need replaying from
+    # the cache (how many depends on where the kills land); what was in flight at a kill is lost.
+    assert 0 <= lost <= 2 * len(KILL_POINTS)  # at most in_flight (2) requests at the engine per kill
     print(f"kills landed {len(killed_at)}/{len(KILL_POINTS)}, answers replayed from cache {replayed}, "
           f"requests sent {sent} for {stats.entries} answers ({lost} lost in flight)")

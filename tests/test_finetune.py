@@ -4,6 +4,7 @@ the adapter round-trips and changes the transformers backend, bad input fails be
 from __future__ import annotations
 
 import shutil
+from concurrent.futures import Future
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +13,7 @@ import torch
 from safetensors import safe_open
 from typer.testing import CliRunner
 
-from tread_local.backends.base import Answer, AnswerCallback, Backend, BackendError, Request
+from tread_local.backends.base import Answer, Backend, BackendError, Request, answered
 from tread_local.backends.hf import TransformersBackend
 from tread_local.backends.qwen_inputs import conversation
 from tread_local.backends.registry import create_backend
@@ -20,10 +21,27 @@ from tread_local.cache import model_identity
 from tread_local.cards import load_card
 from tread_local.cli import app
 from tread_local.config import ConfigError, load_config
-from tread_local.finetune.data import IGNORE, FinetuneDataError, collate, ground_truth_labels, labels_examples
-from tread_local.finetune.train import ADAPTER_DIR, METRICS_FILE, MODEL_DIR, evaluate, load_finetune_config, load_model, merge, prepare, train
+from tread_local.engine import engine_spec
+from tread_local.executors import local
+from tread_local.finetune.data import (
+    IGNORE,
+    FinetuneDataError,
+    collate,
+    ground_truth_labels,
+    labels_examples,
+)
+from tread_local.finetune.train import (
+    ADAPTER_DIR,
+    METRICS_FILE,
+    MODEL_DIR,
+    evaluate,
+    load_finetune_config,
+    load_model,
+    merge,
+    prepare,
+    train,
+)
 from tread_local.labels import read_labels, write_labels
-from tread_local.runner import Runner, effective_card
 
 SMOKE = Path(__file__).resolve().parent.parent / "finetune" / "tiny-smoke.yaml"
 CARD = "tiny-qwen2.5-vl"
@@ -52,13 +70,9 @@ class Replay(Backend):
     def __init__(self, answers: dict[str, str]) -> None:
         self.answers, self.requests = answers, []
 
-    def generate(self, requests: list[Request], *, on_answer: AnswerCallback | None = None) -> list[Answer]:
-        self.requests.extend(requests)
-        out = [Answer(r.id, self.answers[r.id], 1, 1, 0.0) for r in requests]
-        for i, a in enumerate(out):
-            if on_answer:
-                on_answer(i, a)
-        return out
+    def submit(self, request: Request) -> Future[Answer]:
+        self.requests.append(request)
+        return answered(Answer(request.id, self.answers[request.id], 1, 1, 0.0))
 
 
 def same_request(a: Request, b: Request) -> bool:
@@ -82,7 +96,7 @@ def test_examples_are_the_runs_requests_and_answers_it_accepts(tiny_model, sampl
     examples = labels_examples(labels, run, card).examples
     assert examples and {e.stage for e in examples} == {"decompose", "segment", "diversify"}
     backend = Replay({e.id: e.answer for e in examples})
-    Runner(run, backend=backend).run(export=False)
+    local.run(run, backend=backend, export=False)
     assert sorted(r.id for r in backend.requests) == sorted(e.id for e in examples)
     by_id = {e.id: e.request for e in examples}
     assert all(same_request(r, by_id[r.id]) for r in backend.requests)
@@ -192,8 +206,8 @@ def test_transformers_backend_with_the_adapter(trained, probe, engine, sample_da
     assert answer.error is None and answer.text.startswith('{"paraphrases":[')
     # A run config names it; the request cache tells the two models apart; vLLM refuses it for now.
     run = load_config(None, {"dataset": str(sample_dataset), "model": {"adapter": str(result.adapter)}})
-    assert effective_card(run).adapter == str(result.adapter)
-    assert model_identity(effective_card(run)) != model_identity(load_card(CARD))
+    assert engine_spec(run).card.adapter == str(result.adapter)
+    assert model_identity(engine_spec(run).card) != model_identity(load_card(CARD))
     # The merged checkpoint loads in the transformers backend and answers like the adapter.
     merged = merge(result.adapter, tmp_path / "merged", load_card(CARD))
     from_merged = TransformersBackend(load_card(CARD).model_copy(update={"weights": str(merged)}))
@@ -270,7 +284,7 @@ def test_labels_made_with_an_adapter_say_so(sample_dataset, labels, tmp_path):
     adapter = tmp_path / "some" / "adapter"
     run = load_config(None, {"dataset": str(sample_dataset), "output": str(tmp_path / "out"), "model": {"adapter": str(adapter)}})
     examples = labels_examples(labels, run, load_card(CARD), ["decompose"]).examples
-    Runner(run, backend=Replay({e.id: e.answer for e in examples})).run(stages=("decompose",), export=False)
+    local.run(run, backend=Replay({e.id: e.answer for e in examples}), stages=("decompose",), export=False)
     records = read_labels(tmp_path / "out" / "labels.jsonl")
     assert records and all(r.provenance["decompose"].adapter == str(adapter) for r in records.values())
 
@@ -325,6 +339,7 @@ def test_vllm_engine_and_server_apply_the_adapter_like_the_merged_checkpoint(tra
     from conftest import VLLM_TEST_ARGS, free_port
 
     from tread_local.backends.openai_server import OpenAIServerBackend
+    from tread_local.backends.options import OpenAIOptions, VllmOptions
     from tread_local.backends.vllm_engine import VllmBackend, lora_name
     from tread_local.serve import start_server
 
@@ -332,9 +347,9 @@ def test_vllm_engine_and_server_apply_the_adapter_like_the_merged_checkpoint(tra
     run = load_config(None, {"dataset": str(sample_dataset)})
     requests = [probe, next(e.request for e in labels_examples(labels, run, load_card(CARD), ["decompose"]).examples)]
     adapted = load_card(CARD).model_copy(update={"adapter": str(result.adapter)})
-    local = {"separate_engine_process": False, "enforce_eager": True, "distributed_executor_backend": "uni"}
+    in_process = VllmOptions(separate_engine_process=False, enforce_eager=True, distributed_executor_backend="uni")
 
-    engine = create_backend("vllm", adapted, local)
+    engine = create_backend("vllm", adapted, in_process)
     try:
         prompt = engine._prompt(probe)
         base, with_lora = _greedy(engine._llm, prompt), _greedy(engine._llm, prompt, engine._lora)
@@ -343,7 +358,7 @@ def test_vllm_engine_and_server_apply_the_adapter_like_the_merged_checkpoint(tra
         engine.close()
     assert all(a.startswith("{") for a in answers), answers
     merged = merge(result.adapter, tmp_path / "merged", load_card(CARD))
-    engine = VllmBackend(load_card(CARD).model_copy(update={"weights": str(merged)}), **local)
+    engine = VllmBackend(load_card(CARD).model_copy(update={"weights": str(merged)}), in_process)
     try:
         from_merged = _greedy(engine._llm, engine._prompt(probe))
         assert [a.text for a in engine.generate(requests)] == answers
@@ -355,11 +370,11 @@ def test_vllm_engine_and_server_apply_the_adapter_like_the_merged_checkpoint(tra
 
     server = start_server(adapted, port=free_port(), extra_args=VLLM_TEST_ARGS, log=tmp_path / "server.log")
     try:
-        client = OpenAIServerBackend(adapted, url=server.url)
+        client = OpenAIServerBackend(adapted, OpenAIOptions(url=server.url))
         assert client.model == lora_name(adapted)
         assert [a.text for a in client.generate(requests)] == answers
         with pytest.raises(BackendError, match="--adapter"):  # a server without this adapter is refused
-            OpenAIServerBackend(adapted.model_copy(update={"adapter": str(tmp_path / "another-adapter")}), url=server.url)
+            OpenAIServerBackend(adapted.model_copy(update={"adapter": str(tmp_path / "another-adapter")}), OpenAIOptions(url=server.url))
     finally:
         server.stop()
 

@@ -15,9 +15,17 @@ import torch
 from lmformatenforcer import JsonSchemaParser, TokenEnforcer
 from pydantic import BaseModel, ConfigDict, Field
 
-from tread_local.backends.base import BackendError, Image, Message, Request, SamplingSettings, Video
+from tread_local.backends.base import (
+    BackendError,
+    Image,
+    Message,
+    Request,
+    SamplingSettings,
+    Video,
+)
 from tread_local.backends.grammar import MAX_FRACTION_DIGITS, NumberRange, _CompactJson
 from tread_local.backends.hf import TransformersBackend
+from tread_local.backends.options import TransformersOptions
 from tread_local.cards import load_card
 
 MAX_TOKENS = 256
@@ -118,7 +126,7 @@ def outside_strings(text: str) -> str:
 @pytest.fixture(scope="module")
 def backend(tiny_model: Path) -> TransformersBackend:
     # one thread: the tiny model gains nothing from two, and loses a lot when other jobs share the CPU
-    return TransformersBackend(load_card("tiny-qwen2.5-vl"), threads=1)
+    return TransformersBackend(load_card("tiny-qwen2.5-vl"), TransformersOptions(threads=1))
 
 
 @pytest.mark.parametrize("media", INPUTS, ids=str)
@@ -147,9 +155,8 @@ def test_greedy_is_deterministic_and_batching_does_not_change_answers(backend, m
     alone = [backend.generate([r])[0] for r in requests]
     assert backend.generate(requests[:1])[0].text == alone[0].text
     monkeypatch.setattr(backend, "batch_size", 2)
-    reported = []
-    together = backend.generate(requests, on_answer=lambda i, a: reported.append((i, a)))
-    assert reported == list(enumerate(together))  # each answer reported with its position, batch by batch
+    together = backend.generate(requests)  # a batch of 2, then 1
+    assert [a.text for a in together] == [a.text for a in alone]
     monkeypatch.setattr(backend, "batch_size", 3)
     together = backend.generate(requests)
     assert [a.request_id for a in together] == ["text", "image", "video"]

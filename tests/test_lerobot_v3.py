@@ -29,6 +29,7 @@ from tread_local.formats.lerobot_v3 import (
     write_dataset,
     write_subepisodes,
 )
+from tread_local.formats.stats import exact_stats
 from tread_local.sources.lerobot_v3 import open_lerobot_v3
 
 FPS = 10
@@ -275,7 +276,7 @@ def test_write_is_atomic(source: Path, tmp_path: Path, monkeypatch: pytest.Monke
     original_add = lerobot_v3._DatasetBuilder.add_episode
 
     def fail_on_third(self, *args, **kwargs):
-        if len(self._episode_rows) == 2:
+        if self.episodes == 2:
             raise RuntimeError("disk full")
         return original_add(self, *args, **kwargs)
 
@@ -384,7 +385,7 @@ def test_bad_new_episodes(tmp_path: Path, change, message: str) -> None:
 @given(npst.arrays(np.uint8, npst.array_shapes(min_dims=4, max_dims=4, max_side=6).map(lambda s: (*s[:3], 3))))
 def test_histogram_image_stats_equal_numpy(frames: np.ndarray) -> None:
     fast = lerobot_v3._image_stats(frames)
-    exact = lerobot_v3.exact_stats(frames.reshape(-1, 3) / 255.0)
+    exact = exact_stats(frames.reshape(-1, 3) / 255.0)
     for name, value in exact.items():
         if name != "count":
             np.testing.assert_allclose(fast[name].reshape(3), value, atol=1e-12, err_msg=name)

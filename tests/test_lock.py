@@ -7,21 +7,22 @@ import os
 import signal
 import subprocess
 import sys
+from concurrent.futures import Future
 
 import pytest
 from typer.testing import CliRunner
 
-from tread_local.backends.base import Answer, AnswerCallback, Backend, Request
+from tread_local.backends.base import Answer, Backend, Request
 from tread_local.cli import app
 from tread_local.config import load_config
+from tread_local.executors import local
 from tread_local.lock import LOCK_FILE, OutputLocked, output_lock
-from tread_local.runner import Runner
 
 
 class Untouchable(Backend):
     name = "untouchable"
 
-    def generate(self, requests: list[Request], *, on_answer: AnswerCallback | None = None) -> list[Answer]:
+    def submit(self, request: Request) -> Future[Answer]:
         raise AssertionError("a refused run must not ask the model anything")
 
 
@@ -30,7 +31,7 @@ def test_a_second_run_on_the_same_folder_is_refused(sample_dataset, tmp_path):
     cfg = load_config(None, {"dataset": str(sample_dataset), "output": str(out), "episodes": [0]})
     with output_lock(out):
         with pytest.raises(OutputLocked, match=rf"another tread run \(PID {os.getpid()}\)"):
-            Runner(cfg, backend=Untouchable()).run()
+            local.run(cfg, backend=Untouchable())
         result = CliRunner().invoke(app, ["relabel", "--dataset", str(sample_dataset), "--output", str(out)])
         assert result.exit_code == 2 and "is using this output folder" in result.output
         assert not (out / "labels.jsonl").exists()

@@ -13,6 +13,7 @@ import pytest
 from conftest import SchemaAnswers
 
 from tread_local.config import load_config
+from tread_local.executors import local
 from tread_local.export.datasets import sub_episodes
 from tread_local.export.mix import (
     MIXTURE_FILE,
@@ -27,7 +28,6 @@ from tread_local.export.mix import (
 )
 from tread_local.formats.lerobot_v3 import LeRobotV3Dataset, SubEpisode
 from tread_local.labels import read_labels
-from tread_local.runner import Runner
 from tread_local.sources.lerobot_v3 import open_lerobot_v3
 
 RATIOS = ("1:2", "1:1.5", "1:1.1")
@@ -122,7 +122,7 @@ def test_plan_repeats_d_when_it_needs_more_copies():
 def run(sample_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("mix") / "out"
     cfg = load_config(None, {"dataset": str(sample_dataset), "output": str(out)})
-    summary = Runner(cfg, backend=SchemaAnswers()).run()  # the mixture is under test, not the model
+    summary = local.run(cfg, backend=SchemaAnswers())  # the mixture is under test, not the model
     assert summary.failed == 0
     return cfg, list(read_labels(out / "labels.jsonl").values())
 

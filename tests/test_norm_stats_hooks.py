@@ -32,7 +32,7 @@ from tread_local.export.norm_stats import compute_norm_stats, write_norm_stats
 from tread_local.formats.lerobot_v3 import DatasetError, LeRobotV3Dataset
 from tread_local.formats.openpi_norm import NORM_STATS_FILE, OPENPI_KEYS
 from tread_local.labels import read_labels
-from tread_local.runner import Runner
+from tread_local.executors import local
 
 
 def _numpy_stats(root: Path) -> dict[str, dict[str, np.ndarray]]:
@@ -92,7 +92,7 @@ def test_missing_feature_is_a_clear_error(sample_dataset):
 def mixture(sample_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("nsh") / "out"
     cfg = load_config(None, {"dataset": str(sample_dataset), "output": str(out)})
-    assert Runner(cfg, backend=SchemaAnswers()).run().failed == 0
+    assert local.run(cfg, backend=SchemaAnswers()).failed == 0
     records = list(read_labels(out / "labels.jsonl").values())
     return build_mixture(cfg, records, "D_A", "1:2").path
 

@@ -26,6 +26,7 @@ from typer.testing import CliRunner
 from tread_local.cli import app
 from tread_local.config import load_config
 from tread_local.episodes import EpisodeError
+from tread_local.executors import local
 from tread_local.export.hooks import HookError, TrainSettings
 from tread_local.export.mix import MIXTURE_FILE, build_mixture
 from tread_local.export.norm_stats import compute_norm_stats, serialize
@@ -38,7 +39,6 @@ from tread_local.formats.lerobot_v3 import (
 )
 from tread_local.formats.lerobot_v21 import video_files, write_v21
 from tread_local.labels import read_labels
-from tread_local.runner import Runner
 
 REPO = Path(__file__).resolve().parents[1]
 READER = Path(__file__).with_name("lerobot_v21_reader.py")
@@ -121,7 +121,7 @@ def check_against(source: LeRobotV3Dataset, info: dict, got: dict[str, np.ndarra
 def mixture(sample_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("opv21") / "out"
     cfg = load_config(None, {"dataset": str(sample_dataset), "output": str(out)})
-    assert Runner(cfg, backend=SchemaAnswers()).run().failed == 0
+    assert local.run(cfg, backend=SchemaAnswers()).failed == 0
     records = list(read_labels(out / "labels.jsonl").values())
     return build_mixture(cfg, records, "D_A", "1:2").path
 

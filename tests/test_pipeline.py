@@ -13,9 +13,10 @@ from conftest import CountingBackend
 
 from tread_local.backends.registry import create_backend
 from tread_local.config import load_config
+from tread_local.engine import engine_spec
+from tread_local.executors import local
 from tread_local.labels import STAGES, read_labels
 from tread_local.repair import repair_segments
-from tread_local.runner import Runner, effective_card
 from tread_local.sources.lerobot_v3 import open_lerobot_v3
 
 
@@ -24,20 +25,20 @@ def config(tiny_model, sample_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("run") / "out"
     # Seeded sampling: greedy decoding of the random model plans one sub-task per episode, and
     # sub-episodes that start inside their source episode are what this test is about.
-    overrides = {"dataset": str(sample_dataset), "output": str(out), "batch_size": 3, "sampling": {"temperature": 1.0, "seed": 0}}
+    overrides = {"dataset": str(sample_dataset), "output": str(out), "in_flight": 3, "sampling": {"temperature": 1.0, "seed": 0}}
     return load_config(None, overrides)
 
 
 @pytest.fixture(scope="module")
 def backend(config):
-    b = CountingBackend(create_backend("transformers", effective_card(config)))
+    b = CountingBackend(create_backend("transformers", engine_spec(config).card))
     yield b
     b.inner.close()
 
 
 @pytest.fixture(scope="module")
 def run(config, backend):
-    summary = Runner(config, backend=backend).run()
+    summary = local.run(config, backend=backend)
     return summary, read_labels(config.output_dir / "labels.jsonl")
 
 
@@ -104,12 +105,12 @@ def test_datasets_hold_exactly_the_source_ranges(run, config):
 def test_rerun_resumes_without_asking_the_model_again(run, config, backend):
     before = (config.output_dir / "labels.jsonl").read_text()
     asked = len(backend.requests)
-    Runner(config, backend=backend).run()
+    local.run(config, backend=backend)
     assert len(backend.requests) == asked
     assert (config.output_dir / "labels.jsonl").read_text() == before
 
 
-def test_a_killed_run_continues_from_the_last_batch(run, config, backend, tmp_path):
+def test_a_killed_run_continues_from_its_labels(run, config, backend, tmp_path):
     """Labels cut after stage 1 (as a kill would leave them) are finished by a rerun with no stage-1 requests."""
     _, labels = run
     out = tmp_path / "out"
@@ -125,7 +126,7 @@ def test_a_killed_run_continues_from_the_last_batch(run, config, backend, tmp_pa
     (out / "labels.jsonl").write_text("\n".join(lines) + "\n")
     cfg = config.model_copy(update={"output": out})
     asked = len(backend.requests)
-    summary = Runner(cfg, backend=backend).run()
+    summary = local.run(cfg, backend=backend)
     new = backend.requests[asked:]
     assert summary.done == len(labels) and not any(r.id.startswith("decompose/") for r in new)
     resumed = read_labels(out / "labels.jsonl")

@@ -7,7 +7,6 @@ runs on Ray, and the run table reports the workers' engine starts and cache use.
 from __future__ import annotations
 
 import io
-import itertools
 import json
 import os
 import re
@@ -16,6 +15,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import Future
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from types import SimpleNamespace
@@ -23,20 +23,32 @@ from types import SimpleNamespace
 import conftest
 import pytest
 import ray
-from conftest import SchemaAnswers, _fill
+from conftest import SchemaAnswers
 from rich.console import Console
 from typer.testing import CliRunner
 
-from tread_local.backends.base import Answer, AnswerCallback, Backend, BackendStopped, Request
-from tread_local.backends.openai_server import OpenAIServerBackend
+from tread_local.backends.base import Answer, Backend, BackendStopped, Request
 from tread_local.cache import CACHE_FILE, RequestCache
-from tread_local.cards import load_card
 from tread_local.cli import app
-from tread_local.config import RunConfig, load_config
-from tread_local.executors.ray_executor import LostShard, ShardPool, ShardResult, run_on_ray, worker_config
-from tread_local.executors.shards import DONE_FILE, SHARDS_DIR, Shard, finished, plan_shards
+from tread_local.config import ConfigError, RunConfig, load_config
+from tread_local.executors import local as local_executor
+from tread_local.executors.ray_executor import (
+    LostShard,
+    ShardPool,
+    ShardResult,
+    worker_config,
+)
+from tread_local.executors.ray_executor import run as run_on_ray
+from tread_local.executors.shards import (
+    DONE_FILE,
+    SHARDS_DIR,
+    Shard,
+    finished,
+    plan_shards,
+)
 from tread_local.labels import read_labels
-from tread_local.runner import Runner, Throughput
+from tread_local.runner import StagesReport
+from tread_local.schemas import simplest_answer
 
 # summary.json holds timings; the caches are compared by their keys; shards/ exists only on Ray.
 VOLATILE = {"summary.json", "cache.sqlite", "cache.sqlite-wal", "cache.sqlite-shm", ".tread.lock"}
@@ -74,41 +86,33 @@ def _config(dataset: Path, out: Path, **sets) -> RunConfig:
 
 
 def _local_run(config: RunConfig, backend: Backend | None = None) -> None:
-    runner = Runner(config, Console(file=io.StringIO()), backend=backend)
-    try:
-        runner.run()
-    finally:
-        runner.close()
-
-
-def schema_answers(config: RunConfig) -> Backend:
-    return SchemaAnswers()
+    local_executor.run(config, console=Console(file=io.StringIO()), backend=backend)
 
 
 class KillOnce(SchemaAnswers):
-    """SchemaAnswers that SIGKILLs its own process (a Ray worker) at the `at`-th call made by any
-    worker, once per marker folder: earlier answers are stored, the call's are lost. `killed` says
-    which process died on which requests (their ids name the episode, so the shard)."""
+    """SchemaAnswers that SIGKILLs its own process (a Ray worker) at the `at`-th request sent by any
+    worker, once per marker folder: earlier answers are stored, that one is lost. `killed` says
+    which process died on which request (its id names the episode, so the shard)."""
 
     def __init__(self, marker: Path, at: int) -> None:
         super().__init__()
         self.marker, self.at = marker, at
 
-    def generate(self, requests: list[Request], *, on_answer: AnswerCallback | None = None) -> list[Answer]:
+    def submit(self, request: Request) -> Future[Answer]:
         with (self.marker / "calls").open("a") as f:
             f.write(f"{os.getpid()}\n")
         calls = len((self.marker / "calls").read_text().split())
         if calls >= self.at and not (self.marker / "killed").exists():
-            (self.marker / "killed").write_text(json.dumps({"pid": os.getpid(), "requests": [r.id for r in requests]}))
+            (self.marker / "killed").write_text(json.dumps({"pid": os.getpid(), "requests": [request.id]}))
             os.kill(os.getpid(), signal.SIGKILL)
-        return super().generate(requests, on_answer=on_answer)
+        return super().submit(request)
 
 
 class Refuse(Backend):
     name = "refuse"
 
-    def generate(self, requests: list[Request], *, on_answer: AnswerCallback | None = None) -> list[Answer]:
-        raise AssertionError(f"a finished shard asked {len(requests)} requests again")
+    def submit(self, request: Request) -> Future[Answer]:
+        raise AssertionError(f"a finished shard asked {request.id} again")
 
 
 def test_shards_are_consecutive_slices_and_marked_per_stage(tmp_path):
@@ -125,7 +129,7 @@ def test_shards_are_consecutive_slices_and_marked_per_stage(tmp_path):
 
 
 def test_two_workers_with_the_tiny_model_equal_a_local_run(ray_cluster, sample_dataset, tiny_model, tmp_path):
-    sets = {"batch_size": 2, "backend": {"name": "transformers", "options": {"threads": 1}}}
+    sets = {"in_flight": 2, "backend": {"name": "transformers", "options": {"threads": 1}}}
     local = _config(sample_dataset, tmp_path / "local", **sets)
     _local_run(local)
     on_ray = _config(sample_dataset, tmp_path / "ray", **sets, executor={"kind": "ray", "workers": 2, "shard_size": 2})
@@ -135,23 +139,24 @@ def test_two_workers_with_the_tiny_model_equal_a_local_run(ray_cluster, sample_d
     assert _keys(on_ray.output_dir) == _keys(local.output_dir)  # shard caches merged: the same answers
     assert len(summary.workers) == 2 and sum(w.episodes for w in summary.workers) == summary.total.episodes == 4
     assert all(w.tokens > 0 and w.seconds > 0 for w in summary.workers)
-    # utilisation: the share of each worker's time spent on the engine's answers; the total's is over both workers
-    assert all(0 < w.busy_seconds <= w.seconds and w.utilisation == w.busy_seconds / w.seconds for w in summary.workers)
+    # utilisation: the engine time of each worker's answers over its one slot (transformers) while it had work; the total's over both
+    assert all(w.slots == 1 and 0 < w.utilisation == min(w.engine_seconds / w.engine_window, 1.0) for w in summary.workers)
     total = summary.total
-    assert total.slots == 2 and total.busy_seconds == sum(w.busy_seconds for w in summary.workers)
-    assert 0 < total.utilisation == min(total.busy_seconds / (2 * total.seconds), 1.0)
+    assert total.slots == 2 and total.engine_seconds == pytest.approx(sum(w.engine_seconds for w in summary.workers))
+    assert total.engine_window >= max(w.engine_window for w in summary.workers)
+    assert 0 < total.utilisation == min(total.engine_seconds / (2 * total.engine_window), 1.0)
     written = json.loads((on_ray.output_dir / "summary.json").read_text())["throughput"]
     assert [w["utilisation"] for w in written["workers"]] == [w.utilisation for w in summary.workers]
 
 
 def test_a_killed_workers_shard_is_finished_by_another_and_a_rerun_redoes_no_shard(ray_cluster, sample_dataset, tmp_path):
-    local = _config(sample_dataset, tmp_path / "local", batch_size=1)
+    local = _config(sample_dataset, tmp_path / "local", in_flight=1)
     _local_run(local, SchemaAnswers())
 
     marker = tmp_path / "marker"
     marker.mkdir()
-    on_ray = _config(sample_dataset, tmp_path / "ray", batch_size=1, executor={"kind": "ray", "workers": 2, "shard_size": 2})
-    summary = run_on_ray(on_ray, make_backend=lambda config: KillOnce(marker, at=3))
+    on_ray = _config(sample_dataset, tmp_path / "ray", in_flight=1, executor={"kind": "ray", "workers": 2, "shard_size": 2})
+    summary = run_on_ray(on_ray, make_backend=lambda spec: KillOnce(marker, at=3))
     killed = json.loads((marker / "killed").read_text())
     assert killed["pid"] in {int(p) for p in (marker / "calls").read_text().split()}  # a worker process died mid-run
     episode = int(killed["requests"][0].split("/")[1])  # "<stage>/<episode>/<i>"
@@ -175,14 +180,14 @@ def test_a_killed_workers_shard_is_finished_by_another_and_a_rerun_redoes_no_sha
     # Rerun: every shard has its done marker, so no worker is even started.
     shards = sorted((on_ray.output_dir / SHARDS_DIR).iterdir())
     marks = {p.name: (p / DONE_FILE).stat().st_mtime_ns for p in shards}
-    again = run_on_ray(on_ray, make_backend=lambda config: Refuse())
+    again = run_on_ray(on_ray, make_backend=lambda spec: Refuse())
     assert again.workers == [] and again.done == 4
     assert {p.name: (p / DONE_FILE).stat().st_mtime_ns for p in shards} == marks
     assert _tree(on_ray.output_dir) == _tree(local.output_dir)
 
     # A shard whose marker is gone runs again, and finds every answer in its cache.
     (shards[0] / DONE_FILE).unlink()
-    third = run_on_ray(on_ray, make_backend=lambda config: Refuse())
+    third = run_on_ray(on_ray, make_backend=lambda spec: Refuse())
     assert [w.episodes for w in third.workers] == [0] and (shards[0] / DONE_FILE).exists()
     assert (shards[1] / DONE_FILE).stat().st_mtime_ns == marks[shards[1].name]
     assert _tree(on_ray.output_dir) == _tree(local.output_dir)
@@ -190,10 +195,10 @@ def test_a_killed_workers_shard_is_finished_by_another_and_a_rerun_redoes_no_sha
 
 def test_ray_after_a_local_run_asks_nothing_again(ray_cluster, sample_dataset, tmp_path):
     out = tmp_path / "out"
-    _local_run(_config(sample_dataset, out, batch_size=1), SchemaAnswers())
+    _local_run(_config(sample_dataset, out, in_flight=1), SchemaAnswers())
     before = _tree(out)
-    on_ray = _config(sample_dataset, out, batch_size=1, executor={"kind": "ray", "workers": 2, "shard_size": 3})
-    summary = run_on_ray(on_ray, make_backend=lambda config: Refuse())  # the local labels seed the shards
+    on_ray = _config(sample_dataset, out, in_flight=1, executor={"kind": "ray", "workers": 2, "shard_size": 3})
+    summary = run_on_ray(on_ray, make_backend=lambda spec: Refuse())  # the local labels seed the shards
     assert summary.done == 4 and [w.episodes for w in summary.workers] == [0, 0]
     assert _tree(out) == before
 
@@ -242,7 +247,7 @@ class SimulatedActor:
         if shard.id in self.dies:
             self.deaths += 1
             return self.ray.call(self.dies.pop(shard.id), _raise(ray.exceptions.ActorUnavailableError("killed", None)))
-        result = ShardResult(shard.id, f"worker-{self.n}", self.n * 100 + self.deaths, Throughput(f"worker-{self.n}"), 0.0, 0, 0)
+        result = ShardResult(shard.id, f"worker-{self.n}", self.n * 100 + self.deaths, StagesReport(f"worker-{self.n}"))
         return self.ray.call(self.seconds, lambda: result)
 
 
@@ -331,7 +336,7 @@ class _FakeOpenAIHandler(BaseHTTPRequestHandler):
         if fake.after is not None:
             fake.after.asked.wait(timeout=60)
         fake.completions += 1
-        message = {"role": "assistant", "content": json.dumps(_fill(schema, schema, itertools.count()))}
+        message = {"role": "assistant", "content": simplest_answer(schema)}
         self._send({"id": "x", "object": "chat.completion", "created": 0, "model": body["model"],
                     "usage": {"prompt_tokens": 1, "completion_tokens": 1, "total_tokens": 2},
                     "choices": [{"index": 0, "message": message, "finish_reason": "stop"}]})
@@ -350,25 +355,25 @@ def _openai(url: str | list[str]) -> dict:
 
 
 def test_worker_n_gets_the_nth_server_of_a_pool_and_a_local_run_refuses_a_pool(tmp_path):
-    pool = _config(tmp_path, tmp_path / "out", backend=_openai(["http://a/v1", "http://b/v1"]))
+    pool = _config(tmp_path, tmp_path / "out", backend=_openai(["http://a/v1", "http://b/v1"]), executor={"kind": "ray"})
     assert [worker_config(pool, n).backend.options["url"] for n in range(3)] == ["http://a/v1", "http://b/v1", "http://a/v1"]
     assert worker_config(pool, 1).backend.options["concurrency"] == 2 and pool.backend.options["url"] == ["http://a/v1", "http://b/v1"]
     one = _config(tmp_path, tmp_path / "out", backend=_openai("http://a/v1"))
     assert [worker_config(one, n).backend.options["url"] for n in range(2)] == ["http://a/v1"] * 2
-    with pytest.raises(ValueError, match=r"field 'backend.options.url': a server URL or a non-empty list of them, got \[\]"):
-        worker_config(_config(tmp_path, tmp_path / "out", backend=_openai([])), 0)
-    with pytest.raises(ValueError, match=r"field 'backend.options.url': a list of servers .* is for the ray executor"):
-        OpenAIServerBackend(load_card("tiny-qwen2.5-vl"), url=["http://a/v1", "http://b/v1"])
+    with pytest.raises(ConfigError, match=r"field 'backend.options.url': an empty list of servers"):
+        _config(tmp_path, tmp_path / "out", backend=_openai([]), executor={"kind": "ray"})
+    with pytest.raises(ConfigError, match=r"field 'backend.options.url': a list of servers .* is for the ray executor"):
+        _config(tmp_path, tmp_path / "out", backend=_openai(["http://a/v1", "http://b/v1"]))
 
 
 def test_a_pool_of_servers_is_spread_over_the_workers_and_equals_a_local_run(ray_cluster, sample_dataset, fake_servers, tmp_path):
     alone, first, second = fake_servers
     first.after, second.after = second, first  # no worker finishes a shard before the other asks: both run one
-    local = _config(sample_dataset, tmp_path / "local", batch_size=1, backend=_openai(alone.url))
+    local = _config(sample_dataset, tmp_path / "local", in_flight=1, backend=_openai(alone.url))
     _local_run(local)  # the registry's openai backend, as on the workers below
-    on_ray = _config(sample_dataset, tmp_path / "ray", batch_size=1, backend=_openai([first.url, second.url]),
+    on_ray = _config(sample_dataset, tmp_path / "ray", in_flight=1, backend=_openai([first.url, second.url]),
                      executor={"kind": "ray", "workers": 2, "shard_size": 2})
-    summary = run_on_ray(on_ray, Console(file=io.StringIO()))  # no make_backend: each worker builds its client from the config
+    summary = run_on_ray(on_ray, console=Console(file=io.StringIO()))  # no make_backend: each worker builds its client from the config
     assert summary.done == 4 and summary.failed == 0
     assert _tree(on_ray.output_dir) == _tree(local.output_dir)
     assert _keys(on_ray.output_dir) == _keys(local.output_dir)
@@ -381,7 +386,7 @@ def test_a_pool_of_servers_is_spread_over_the_workers_and_equals_a_local_run(ray
 def test_tread_relabel_on_ray(ray_cluster, sample_dataset, fake_servers, tmp_path):
     out = tmp_path / "out"
     result = CliRunner().invoke(app, [
-        "relabel", "--dataset", str(sample_dataset), "--output", str(out), "--set", "batch_size=2",
+        "relabel", "--dataset", str(sample_dataset), "--output", str(out), "--set", "in_flight=2",
         "--set", "backend.name=openai", "--set", f"backend.options.url={fake_servers[0].url}",
         "--set", "executor.kind=ray", "--set", "executor.workers=2", "--set", "executor.shard_size=3",
     ])
@@ -409,11 +414,11 @@ def _table_row(table: str, name: str) -> str:
 
 
 def test_the_run_table_shows_the_workers_engine_start_and_cache_use(ray_cluster, sample_dataset, tmp_path):
-    config = _config(sample_dataset, tmp_path / "out", batch_size=1, executor={"kind": "ray", "workers": 2, "shard_size": 2})
+    config = _config(sample_dataset, tmp_path / "out", in_flight=1, executor={"kind": "ray", "workers": 2, "shard_size": 2})
     printed = io.StringIO()
-    first = run_on_ray(config, Console(file=printed, width=200), make_backend=lambda config: SlowStart(0.5))
-    assert first.backend_load_seconds >= 0.5 and first.cache_hits == 0 and first.cache_misses > 0
-    assert _table_row(printed.getvalue(), "backend start") == f"{first.backend_load_seconds:.1f} s"
+    first = run_on_ray(config, console=Console(file=printed, width=200), make_backend=lambda spec: SlowStart(0.5))
+    assert first.load_seconds >= 0.5 and first.cache_hits == 0 and first.cache_misses > 0
+    assert _table_row(printed.getvalue(), "engine start") == f"{first.load_seconds:.1f} s"
     assert _table_row(printed.getvalue(), "request cache") == f"0 answered from cache, {first.cache_misses} sent"
     assert "merge pass" not in printed.getvalue()
 
@@ -423,6 +428,6 @@ def test_the_run_table_shows_the_workers_engine_start_and_cache_use(ray_cluster,
     (config.output_dir / "labels.jsonl").unlink()
     (shard / DONE_FILE).unlink()
     printed = io.StringIO()
-    again = run_on_ray(config, Console(file=printed, width=200), make_backend=lambda config: Refuse())
-    assert again.cache_hits > 0 and again.cache_misses == 0 and again.backend_load_seconds == 0.0
+    again = run_on_ray(config, console=Console(file=printed, width=200), make_backend=lambda spec: Refuse())
+    assert again.cache_hits > 0 and again.cache_misses == 0 and again.load_seconds == 0.0
     assert _table_row(printed.getvalue(), "request cache") == f"{again.cache_hits} answered from cache, 0 sent"

@@ -21,9 +21,9 @@ from typer.testing import CliRunner
 
 from tread_local.cli import app
 from tread_local.config import load_config
+from tread_local.executors import local
 from tread_local.labels import read_labels
 from tread_local.report.media import MediaSettings, preview_indices
-from tread_local.runner import Runner
 
 FAILED, REPAIRED = 2, 1
 
@@ -47,7 +47,7 @@ class Reviewed(ShiftedTruth):
 @pytest.fixture(scope="module")
 def run(sample_dataset, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("report") / "run"
-    Runner(load_config(None, {"dataset": str(sample_dataset), "output": str(out)}), backend=Reviewed(sample_dataset)).run(export=False)
+    local.run(load_config(None, {"dataset": str(sample_dataset), "output": str(out)}), backend=Reviewed(sample_dataset), export=False)
     return out
 
 

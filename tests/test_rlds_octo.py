@@ -23,6 +23,7 @@ from typer.testing import CliRunner
 
 from tread_local.cli import app
 from tread_local.config import load_config
+from tread_local.executors import local
 from tread_local.export.mix import MIXTURE_FILE, build_mixture
 from tread_local.export.octo import (
     CONFIG_FILE,
@@ -44,7 +45,6 @@ from tread_local.export.rlds import (
 )
 from tread_local.formats.lerobot_v3 import LeRobotV3Dataset
 from tread_local.labels import read_labels, write_labels
-from tread_local.runner import Runner
 
 pytestmark = pytest.mark.skipif(
     importlib.util.find_spec("tensorflow_datasets") is None, reason="the rlds extra (requirements-rlds.txt) is not installed"
@@ -127,8 +127,11 @@ def run(sample_dataset, tmp_path_factory):
     tokens), episode 2 keeps two (so its keys are filled by cycling)."""
     out = tmp_path_factory.mktemp("octo") / "out"
     cfg = load_config(None, {"dataset": str(sample_dataset), "output": str(out)})
-    assert Runner(cfg, backend=SchemaAnswers()).run().failed == 0
+    assert local.run(cfg, backend=SchemaAnswers()).failed == 0
     records = read_labels(out / "labels.jsonl")
+    for record in records.values():  # two paraphrases each, the chosen one and another, whatever the fake answered
+        for seg in record.segments:
+            seg.paraphrases = [seg.chosen, next(p for p in seg.paraphrases if p != seg.chosen)]
     for i, extra in ((0, EXTRA), (1, LONG), (3, EXTRA)):
         for seg in records[i].segments:
             seg.paraphrases.append(extra)
@@ -193,7 +196,7 @@ def test_paraphrase_keys_hold_every_paraphrase(run, hook):
     assert keys == [LANGUAGE_KEY, "language_instruction_2", "language_instruction_3", UNSAMPLED_KEY]
     for ep in back["D_H"]["episodes"]:
         assert sorted(ep["lang"]) == keys
-        seg = by_episode[ep["meta"]["source_episode"]].segments[0]
+        seg = next(s for s in by_episode[ep["meta"]["source_episode"]].segments if s.start_frame == ep["meta"]["start_frame"])
         values = [ep["lang"][k][0] for k in keys]
         assert values[0] == values[-1] == seg.chosen  # the unsampled key repeats language_instruction
         assert set(values) == {seg.chosen, *seg.paraphrases} - {seg.label}  # every paraphrase (the label was dropped)
@@ -315,7 +318,7 @@ def test_stale_labels_are_named(run):
     cfg, records = run
     changed = [r.model_copy(deep=True) for r in records]
     changed[2].segments[0].chosen = "something else entirely"
-    with pytest.raises(RldsError, match=r"episode 2: fields 'length'/'tasks'.*episode 2 segment 0.*stale"):
+    with pytest.raises(RldsError, match=r": episode \d+: fields 'length'/'tasks'.*episode 2 segment 0.*stale"):
         plan_episodes(_ds_of(cfg, "D_H"), "D_H", changed)
     with pytest.raises(RldsError, match="needs the run's labels.jsonl"):
         plan_episodes(_ds_of(cfg, "D_H"), "D_H", None)

@@ -5,6 +5,9 @@ from __future__ import annotations
 import importlib.util
 import itertools
 import json
+import subprocess
+import sys
+import weakref
 from pathlib import Path
 
 import numpy as np
@@ -24,9 +27,11 @@ from tread_local.sample_data import (
     PickPlace,
     SampleEpisode,
     generate_sample_dataset,
+    iter_sample_episodes,
     load_ground_truth,
     make_episode,
     sample_episodes,
+    write_sample_dataset,
 )
 from tread_local.sources.lerobot_v3 import open_lerobot_v3
 from tread_local.stages.segment import load_few_shot
@@ -219,6 +224,56 @@ def test_written_dataset_matches_the_generator(written: Path, regenerated: list[
     decoded = dataset.decode_frames(0, AGENT_CAMERA, range(dataset.episodes[0].length))
     error = np.abs(decoded.astype(int) - regenerated[0].frames[AGENT_CAMERA]).mean()
     assert error < 4.0  # h264 at CRF 30: lossy, but the same pictures
+
+
+def test_episodes_are_released_once_written(tmp_path: Path) -> None:
+    """write_sample_dataset streams: at most two episodes' frames are alive at once (the one being written,
+    the one being made), whatever the count."""
+    frames: list[weakref.ref] = []
+    most_alive = 0
+
+    def episodes():
+        nonlocal most_alive
+        for episode in iter_sample_episodes(episodes=5, seed=0, fps=10, cameras=(AGENT_CAMERA,)):
+            frames.append(weakref.ref(episode.frames[AGENT_CAMERA]))
+            most_alive = max(most_alive, sum(ref() is not None for ref in frames))
+            yield episode
+
+    write_sample_dataset(tmp_path / "d", episodes())
+    assert most_alive <= 2 and len(LeRobotV3Dataset(tmp_path / "d").episodes) == 5
+    assert [e.segments for e in load_ground_truth(tmp_path / "d").values()] == [
+        e.trajectory.segments for e in sample_episodes(episodes=5, seed=0, fps=10, cameras=())
+    ]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d"]  # the ground-truth file moved in, nothing left beside
+
+
+def test_episodes_of_different_fps_are_refused_and_nothing_is_left(tmp_path: Path) -> None:
+    episodes = [make_episode("stack", np.random.default_rng(n), fps=fps, cameras=()) for n, fps in enumerate((10, 20))]
+    with pytest.raises(ValueError, match=r"d: episode 1: field 'fps': 20, but episode 0 has 10"):
+        write_sample_dataset(tmp_path / "d", episodes)
+    assert list(tmp_path.iterdir()) == []
+
+
+_PEAK_RSS = """
+import resource, sys
+from tread_local.sample_data import generate_sample_dataset
+generate_sample_dataset(sys.argv[1], episodes=int(sys.argv[2]))
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)  # KiB
+"""
+
+
+def test_sample_data_memory_does_not_grow_with_the_episode_count(tmp_path: Path) -> None:
+    """Peak RSS of generate_sample_dataset (what `tread sample-data` runs) for 10 and for 30 episodes. Episode 9
+    is the longest of the first 30 (159 frames), so both runs hold it once. Measured on 2 cores: rendering every
+    episode before writing (the list it used to build) grew from 257 to 382 MiB (+125); streaming, 217 to 217 MiB."""
+    peaks = {}
+    for n in (10, 30):
+        command = [sys.executable, "-c", _PEAK_RSS, str(tmp_path / str(n)), str(n)]
+        run = subprocess.run(command, capture_output=True, text=True, check=False)
+        assert run.returncode == 0, run.stderr[-2000:]
+        peaks[n] = int(run.stdout.split()[-1]) / 1024  # MiB
+    assert len(LeRobotV3Dataset(tmp_path / "30").episodes) == 30
+    assert peaks[30] - peaks[10] < 40, f"peak RSS {peaks[10]:.0f} MiB for 10 episodes, {peaks[30]:.0f} MiB for 30"
 
 
 # --- the ground-truth loader --------------------------------------------------------------------

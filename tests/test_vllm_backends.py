@@ -23,15 +23,25 @@ import yaml
 from conftest import VLLM_TEST_ARGS, free_port
 from typer.testing import CliRunner
 
-from tread_local.backends.base import Answer, BackendError, BackendStopped, Image, Message, Request, SamplingSettings
+from tread_local.backends.base import (
+    Answer,
+    BackendError,
+    BackendStopped,
+    Image,
+    Message,
+    Request,
+    SamplingSettings,
+    answered,
+)
 from tread_local.backends.hf import TransformersBackend
 from tread_local.backends.openai_server import OpenAIServerBackend, chat_messages
-from tread_local.cache import CACHE_FILE, CachedBackend, RequestCache, model_identity, request_key
+from tread_local.backends.options import OpenAIOptions
+from tread_local.cache import CACHE_FILE, RequestCache
 from tread_local.cards import card_files, load_card
 from tread_local.cli import app
 from tread_local.config import load_config
+from tread_local.executors import local
 from tread_local.labels import read_labels
-from tread_local.runner import Runner
 from tread_local.schemas import plan_model
 from tread_local.serve import server_command
 from tread_local.sources.lerobot_v3 import open_lerobot_v3
@@ -53,19 +63,15 @@ def server_backend(server, **options) -> dict:
 
 @pytest.fixture(scope="module")
 def server_run(vllm_server, sample_dataset, tmp_path_factory):
-    cfg = run_config(sample_dataset, tmp_path_factory.mktemp("srv") / "out", server_backend(vllm_server), batch_size=2)
-    runner = Runner(cfg)
-    try:
-        summary = runner.run()
-    finally:
-        runner.close()
+    cfg = run_config(sample_dataset, tmp_path_factory.mktemp("srv") / "out", server_backend(vllm_server), in_flight=2)
+    summary = local.run(cfg)
     return summary, read_labels(cfg.output_dir / "labels.jsonl")
 
 
 @pytest.fixture(scope="module")
 def engine_run(vllm_engine, sample_dataset, tmp_path_factory):
-    cfg = run_config(sample_dataset, tmp_path_factory.mktemp("eng") / "out", {"name": "vllm"}, batch_size=2)
-    summary = Runner(cfg, backend=vllm_engine).run()
+    cfg = run_config(sample_dataset, tmp_path_factory.mktemp("eng") / "out", {"name": "vllm"}, in_flight=2)
+    summary = local.run(cfg, backend=vllm_engine)
     return summary, read_labels(cfg.output_dir / "labels.jsonl")
 
 
@@ -128,7 +134,7 @@ def test_three_backends_answer_the_same_requests_validly(vllm_server, vllm_engin
         answers = {
             "transformers": hf.generate(requests),
             "vllm": vllm_engine.generate(requests),
-            "openai": OpenAIServerBackend(card, url=vllm_server.url).generate(requests),
+            "openai": OpenAIServerBackend(card, OpenAIOptions(url=vllm_server.url)).generate(requests),
         }
     finally:
         hf.close()
@@ -153,24 +159,19 @@ def _short_request(pixels: np.ndarray) -> Request:
 @pytest.mark.parametrize("which", ["server", "engine"])
 def test_a_prompt_longer_than_the_context_fails_alone(which, vllm_server, vllm_engine, sample_dataset):
     ep = open_lerobot_v3(sample_dataset)[0]
-    backend = OpenAIServerBackend(load_card(CARD), url=vllm_server.url) if which == "server" else vllm_engine
-    reported = {}
-    long, short = backend.generate([_long_request(), _short_request(ep.frames(ep.cameras[0], [0])[0])], on_answer=reported.__setitem__)
+    backend = OpenAIServerBackend(load_card(CARD), OpenAIOptions(url=vllm_server.url)) if which == "server" else vllm_engine
+    long, short = backend.generate([_long_request(), _short_request(ep.frames(ep.cameras[0], [0])[0])])
     assert long.error and ("context length" in long.error or "maximum model length" in long.error), long.error
     assert short.error is None and json.loads(short.text)
-    assert reported == {0: long, 1: short}  # each answer reported once, with its request's position
 
 
 def test_the_runner_fails_only_the_episode_whose_prompt_is_too_long(vllm_server, sample_dataset, tmp_path):
     class Overflowing(OpenAIServerBackend):
-        def generate(self, requests, *, on_answer=None):
-            answers = [Answer.refused(r.id, "too long") if r.id == "decompose/1/0" else a for r, a in zip(requests, super().generate(requests), strict=True)]
-            for i, answer in enumerate(answers if on_answer else []):
-                on_answer(i, answer)
-            return answers
+        def submit(self, request):
+            return answered(Answer.refused(request.id, "too long")) if request.id == "decompose/1/0" else super().submit(request)
 
     cfg = run_config(sample_dataset, tmp_path / "out", server_backend(vllm_server), episodes=[0, 1])
-    summary = Runner(cfg, backend=Overflowing(load_card(CARD), url=vllm_server.url)).run()
+    summary = local.run(cfg, backend=Overflowing(load_card(CARD), OpenAIOptions(url=vllm_server.url)))
     labels = read_labels(cfg.output_dir / "labels.jsonl")
     assert labels[0].status == "done" and labels[1].status == "failed" and summary.failed == 1
     assert "episode 1" in labels[1].error and "decompose/1/0" in labels[1].error and "too long" in labels[1].error
@@ -182,7 +183,7 @@ def test_a_video_over_the_card_frame_limit_is_subsampled_and_recorded(vllm_serve
     card_path = tmp_path / "short-memory.yaml"
     card_path.write_text(yaml.safe_dump(data))
     cfg = run_config(sample_dataset, tmp_path / "out", server_backend(vllm_server), episodes=[0], model={"card": str(card_path)})
-    summary = Runner(cfg).run()
+    summary = local.run(cfg)
     rec = read_labels(cfg.output_dir / "labels.jsonl")[0]
     assert summary.done == 1 and rec.video.frames == 6 and rec.video.subsampled
     assert rec.video.fps < rec.video.requested_fps
@@ -191,14 +192,14 @@ def test_a_video_over_the_card_frame_limit_is_subsampled_and_recorded(vllm_serve
 def test_unreachable_server_is_named(tiny_model):
     url = f"http://127.0.0.1:{free_port()}/v1"
     with pytest.raises(BackendError, match=rf"no OpenAI-compatible server answers at {url}.*tread serve --card {CARD}"):
-        OpenAIServerBackend(load_card(CARD), url=url, retries=0)
+        OpenAIServerBackend(load_card(CARD), OpenAIOptions(url=url, retries=0))
 
 
 def test_a_server_serving_another_model_is_refused(vllm_server):
     other = load_card("qwen2.5-vl-7b-instruct")
     with pytest.raises(BackendError, match=r"serves \['tiny-qwen2.5-vl'.*not 'qwen2.5-vl-7b-instruct'"):
-        OpenAIServerBackend(other, url=vllm_server.url)
-    assert OpenAIServerBackend(other, url=vllm_server.url, model=CARD).model == CARD  # named explicitly: allowed
+        OpenAIServerBackend(other, OpenAIOptions(url=vllm_server.url))
+    assert OpenAIServerBackend(other, OpenAIOptions(url=vllm_server.url, model=CARD)).model == CARD  # named explicitly: allowed
 
 
 class FlakyServer(BaseHTTPRequestHandler):
@@ -239,16 +240,16 @@ def test_5xx_answers_and_timeouts_are_retried_with_backoff():
     http = ThreadingHTTPServer(("127.0.0.1", 0), FlakyServer)
     threading.Thread(target=http.serve_forever, daemon=True).start()
     try:
-        backend = OpenAIServerBackend(load_card(CARD), url=f"http://127.0.0.1:{http.server_port}/v1", retries=3)
+        backend = OpenAIServerBackend(load_card(CARD), OpenAIOptions(url=f"http://127.0.0.1:{http.server_port}/v1", retries=3))
         (answer,) = backend.generate([_long_request()])
         assert answer.error is None and json.loads(answer.text) == {"subtasks": ["grasp the cup"]}
         assert FlakyServer.posts == 3  # two retries, then the answer
         FlakyServer.posts, FlakyServer.failures = 0, 10
         with pytest.raises(BackendError, match="HTTP 503"):  # server_wait_s=0: no waiting after the client's retries
-            OpenAIServerBackend(load_card(CARD), url=f"http://127.0.0.1:{http.server_port}/v1", retries=1, server_wait_s=0).generate([_long_request()])
+            OpenAIServerBackend(load_card(CARD), OpenAIOptions(url=f"http://127.0.0.1:{http.server_port}/v1", retries=1, server_wait_s=0)).generate([_long_request()])
         assert FlakyServer.posts == 2
         FlakyServer.posts, FlakyServer.failures, FlakyServer.delay_s = 0, 0, 3.0
-        slow = OpenAIServerBackend(load_card(CARD), url=f"http://127.0.0.1:{http.server_port}/v1", retries=1, timeout_s=0.5, server_wait_s=0)
+        slow = OpenAIServerBackend(load_card(CARD), OpenAIOptions(url=f"http://127.0.0.1:{http.server_port}/v1", retries=1, timeout_s=0.5, server_wait_s=0))
         with pytest.raises(BackendError, match="timed out"):
             slow.generate([_long_request()])
         assert FlakyServer.posts == 2
@@ -284,7 +285,7 @@ class FakeServer:
         self.http.server_close()
         if self.down_s is not None:
             time.sleep(self.down_s)
-            self.answers = None  # it dies once
+            self.first_life, self.answers = len(self.answered), None  # it dies once
             self._serve()
 
     def stop(self) -> None:
@@ -326,56 +327,56 @@ def _digest(messages: list) -> str:
 
 def _sent(request: Request) -> str:
     """The digest FakeServer records for a request it answered."""
-    return _digest(chat_messages(request))
+    return _digest(chat_messages(request.chat))
 
 
 def _plan_request(i: int) -> Request:
     return Request(f"decompose/{i}/0", (Message("user", (f"task {i}: list the sub-tasks.",)),), plan_model(2).model_json_schema(), SamplingSettings(max_tokens=32))
 
 
-def test_answers_are_stored_as_they_arrive(tmp_path):
-    """One request fails (a BackendError) after the other three were answered: their answers are in
-    the cache already when generate raises, as a killed run would find them; a rerun sends only it."""
-    card = load_card(CARD)
-    fake = FakeServer(fail=("task 3", 500, 3))
-    requests = [_plan_request(i) for i in range(4)]
+def test_answers_are_stored_as_they_arrive(sample_dataset, tmp_path):
+    """`tread decompose` of four episodes with every request in flight at once; the server fails
+    episode 3's (HTTP 500, nothing waited for) once the other three were answered: the run stops
+    (exit 3) with their answers stored, as a killed run would leave them; a rerun sends only it."""
+    instruction = open_lerobot_v3(sample_dataset)[3].instruction
+    assert all(ep.instruction != instruction for ep in open_lerobot_v3(sample_dataset)[:3])
+    fake = FakeServer(fail=(instruction, 500, 3))
+    out = tmp_path / "out"
+    command = ["decompose", "--dataset", str(sample_dataset), "--output", str(out), "--set", "in_flight=4",
+               "--set", "backend.name=openai", "--set", f"backend.options.url={fake.url}", "--set", "backend.options.concurrency=4",
+               "--set", "backend.options.retries=0", "--set", "backend.options.server_wait_s=0"]
     try:
-        cached = CachedBackend(
-            lambda: OpenAIServerBackend(card, url=fake.url, concurrency=4, retries=0, server_wait_s=0), RequestCache(tmp_path / CACHE_FILE), card
-        )
-        reported = []
-        with pytest.raises(BackendError, match="decompose/3/0.*HTTP 500"):
-            cached.generate(requests, on_answer=lambda i, a: reported.append((i, a.request_id)))
-        assert sorted(reported) == [(0, "decompose/0/0"), (1, "decompose/1/0"), (2, "decompose/2/0")]
-        stored = RequestCache(tmp_path / CACHE_FILE)  # another connection, as a new process would open it
-        assert stored.stats().entries == 3
-        identity = model_identity(card)
-        assert [stored.get(request_key(r, identity), r.id) is not None for r in requests] == [True, True, True, False]
+        result = CliRunner().invoke(app, command)
+        assert result.exit_code == 3 and "HTTP 500" in result.output, result.output
+        stored = RequestCache(out / CACHE_FILE)  # another connection, as a new process would open it
+        assert stored.stats().entries == 3 and fake.posts == 4
         stored.close()
+        labels = read_labels(out / "labels.jsonl")
+        assert sorted(i for i, rec in labels.items() if rec.finished("decompose")) == [0, 1, 2]
 
-        fake.fail, reported = None, []
-        answers = cached.generate(requests, on_answer=lambda i, a: reported.append((i, a.request_id)))
-        assert [a.request_id for a in answers] == [r.id for r in requests] and all(a.error is None for a in answers)
-        assert sorted(reported[:3]) == [(0, "decompose/0/0"), (1, "decompose/1/0"), (2, "decompose/2/0")]  # hits, at once
-        assert reported[3:] == [(3, "decompose/3/0")]  # the one sent
-        assert sorted(fake.answered[:3]) == sorted(_sent(r) for r in requests[:3]) and fake.answered[3:] == [_sent(requests[3])]
-        assert fake.posts == 5  # 4 in the first call (none sent twice), 1 in the second
+        fake.fail = None
+        result = CliRunner().invoke(app, command)
+        assert result.exit_code == 0, result.output
+        assert fake.posts == 5 and len(fake.answered) == 4  # one more request: episode 3's
+        stats = RequestCache(out / CACHE_FILE).stats()
+        assert stats.entries == 4 and stats.resent == 0 and [(h, m) for _, h, m in stats.runs] == [(0, 4), (0, 1)]  # the finished: not asked
+        assert all(rec.finished("decompose") for rec in read_labels(out / "labels.jsonl").values())
     finally:
         fake.stop()
 
 
 def test_a_server_restarted_mid_call_is_waited_for(caplog):
     """The server dies after two answers and is back on the same port 3 s later: generate waits and
-    returns every answer; each request was answered exactly once, the first two by the first server."""
+    returns every answer; each request was answered exactly once, two of them by the first server."""
     fake = FakeServer(answers=2, down_s=3.0)
     requests = [_plan_request(i) for i in range(8)]
     try:
-        backend = OpenAIServerBackend(load_card(CARD), url=fake.url, concurrency=2, retries=1, server_wait_s=60)
+        backend = OpenAIServerBackend(load_card(CARD), OpenAIOptions(url=fake.url, concurrency=2, retries=1, server_wait_s=60))
         with caplog.at_level(logging.WARNING, logger="tread_local.backends.openai_server"):
             answers = backend.generate(requests)
         assert [a.request_id for a in answers] == [r.id for r in requests] and all(a.error is None for a in answers)
-        assert fake.deaths == 1 and sorted(fake.answered) == sorted(_sent(r) for r in requests)
-        assert set(fake.answered[:2]) == {_sent(requests[0]), _sent(requests[1])}  # by the first server
+        # Each request answered once, two of them by the first server (which two depends on thread scheduling).
+        assert fake.deaths == 1 and sorted(fake.answered) == sorted(_sent(r) for r in requests) and fake.first_life == 2
         messages = [r.getMessage() for r in caplog.records]
         assert sum(f"the server at {fake.url} does not answer" in m for m in messages) == 1, messages
         assert sum(f"the server at {fake.url} answers again" in m for m in messages) == 1, messages
@@ -386,11 +387,10 @@ def test_a_server_restarted_mid_call_is_waited_for(caplog):
 def test_a_server_that_stays_down_stops_the_call_naming_it(caplog):
     fake = FakeServer(answers=1)
     try:
-        backend = OpenAIServerBackend(load_card(CARD), url=fake.url, concurrency=1, retries=0, server_wait_s=2)
-        reported = []
+        backend = OpenAIServerBackend(load_card(CARD), OpenAIOptions(url=fake.url, concurrency=1, retries=0, server_wait_s=2))
         with pytest.raises(BackendStopped, match=rf"the server at {fake.url} has been unreachable for [0-9]+ s .*server_wait_s = 2"):
-            backend.generate([_plan_request(i) for i in range(3)], on_answer=lambda i, a: reported.append(i))
-        assert reported == [0] and len(fake.answered) == 1
+            backend.generate([_plan_request(i) for i in range(3)])
+        assert len(fake.answered) == 1 and fake.posts == 2  # the third was never sent
         assert any(f"the server at {fake.url} does not answer" in r.getMessage() for r in caplog.records)
     finally:
         fake.stop()
@@ -399,7 +399,7 @@ def test_a_server_that_stays_down_stops_the_call_naming_it(caplog):
 def test_4xx_stops_at_once_and_400_fails_its_request_alone():
     fake = FakeServer(fail=("task 1", 404, 0))
     try:
-        backend = OpenAIServerBackend(load_card(CARD), url=fake.url, concurrency=1, retries=2, server_wait_s=60)
+        backend = OpenAIServerBackend(load_card(CARD), OpenAIOptions(url=fake.url, concurrency=1, retries=2, server_wait_s=60))
         with pytest.raises(BackendError, match="decompose/1/0.*HTTP 404") as stopped:
             backend.generate([_plan_request(1)])
         assert stopped.type is BackendError  # not BackendStopped: a rerun would not help
@@ -417,7 +417,7 @@ def test_a_server_that_stays_down_stops_the_run_resumably(sample_dataset, tmp_pa
     the same command through a server back on that port asks only for the others."""
     fake = FakeServer(answers=1)
     out = tmp_path / "out"
-    command = ["decompose", "--dataset", str(sample_dataset), "--output", str(out), "--set", "batch_size=1", "--set", "episodes=[0, 1, 2]",
+    command = ["decompose", "--dataset", str(sample_dataset), "--output", str(out), "--set", "in_flight=1", "--set", "episodes=[0, 1, 2]",
                "--set", "backend.name=openai", "--set", f"backend.options.url={fake.url}", "--set", "backend.options.retries=0",
                "--set", "backend.options.server_wait_s=2"]
     try:
@@ -430,7 +430,7 @@ def test_a_server_that_stays_down_stops_the_run_resumably(sample_dataset, tmp_pa
     assert f"everything finished so far is kept in {out / 'labels.jsonl'} and the request cache {out / CACHE_FILE}" in output
     assert "run the same command again to resume" in output
     labels = read_labels(out / "labels.jsonl")
-    assert labels[0].finished("decompose") and not labels[1].finished("decompose") and not labels[2].finished("decompose")
+    assert labels[0].finished("decompose") and not any(i in labels and labels[i].finished("decompose") for i in (1, 2))
     cache = RequestCache(out / CACHE_FILE)
     assert cache.stats().entries == 1
     cache.close()
@@ -459,10 +459,10 @@ def test_tread_serve_then_a_server_killed_mid_run_and_restarted(tiny_model, samp
     try:
         _wait_healthy(port, serve, tmp_path / "serve.log")
         assert f"serving card '{CARD}' at {url}" in (tmp_path / "serve.log").read_text()
-        cfg = run_config(sample_dataset, tmp_path / "out", {"name": "openai", "options": {"url": url}}, batch_size=1)
-        backend = RestartsServer(load_card(CARD), url=url, retries=1, victim=serve, restart=lambda: _tread_serve(port, tmp_path / "serve2.log"))
+        cfg = run_config(sample_dataset, tmp_path / "out", {"name": "openai", "options": {"url": url}}, in_flight=1)
+        backend = RestartsServer(load_card(CARD), OpenAIOptions(url=url, retries=1), victim=serve, restart=lambda: _tread_serve(port, tmp_path / "serve2.log"))
         with caplog.at_level(logging.WARNING, logger="tread_local.backends.openai_server"):
-            summary = Runner(cfg, backend=backend).run()
+            summary = local.run(cfg, backend=backend)
         assert serve.returncode == -signal.SIGKILL and backend.replacement.poll() is None
     finally:
         _kill_group(serve)
@@ -505,13 +505,13 @@ class RestartsServer(OpenAIServerBackend):
         self.requests: list[Request] = []
         self.before_kill: list[str] = []
 
-    def generate(self, requests, *, on_answer=None):
-        if self.replacement is None and any(r.id == "decompose/2/0" for r in requests):
+    def submit(self, request):
+        if self.replacement is None and request.id == "decompose/2/0":
             self.before_kill = [r.id for r in self.requests]
             _kill_group(self.victim)
             self.replacement = self.restart()
-        self.requests.extend(requests)
-        return super().generate(requests, on_answer=on_answer)
+        self.requests.append(request)
+        return super().submit(request)
 
 
 def _wait_healthy(port: int, process: subprocess.Popen, log: Path, timeout_s: float = 600) -> None:

@@ -7,6 +7,11 @@ backend: an answer does not depend on which engine computed it), the prompt (tex
 of the pixels of every image and frame, the frames' positions and rates), the JSON schema and the
 sampling settings. Changing a prompt template, a few-shot example, a card or the weights changes
 the keys of exactly the requests they enter.
+
+The runner's preparation workers compute the keys and look answers up (read-only connections);
+the runner's own process stores answers and counts each run's hits and misses. The file is in WAL
+mode with synchronous=NORMAL: a committed answer survives the process being killed at any point
+(SIGKILL), and commits do not wait for the disk.
 """
 
 from __future__ import annotations
@@ -14,7 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 import sqlite3
-from collections.abc import Callable
+from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -22,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from tread_local.backends.base import Answer, Backend, Request
+from tread_local.backends.base import Answer, Image, Message, Request, Video
 from tread_local.backends.qwen_inputs import conversation
 from tread_local.cards import ModelCard
 
@@ -44,8 +49,21 @@ def model_identity(card: ModelCard) -> dict[str, Any]:
 
 def _digest(pixels: np.ndarray, memo: dict[int, str]) -> str:
     if id(pixels) not in memo:
-        memo[id(pixels)] = f"{hashlib.sha256(pixels.tobytes()).hexdigest()}:{pixels.shape}"
+        memo[id(pixels)] = f"{hashlib.sha256(np.ascontiguousarray(pixels).data).hexdigest()}:{pixels.shape}"
     return memo[id(pixels)]
+
+
+def digests_of(messages: Sequence[Message]) -> dict[int, str]:
+    """The pixel digests of every image and clip in the messages, by id() of their arrays: a memo
+    for `request_key` (e.g. of a stage's prefix, which every request of the stage holds)."""
+    memo: dict[int, str] = {}
+    for message in messages:
+        for part in message.content:
+            if isinstance(part, Image):
+                _digest(part.pixels, memo)
+            elif isinstance(part, Video):
+                _digest(part.frames, memo)
+    return memo
 
 
 def request_key(request: Request, identity: dict[str, Any], digests: dict[int, str] | None = None) -> str:
@@ -74,35 +92,41 @@ class CacheStats:
 
 
 class RequestCache:
-    """Stored answers in one sqlite file; each answer is committed as soon as it is put."""
+    """Stored answers in one sqlite file; each answer is committed as soon as it is put.
+    `readonly`: a connection that only looks answers up (a preparation worker's)."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, readonly: bool = False) -> None:
         self.path = path
+        if readonly:
+            self._db = sqlite3.connect(f"file:{path}?mode=ro", uri=True, isolation_level=None)
+            self._run: str | None = None
+            return
         path.parent.mkdir(parents=True, exist_ok=True)
         self._db = sqlite3.connect(path, isolation_level=None)  # autocommit: a kill loses nothing stored
         self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.execute("PRAGMA synchronous=NORMAL")
         self._db.execute(
             "CREATE TABLE IF NOT EXISTS answers (key TEXT PRIMARY KEY, text TEXT NOT NULL, prompt_tokens INTEGER, "
             "cached_tokens INTEGER, completion_tokens INTEGER, seconds REAL, stored_at TEXT, sent INTEGER NOT NULL DEFAULT 1)"
         )
         self._db.execute("CREATE TABLE IF NOT EXISTS runs (started TEXT PRIMARY KEY, hits INTEGER, misses INTEGER)")
-        self._run: str | None = None  # this run's row in `runs`, made at the first lookup
-        self.hits = self.misses = 0
+        self._run = None  # this run's row in `runs`, made at the first count
 
     def get(self, key: str, request_id: str) -> Answer | None:
-        """The stored answer (with seconds 0: it cost no model time now), counted as a hit or a miss."""
+        """The stored answer (with seconds 0: it cost no engine time now), or None."""
         row = self._db.execute("SELECT text, prompt_tokens, cached_tokens, completion_tokens FROM answers WHERE key = ?", (key,)).fetchone()
+        if row is None:
+            return None
+        text, prompt, cached, completion = row
+        return Answer(request_id, text, prompt, completion, 0.0, cached_tokens=cached)
+
+    def count(self, *, hit: bool) -> None:
+        """One request of this run answered from the cache (hit) or sent to the engine (miss)."""
         if self._run is None:
             self._run = datetime.now(UTC).isoformat(timespec="microseconds")
             self._db.execute("INSERT INTO runs VALUES (?, 0, 0)", (self._run,))
-        column = "hits" if row else "misses"
+        column = "hits" if hit else "misses"
         self._db.execute(f"UPDATE runs SET {column} = {column} + 1 WHERE started = ?", (self._run,))
-        if row is None:
-            self.misses += 1
-            return None
-        self.hits += 1
-        text, prompt, cached, completion = row
-        return Answer(request_id, text, prompt, completion, 0.0, cached_tokens=cached)
 
     def put(self, key: str, answer: Answer) -> None:
         if answer.error is not None:  # refusals are not answers: asked again next time
@@ -124,45 +148,3 @@ class RequestCache:
 
     def close(self) -> None:
         self._db.close()
-
-
-class CachedBackend(Backend):
-    """A backend behind the cache: only requests without a stored answer reach it, and it is
-    started (`start()`) only when there are such requests. Each fresh answer is stored as the
-    backend hands it over (`on_answer`), so a call that fails or is killed half-way keeps the
-    answers that arrived before."""
-
-    name = "cached"
-
-    def __init__(self, start: Callable[[], Backend], cache: RequestCache, card: ModelCard) -> None:
-        self._start, self.cache = start, cache
-        self._identity = model_identity(card)
-        self.sent_tokens = 0  # prompt + completion tokens of the answers the backend gave (cache hits excluded)
-
-    def generate(self, requests: list[Request], *, on_answer: Callable[[int, Answer], None] | None = None) -> list[Answer]:
-        """Stored answers are reported to `on_answer` at once, fresh ones as they arrive."""
-        digests: dict[int, str] = {}  # few-shot clips recur in every stage-2 request: hashed once per call
-        keys = [request_key(r, self._identity, digests) for r in requests]
-        answers: list[Answer | None] = [self.cache.get(k, r.id) for k, r in zip(keys, requests, strict=True)]
-        if on_answer is not None:
-            for i, answer in enumerate(answers):
-                if answer is not None:
-                    on_answer(i, answer)
-        missing = [i for i, a in enumerate(answers) if a is None]
-        if not missing:
-            return answers  # type: ignore[return-value]
-
-        def arrived(j: int, answer: Answer) -> None:  # engines call it in this thread (Backend.generate)
-            i = missing[j]
-            if answers[i] is not None:
-                return  # reported twice: stored once
-            self.cache.put(keys[i], answer)  # refusals are not stored
-            answers[i] = answer
-            self.sent_tokens += answer.prompt_tokens + answer.completion_tokens
-            if on_answer is not None:
-                on_answer(i, answer)
-
-        fresh = self._start().generate([requests[i] for i in missing], on_answer=arrived)
-        for j, (_, answer) in enumerate(zip(missing, fresh, strict=True)):  # whatever an engine did not report as it went
-            arrived(j, answer)
-        return answers  # type: ignore[return-value]

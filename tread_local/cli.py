@@ -13,7 +13,7 @@ from tread_local.backends.base import BackendError, BackendStopped
 from tread_local.cards import CardError, all_cards, load_card
 from tread_local.config import ConfigError, RunConfig, load_config, parse_override
 from tread_local.episodes import EpisodeError
-from tread_local.labels import STAGES, EpisodeLabels, LabelsError, Stage, read_labels
+from tread_local.labels import LABELS_FILE, STAGES, LabelsError, LabelStore, Stage
 from tread_local.lock import OutputLocked, output_lock
 
 app = typer.Typer(help="Relabel robot demonstration datasets with a local vision-language model (TREAD).", no_args_is_help=True)
@@ -67,24 +67,19 @@ EXIT_STOPPED = 3
 
 def _run(cfg: RunConfig, stages: tuple[Stage, ...], export: bool, retry_failed: bool = False) -> None:
     from tread_local.cache import CACHE_FILE
-    from tread_local.runner import Runner  # heavy imports only for commands that run stages
+    from tread_local.executors import (
+        relabel,  # heavy imports only for commands that run stages
+    )
 
-    runner = Runner(cfg, console)
-    try:
-        if cfg.executor.kind == "ray":  # the same Runner, in Ray actors over shards (tread_local/executors)
-            from tread_local.executors.ray_executor import run_on_ray
-
-            summary = run_on_ray(cfg, console, stages, export=export, retry_failed=retry_failed)
-        else:
-            summary = runner.run(stages, export=export, retry_failed=retry_failed)
+    labels = cfg.output_dir / LABELS_FILE
+    try:  # executor.kind picks where the stages run (tread_local/executors)
+        summary = relabel(cfg, stages, export=export, retry_failed=retry_failed, console=console)
     except BackendStopped as e:  # other BackendErrors (no weights, wrong model...) are bad configuration: exit 2
         _say(f"[red]error:[/red] {e}")
-        _say(f"stopped: everything finished so far is kept in {runner.labels_path} and the request cache "
+        _say(f"stopped: everything finished so far is kept in {labels} and the request cache "
             f"{cfg.output_dir / CACHE_FILE}; run the same command again to resume")
         raise typer.Exit(EXIT_STOPPED) from None
-    finally:
-        runner.close()
-    _say(f"labels: {runner.labels_path}")
+    _say(f"labels: {labels}")
     if summary.failed:
         raise typer.Exit(1)
 
@@ -113,13 +108,14 @@ app.command("segment")(_stage_command(("segment",), False, "Stage 2 only: sub-ta
 app.command("diversify")(_stage_command(("diversify",), False, "Stage 3 only: paraphrases (needs stage 2)."))
 
 
-def _labelled(config: Path | None, dataset: Path | None, output: Path | None, set_: list[str] | None, what: str) -> tuple[RunConfig, dict[int, EpisodeLabels]]:
-    """The run's config and its labels.jsonl records, for commands that work from finished labels."""
-    cfg = _config(config, dataset, output, None, set_)
-    records = read_labels(cfg.output_dir / "labels.jsonl")
-    if not records:
-        raise FileNotFoundError(f"{cfg.output_dir / 'labels.jsonl'}: no labels to {what}")
-    return cfg, records
+def _labelled(cfg: RunConfig, what: str) -> LabelStore:
+    """The run's labels, compacted (the caller holds the output folder's lock), for commands that
+    work from finished labels."""
+    store = LabelStore(cfg.output_dir / LABELS_FILE)
+    store.compact()
+    if not store.path.exists():
+        raise FileNotFoundError(f"{store.path}: no labels to {what}")
+    return store
 
 
 @app.command("export")
@@ -128,9 +124,9 @@ def export_cmd(config: ConfigOpt = None, dataset: DatasetOpt = None, output: Out
     from tread_local.export.datasets import export_datasets
 
     try:
-        cfg, records = _labelled(config, dataset, output, set_, "export")
+        cfg = _config(config, dataset, output, None, set_)
         with output_lock(cfg.output_dir):
-            results = export_datasets(cfg, list(records.values()))
+            results = export_datasets(cfg, _labelled(cfg, "export").records())
         for x in results:
             console.print(f"{x.name}: {x.path} ({x.episodes} episodes, {x.frames} frames, {x.size_ratio:.1%} of source size)")
     except USER_ERRORS as e:
@@ -158,10 +154,10 @@ def mix_cmd(
     from tread_local.export.mix import build_mixture
 
     try:
-        cfg, records = _labelled(config, dataset, output, set_, "mix")
+        cfg = _config(config, dataset, output, None, set_)
         with output_lock(cfg.output_dir):
             result = build_mixture(
-                cfg, list(records.values()), with_, ratio, materialise=materialise, losses=losses, step=step, smoothing=smoothing
+                cfg, list(_labelled(cfg, "mix").records()), with_, ratio, materialise=materialise, losses=losses, step=step, smoothing=smoothing
             )
     except USER_ERRORS as e:
         raise _fail(e) from None
@@ -187,7 +183,12 @@ def eval_cmd(
 ) -> None:
     """Measure a run's labels against ground truth, beside uniform and kinematic baselines (no VLM calls)."""
     from tread_local.eval.run import run_eval
-    from tread_local.eval.tables import paraphrase_table, repairs_table, segmentation_table, summary_lines
+    from tread_local.eval.tables import (
+        paraphrase_table,
+        repairs_table,
+        segmentation_table,
+        summary_lines,
+    )
 
     try:
         record, path = run_eval(_config(config, dataset, output, None, set_), ground_truth, json_out, paraphrases=paraphrases)
@@ -462,7 +463,12 @@ def hooks_octo_cmd(
     image_format: Annotated[str, typer.Option(help="png (lossless: the decoded frames exactly) or jpeg.")] = "png",
 ) -> None:
     """Write <mixture>/rlds/ (D and D_A/D_H as RLDS), octo_finetune_config.py and octo_report.json; print how to run Octo."""
-    from tread_local.export.octo import OCTO_MAX_TOKENS, OctoSettings, run_instructions, write_octo_hook
+    from tread_local.export.octo import (
+        OCTO_MAX_TOKENS,
+        OctoSettings,
+        run_instructions,
+        write_octo_hook,
+    )
 
     try:
         settings = OctoSettings(steps=steps, batch_size=batch_size, lr=lr, warmup_steps=warmup_steps, pretrained=pretrained)

@@ -25,8 +25,11 @@ class ModelSection(_Section):
 
 
 class BackendSection(_Section):
-    name: Literal["transformers", "vllm", "openai"] | None = None  # None: the card's backend
-    options: dict[str, Any] = Field(default_factory=dict)  # passed to the engine's constructor
+    # None: the card's backend. dryrun: no model, the simplest schema-valid answers (pipeline timing).
+    name: Literal["transformers", "vllm", "openai", "dryrun"] | None = None
+    # The engine's settings: checked against its options model (tread_local/backends/options.py)
+    # when the config loads (tread_local/engine.py resolves them).
+    options: dict[str, Any] = Field(default_factory=dict)
 
 
 class SamplingOverrides(_Section):
@@ -79,16 +82,15 @@ class ExportSection(_Section):
 class ExecutorSection(_Section):
     """Where the stages run. `local`: in this process, with one engine. `ray`: the episode list is cut
     into shards of `shard_size` episodes, each run by one of `workers` Ray actors (one engine each)
-    with the same Runner code into `<output>/shards/<id>/`, then merged into `<output>` (see
+    with the same run_stages into `<output>/shards/<id>/`, then merged into `<output>` (see
     tread_local/executors/ray_executor.py). A finished shard is never run again."""
 
     kind: Literal["local", "ray"] = "local"
     # None: a Ray cluster on this machine, started for the run (or the one this process already
     # joined); "auto": the cluster `ray start` made on this node; "ray://host:10001": a remote one.
     address: str | None = None
-    workers: int = Field(2, ge=1)  # Ray actors, each holding one engine
+    workers: int = Field(2, ge=1)  # Ray actors, each holding one engine (and in_flight requests)
     shard_size: int = Field(64, ge=1)  # episodes per shard: the unit retried after a lost worker
-    in_flight: int | None = Field(None, ge=1)  # requests a worker hands its engine at once; None: batch_size
     # GPUs per actor (vLLM tensor parallel size); None: the card's tensor_parallel on a cluster with GPUs, else 0.
     gpus_per_worker: int | None = Field(None, ge=0)
     cpus_per_worker: float = Field(1.0, gt=0.0)  # Ray CPU resources per actor
@@ -100,7 +102,12 @@ class RunConfig(_Section):
     output: Path | None = None  # default: "<dataset>.tread" beside the dataset
     camera: str | None = None  # video key shown to the VLM; default: the dataset's first camera
     episodes: list[int] | None = None  # episode indices to relabel; default: all
-    batch_size: int = Field(8, ge=1)  # requests handed to the backend at once
+    # Requests the engine holds at once, across episodes and stages (the runner streams: while they
+    # are answered, the next ones are prepared). On a GPU, vLLM batches what it holds.
+    in_flight: int = Field(64, ge=1)
+    # Processes that prepare requests (decode frames, encode, hash): None: one per CPU core this
+    # process may use (a Ray worker: its cpus_per_worker); 0: a thread of this process.
+    prepare_workers: int | None = Field(None, ge=0)
     model: ModelSection = ModelSection()
     backend: BackendSection = BackendSection()
     sampling: SamplingOverrides = SamplingOverrides()
@@ -126,6 +133,15 @@ class ConfigError(ValueError):
     pass
 
 
+# Settings that were renamed: an old config gets the new name, not "extra inputs are not permitted".
+RENAMED = {"batch_size": "in_flight", "executor.in_flight": "in_flight"}
+
+
+def validation_lines(error: ValidationError, where: str, prefix: Sequence[str] = ()) -> list[str]:
+    """A pydantic error as one line per problem: "<where>: field '<dotted.path>': <message>"."""
+    return [f"{where}: field '{'.'.join(map(str, (*prefix, *err['loc'])))}': {err['msg']}" for err in error.errors()]
+
+
 def _set_dotted(data: dict[str, Any], key: str, value: Any) -> None:
     node = data
     *parents, leaf = key.split(".")
@@ -145,10 +161,13 @@ def parse_override(text: str) -> tuple[str, Any]:
 
 
 def load_settings(
-    model: type[SettingsT], path: Path | None, overrides: dict[str, Any] | None, relative: Sequence[str], what: str = "config"
+    model: type[SettingsT], path: Path | None, overrides: dict[str, Any] | None, relative: Sequence[str], what: str = "config",
+    renamed: dict[str, str] | None = None,
 ) -> SettingsT:
     """Read a YAML settings file (`what`: how errors name it), resolve the dotted `relative` path
-    fields against its folder, apply dotted overrides, validate with `model`."""
+    fields against its folder, apply dotted overrides, refuse `renamed` fields (old -> new dotted
+    names) by their new name, validate with `model`."""
+    renamed = renamed or {}
     data: dict[str, Any] = {}
     if path is not None:
         try:
@@ -168,14 +187,25 @@ def load_settings(
                 node[leaf] = str(path.parent / node[leaf])
     for key, value in (overrides or {}).items():
         _set_dotted(data, key, value)
+    where = str(path) if path else what
+    for old, new in renamed.items():
+        *parents, leaf = old.split(".")
+        node: Any = data
+        for name in parents:
+            node = node.get(name) if isinstance(node, dict) else None
+        if isinstance(node, dict) and leaf in node:
+            raise ConfigError(f"{where}: field '{old}' is now '{new}'; rename it")
     try:
         return model.model_validate(data)
     except ValidationError as e:
-        where = str(path) if path else what
-        lines = [f"{where}: field '{'.'.join(map(str, err['loc']))}': {err['msg']}" for err in e.errors()]
-        raise ConfigError("\n".join(lines)) from None
+        raise ConfigError("\n".join(validation_lines(e, where))) from None
 
 
 def load_config(path: Path | None = None, overrides: dict[str, Any] | None = None) -> RunConfig:
-    """Read a run config YAML (its dataset and output paths resolve against its folder), apply overrides, validate."""
-    return load_settings(RunConfig, path, overrides, ("dataset", "output"))
+    """Read a run config YAML (its dataset and output paths resolve against its folder), apply
+    overrides, validate, and check its engine (card, backend options: tread_local/engine.py)."""
+    from tread_local.engine import engine_spec  # the engine layer imports this module
+
+    config = load_settings(RunConfig, path, overrides, ("dataset", "output"), renamed=RENAMED)
+    engine_spec(config, str(path) if path else "config")
+    return config

@@ -1,19 +1,27 @@
-"""labels.jsonl: the single source of truth of a run, one EpisodeLabels record per line.
+"""labels.jsonl: the single source of truth of a run, one EpisodeLabels record per line, in episode order.
 
 The records hold only what decides the outputs (no clock times: those are in summary.json and
 the request cache), so an interrupted and resumed run writes the same bytes as an uninterrupted
-one. Datasets are exported from these records plus the source; the file is rewritten atomically
-(temp file + rename) after every batch, so a killed run leaves the last complete version and a
-rerun continues from it.
+one. Datasets are exported from these records plus the source.
+
+While a run works, each stage result is appended to the journal beside it (labels.journal.jsonl:
+the episode's whole record after that stage, one flushed line), so label I/O is O(episodes). The
+journal is compacted into labels.jsonl (a streaming merge: the last journal line of an episode
+wins, written atomically, then the journal is removed) when a run opens the folder and when it
+ends. A killed run leaves at most a partial last journal line, which is ignored: that stage result
+is redone from the request cache. Compaction killed half-way leaves either the old labels.jsonl and
+the journal, or the new one and the journal: compacting again gives the same bytes.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import tempfile
+from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import Literal
+from typing import IO, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -21,6 +29,7 @@ from tread_local.backends.base import SamplingSettings
 from tread_local.repair import Repair
 from tread_local.video import VideoSampling
 
+LABELS_FILE = "labels.jsonl"
 STAGES = ("decompose", "segment", "diversify")
 Stage = Literal["decompose", "segment", "diversify"]
 
@@ -87,29 +96,137 @@ class LabelsError(ValueError):
     pass
 
 
-def read_labels(path: Path) -> dict[int, EpisodeLabels]:
-    records: dict[int, EpisodeLabels] = {}
+def journal_of(path: Path) -> Path:
+    """The journal beside a labels file: labels.jsonl -> labels.journal.jsonl."""
+    return path.with_name(f"{path.stem}.journal{path.suffix}")
+
+
+def _parse(line: str | bytes, where: str) -> EpisodeLabels:
+    try:
+        return EpisodeLabels.model_validate_json(line)
+    except ValidationError as e:
+        err = e.errors()[0]
+        raise LabelsError(f"{where}: field '{'.'.join(map(str, err['loc']))}': {err['msg']}") from None
+
+
+def _lines(path: Path) -> Iterator[tuple[int, bytes]]:
+    """(byte offset, line) of every complete line; a last line without its newline (a write cut
+    short by a kill) is left out."""
     if not path.exists():
-        return records
-    for n, line in enumerate(path.read_text().splitlines(), start=1):
-        if not line.strip():
-            continue
-        try:
-            rec = EpisodeLabels.model_validate_json(line)
-        except ValidationError as e:
-            err = e.errors()[0]
-            raise LabelsError(f"{path}:{n}: field '{'.'.join(map(str, err['loc']))}': {err['msg']}") from None
-        records[rec.episode_index] = rec
+        return
+    with path.open("rb") as f:
+        offset = 0
+        for line in f:
+            if not line.endswith(b"\n"):
+                return
+            if line.strip():
+                yield offset, line
+            offset += len(line)
+
+
+def episode_lines(path: Path) -> Iterator[tuple[int, bytes]]:
+    """(episode index, line) of a labels file's records, in file order, each line checked."""
+    for n, (_, line) in enumerate(_lines(path), start=1):
+        yield _parse(line, f"{path}:{n}").episode_index, line
+
+
+def read_labels(path: Path) -> dict[int, EpisodeLabels]:
+    """Every record of a labels file, with what its journal (a run in progress, or killed) added since."""
+    records: dict[int, EpisodeLabels] = {}
+    for source in (path, journal_of(path)):
+        for n, (_, line) in enumerate(_lines(source), start=1):
+            rec = _parse(line, f"{source}:{n}")
+            records[rec.episode_index] = rec
     return records
 
 
-def write_atomic(path: Path, text: str) -> None:
-    """Write text to path via a temp file in the same folder and an atomic rename."""
+class LabelStore:
+    """A run's labels (labels.jsonl and its journal), for the process holding the output folder's
+    lock. Memory holds an offset per episode, not the records: `get` reads one when it is needed."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.journal = journal_of(path)
+        self._offsets: dict[int, int] = {}  # episode -> offset of its line in labels.jsonl
+        self._appending: IO[bytes] | None = None
+
+    def open(self) -> LabelStore:
+        """Compact what an earlier run left in the journal, then index labels.jsonl."""
+        self.compact()
+        self._offsets = {}
+        for n, (offset, line) in enumerate(_lines(self.path), start=1):
+            self._offsets[_parse(line, f"{self.path}:{n}").episode_index] = offset
+        return self
+
+    def get(self, episode: int) -> EpisodeLabels | None:
+        """The episode's record as labels.jsonl held it when the store was opened."""
+        offset = self._offsets.get(episode)
+        if offset is None:
+            return None
+        with self.path.open("rb") as f:
+            f.seek(offset)
+            return _parse(f.readline(), f"{self.path}: episode {episode}")
+
+    def append(self, record: EpisodeLabels) -> None:
+        """The episode's record after a stage, appended to the journal and flushed (a SIGKILL keeps it)."""
+        if self._appending is None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._appending = self.journal.open("ab")
+        self._appending.write(record.model_dump_json().encode() + b"\n")
+        self._appending.flush()
+
+    def compact(self) -> None:
+        """labels.jsonl with the journal's last record of each episode put in, in episode order, then
+        the journal removed. Streams both files: memory holds an offset per journalled episode."""
+        self.close()
+        latest: dict[int, int] = {}  # episode -> offset of its last record in the journal
+        for n, (offset, line) in enumerate(_lines(self.journal), start=1):
+            latest[_parse(line, f"{self.journal}:{n}").episode_index] = offset
+        if not latest:
+            self.journal.unlink(missing_ok=True)
+            return
+        with self.journal.open("rb") as journal, atomic_writer(self.path, "wb") as out:
+            pending = iter(sorted(latest))
+            nxt = next(pending, None)
+
+            def journalled(episode: int) -> bytes:
+                journal.seek(latest[episode])
+                return journal.readline()
+
+            for episode, line in episode_lines(self.path):
+                while nxt is not None and nxt < episode:
+                    out.write(journalled(nxt))
+                    nxt = next(pending, None)
+                if nxt == episode:
+                    out.write(journalled(nxt))
+                    nxt = next(pending, None)
+                else:
+                    out.write(line)
+            while nxt is not None:
+                out.write(journalled(nxt))
+                nxt = next(pending, None)
+        self.journal.unlink()
+
+    def records(self) -> Iterator[EpisodeLabels]:
+        """Every record of labels.jsonl, in episode order (compact first to include the journal)."""
+        for n, (_, line) in enumerate(_lines(self.path), start=1):
+            yield _parse(line, f"{self.path}:{n}")
+
+    def close(self) -> None:
+        if self._appending is not None:
+            self._appending.close()
+            self._appending = None
+
+
+@contextlib.contextmanager
+def atomic_writer(path: Path, mode: Literal["w", "wb"] = "w") -> Iterator[IO]:
+    """A file that replaces `path` when the block ends without an error (temp file in the same
+    folder, fsync, atomic rename), and is removed otherwise. Readers see the old or the new file."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
+        with os.fdopen(fd, mode) as f:
+            yield f
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -118,9 +235,17 @@ def write_atomic(path: Path, text: str) -> None:
         raise
 
 
-def write_labels(path: Path, records: dict[int, EpisodeLabels]) -> None:
-    lines = (records[i].model_dump_json() for i in sorted(records))
-    write_atomic(path, "".join(line + "\n" for line in lines))
+def write_atomic(path: Path, text: str) -> None:
+    """Write text to path via a temp file in the same folder and an atomic rename."""
+    with atomic_writer(path) as f:
+        f.write(text)
+
+
+def write_labels(path: Path, records: Iterable[EpisodeLabels] | dict[int, EpisodeLabels]) -> None:
+    """A labels file of these records, in episode order (no journal: for files made whole)."""
+    ordered = sorted(records.values() if isinstance(records, dict) else records, key=lambda r: r.episode_index)
+    write_atomic(path, "".join(rec.model_dump_json() + "\n" for rec in ordered))
+    journal_of(path).unlink(missing_ok=True)
 
 
 def dump_json(path: Path, data: object) -> None:

@@ -1,337 +1,443 @@
-"""Runs the stages over a dataset: batches requests per stage, stores labels after every batch,
-skips what a previous run on the same output folder finished, then exports the datasets."""
+"""Runs the stages over a run's episodes, streaming, in one function (`run_stages`) that every
+executor calls: the local one in its process, the Ray one in each actor on its shard.
+
+Episodes flow through the stages independently. Worker processes prepare requests (decode frames,
+encode, hash, look the answer up in the request cache: tread_local/prepare.py) while the engine
+answers earlier ones; the runner keeps up to `in_flight` requests at the engine and about as many
+prepared behind them, whatever episode or stage they belong to, so the engine never waits for the
+CPU work unless the CPUs are slower than it. When all answers of an episode's stage are in, the
+stage's rules apply them in this process, the episode's record is appended to the labels journal,
+and its next stage is prepared at once (episodes in progress go before new ones, which bounds how
+many are open: memory does not grow with the dataset). Every fresh answer is stored in the request
+cache as it arrives, so a kill loses only what is in flight. Labels depend only on the answers, so
+the order answers arrive in changes nothing written.
+"""
 
 from __future__ import annotations
 
+import multiprocessing
+import os
+import queue
 import time
-from collections import Counter
+from collections import deque
 from collections.abc import Iterator, Sequence
+from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-from rich.table import Table
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+)
 
 from tread_local import __version__
-from tread_local.backends.base import Backend, Request, SamplingSettings
-from tread_local.backends.registry import create_backend
-from tread_local.cache import CACHE_FILE, CachedBackend, RequestCache
-from tread_local.cards import ModelCard, load_card
+from tread_local.backends.base import Answer, BackendError, SamplingSettings
+from tread_local.cache import CACHE_FILE, RequestCache, model_identity
 from tread_local.config import RunConfig
+from tread_local.engine import Engine
 from tread_local.episodes import Episode, EpisodeError
-from tread_local.export.datasets import ExportResult, export_datasets
-from tread_local.labels import STAGES, EpisodeLabels, Provenance, Stage, Usage, dump_json, read_labels, write_labels
-from tread_local.lock import output_lock
-from tread_local.sources import open_source
-from tread_local.stages.base import AnswerRejected, StageContext, StageError, StageRunner
-from tread_local.stages.decompose import DecomposeStage
-from tread_local.stages.diversify import DiversifyStage
-from tread_local.stages.segment import SegmentStage
-
-STAGE_CLASSES: dict[Stage, type[StageRunner]] = {
-    "decompose": DecomposeStage,
-    "segment": SegmentStage,
-    "diversify": DiversifyStage,
-}
+from tread_local.labels import (
+    LABELS_FILE,
+    STAGES,
+    EpisodeLabels,
+    LabelStore,
+    Provenance,
+    Stage,
+    Usage,
+)
+from tread_local.prepare import Item, Prepared, Setup, Task, prepare, start
+from tread_local.sources import config_episodes
+from tread_local.stages import make_stages
+from tread_local.stages.base import (
+    AnswerRejected,
+    StageContext,
+    StageError,
+    StageRunner,
+)
 
 
 @dataclass
-class Throughput:
-    """What one worker (this process, or one Ray actor) did this run, its engine's start excluded."""
+class StageCounts:
+    requests: int = 0  # asked this run: answered from the cache or sent
+    hits: int = 0  # of which answered from the request cache
+    sent: int = 0  # of which sent to the engine
+    engine_seconds: float = 0.0  # engine time of the fresh answers (Answer.seconds)
+
+
+@dataclass
+class StagesReport:
+    """What one `run_stages` call did (under Ray: one per shard, summed per worker)."""
 
     worker: str
     episodes: int = 0  # episodes it had work for (some requested stage unfinished)
-    seconds: float = 0.0  # wall time spent on them
-    tokens: int = 0  # prompt + completion tokens its engine produced answers for (cache hits excluded)
-    busy_seconds: float = 0.0  # of `seconds`, the time spent waiting for the backend's answers
-    slots: int = 1  # workers whose time `seconds` covers (the total: all of them, side by side)
+    seconds: float = 0.0  # wall time of the streaming, the engine's start excluded
+    load_seconds: float = 0.0  # the engine's start, when this call started it
+    slots: int = 1  # engine slots the utilisation is over: min(in_flight, the backend's capacity)
+    # When the engine had work: the first request sent and the last answer back (time.time(), so
+    # that workers on other machines compare), the window its utilisation is measured over.
+    busy_from: float | None = None
+    busy_to: float | None = None
+    tokens: int = 0  # prompt + completion tokens of the fresh answers
+    stages: dict[str, StageCounts] = field(default_factory=lambda: {s: StageCounts() for s in STAGES})
 
-    def to_dict(self) -> dict[str, object]:
-        per_s = (lambda n: n / self.seconds) if self.seconds > 0 else (lambda n: 0.0)
-        return {"worker": self.worker, "episodes": self.episodes, "seconds": self.seconds, "tokens": self.tokens,
-                "busy_seconds": self.busy_seconds, "episodes_per_s": per_s(self.episodes), "tokens_per_s": per_s(self.tokens),
-                "utilisation": self.utilisation}
+    @property
+    def engine_seconds(self) -> float:
+        return sum(c.engine_seconds for c in self.stages.values())
+
+    @property
+    def hits(self) -> int:
+        return sum(c.hits for c in self.stages.values())
+
+    @property
+    def misses(self) -> int:
+        return sum(c.sent for c in self.stages.values())
+
+    @property
+    def engine_window(self) -> float:
+        """Seconds from the first request sent to the last answer back."""
+        return self.busy_to - self.busy_from if self.busy_from is not None and self.busy_to is not None else 0.0
 
     @property
     def utilisation(self) -> float:
-        """Share of the workers' time spent answering (the engine busy, or requests in flight), not
-        reading data, building prompts, repairing or writing: low values mean the engine waits."""
-        return min(self.busy_seconds / (self.seconds * self.slots), 1.0) if self.seconds > 0 else 0.0
+        """The share of the engine's slots its answers kept busy from its first request to its last
+        answer: near 1, the engine never waited for the pipeline; low, it starved."""
+        window = self.engine_window
+        return min(self.engine_seconds / (self.slots * window), 1.0) if window > 0 else 0.0
 
-
-@dataclass
-class WorkersReport:
-    """What an executor's workers did this run (the Ray executor's actors), reported by the pass that
-    merges their outputs instead of its own numbers (it asks nothing)."""
-
-    workers: list[Throughput]
-    total: Throughput  # all workers, wall time of their run
-    load_seconds: float  # engine starts, summed over the workers
-    cache_hits: int
-    cache_misses: int
-
-
-@dataclass
-class RunSummary:
-    episodes: int = 0
-    done: int = 0
-    failed: int = 0
-    segments: int = 0
-    repairs: Counter[str] = field(default_factory=Counter)
-    retried: Counter[str] = field(default_factory=Counter)  # episodes asked once more, per stage
-    failures: list[tuple[int, str, str]] = field(default_factory=list)  # (episode, stage, error)
-    backend_load_seconds: float = 0.0  # starting the engine (model, processor, grammar), this run
-    cache_hits: int = 0  # requests answered from the output folder's request cache, this run
-    cache_misses: int = 0  # requests sent to the backend, this run
-    stage_seconds: dict[str, float] = field(default_factory=dict)  # wall time this run, per stage, load excluded
-    vlm_seconds: dict[str, float] = field(default_factory=dict)  # backend time this run, per stage
-    tokens: dict[str, tuple[int, int, int]] = field(default_factory=dict)  # (prompt, cached, completion), all runs
-    exports: list[ExportResult] = field(default_factory=list)
-    workers: list[Throughput] = field(default_factory=list)  # per worker, this run
-    total: Throughput = field(default_factory=lambda: Throughput("total"))  # all workers, wall time of the run
+    def add(self, other: StagesReport) -> None:
+        """Another call's counts added to these (one worker's shards)."""
+        self.episodes += other.episodes
+        self.seconds += other.seconds
+        self.load_seconds += other.load_seconds
+        self.tokens += other.tokens
+        self.slots = max(self.slots, other.slots)
+        self.busy_from = min((t for t in (self.busy_from, other.busy_from) if t is not None), default=None)
+        self.busy_to = max((t for t in (self.busy_to, other.busy_to) if t is not None), default=None)
+        for name, c in other.stages.items():
+            mine = self.stages[name]
+            mine.requests, mine.hits, mine.sent = mine.requests + c.requests, mine.hits + c.hits, mine.sent + c.sent
+            mine.engine_seconds += c.engine_seconds
 
     def to_dict(self) -> dict[str, object]:
-        return {
-            "episodes": self.episodes,
-            "done": self.done,
-            "failed": self.failed,
-            "segments": self.segments,
-            "repairs": dict(self.repairs),
-            "retried": dict(self.retried),
-            "failures": [{"episode": e, "stage": s, "error": m} for e, s, m in self.failures],
-            "backend_load_seconds": self.backend_load_seconds,
-            "cache": {"hits": self.cache_hits, "misses": self.cache_misses},
-            "stage_seconds": self.stage_seconds,
-            "vlm_seconds": self.vlm_seconds,
-            "tokens": {k: {"prompt": p, "cached": h, "completion": c} for k, (p, h, c) in self.tokens.items()},
-            "exports": [x.to_dict() for x in self.exports],
-            "throughput": {"workers": [w.to_dict() for w in self.workers], "total": self.total.to_dict()},
-        }
+        per_s = (lambda n: n / self.seconds) if self.seconds > 0 else (lambda n: 0.0)
+        return {"worker": self.worker, "episodes": self.episodes, "seconds": self.seconds, "load_seconds": self.load_seconds,
+                "episodes_per_s": per_s(self.episodes), "tokens": self.tokens, "tokens_per_s": per_s(self.tokens),
+                "slots": self.slots, "engine_seconds": self.engine_seconds, "engine_window": self.engine_window,
+                "utilisation": self.utilisation,
+                "stages": {name: vars(c) for name, c in self.stages.items()}}
 
 
-def effective_card(config: RunConfig) -> ModelCard:
-    card = load_card(config.model.card)
-    update = {key: value for key, value in (("weights", config.model.weights), ("adapter", config.model.adapter)) if value}
-    return card.model_copy(update=update) if update else card
+def default_prepare_workers() -> int:
+    """One preparation process per CPU core this process may run on."""
+    return len(os.sched_getaffinity(0))
 
 
-def effective_sampling(card: ModelCard, config: RunConfig) -> SamplingSettings:
-    overrides = config.sampling.model_dump(exclude_none=True)
-    return card.sampling.model_copy(update=overrides)
+def _preparation_pool(workers: int, setup: Setup) -> Executor:
+    """`workers` processes forked from a clean forkserver (never from this process, whose engine
+    threads a fork would copy mid-flight), each started once with the setup; 0: one thread here."""
+    if workers == 0:
+        return ThreadPoolExecutor(1, thread_name_prefix="prepare", initializer=start, initargs=(setup,))
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(["tread_local.prepare"])
+    return ProcessPoolExecutor(workers, mp_context=context, initializer=start, initargs=(setup,))
 
 
-def load_episodes(config: RunConfig) -> list[Episode]:
-    episodes = open_source(config.dataset, config.camera)  # LeRobot v3.0 or LIBERO HDF5
-    if config.episodes is not None:
-        by_index = {ep.index: ep for ep in episodes}
-        missing = [i for i in config.episodes if i not in by_index]
-        if missing:
-            raise EpisodeError(f"{config.dataset}: episodes {missing} not in the dataset (field 'episodes')")
-        episodes = [by_index[i] for i in config.episodes]
-    return episodes
+@dataclass
+class _Open:
+    """An episode being worked on: its record and the stage whose answers are awaited."""
+
+    episode: Episode
+    record: EpisodeLabels
+    stage: int  # position in the run's stages
+    retry: bool = False  # this stage's answers are the second asking
+    rejected: str = ""  # why the first answers were rejected
+    prepared: Prepared | None = None
+    answers: dict[int, Answer] = field(default_factory=dict)  # item position -> answer
 
 
-def _chunks(items: Sequence[Episode], n: int) -> Iterator[Sequence[Episode]]:
-    for i in range(0, len(items), n):
-        yield items[i : i + n]
+def run_stages(
+    config: RunConfig,
+    stages: Sequence[Stage] = STAGES,
+    *,
+    engine: Engine,
+    retry_failed: bool = False,
+    console: Console | None = None,
+    worker: str = "local",
+) -> StagesReport:
+    """Run the stages over the config's episodes into its output folder (labels journal, request
+    cache); the caller holds the folder's lock and finishes the run (tread_local/finish.py)."""
+    out = config.output_dir
+    out.mkdir(parents=True, exist_ok=True)
+    store = LabelStore(out / LABELS_FILE).open()
+    cache = RequestCache(out / CACHE_FILE)
+    try:
+        return _Scheduler(config, tuple(stages), engine, store, cache, retry_failed, console or Console(stderr=True), worker).run()
+    finally:
+        store.close()
+        cache.close()
 
 
-class Runner:
-    def __init__(self, config: RunConfig, console: Console | None = None, backend: Backend | None = None) -> None:
-        self.config = config
-        self.console = console or Console(stderr=True)
-        self.card = effective_card(config)
-        self.backend_name = config.backend.name or self.card.backend
-        self._backend = backend
-        self._load_seconds = 0.0
-        self.out = config.output_dir
-        self.labels_path = self.out / "labels.jsonl"
-        self._cache: RequestCache | None = None
-        # Set by an executor that ran the stages elsewhere (Ray): its workers' throughput, engine
-        # starts and cache use, reported (table and summary.json) instead of this process's own.
-        self.elsewhere: WorkersReport | None = None
+class _Scheduler:
+    def __init__(self, config: RunConfig, stages: tuple[Stage, ...], engine: Engine, store: LabelStore, cache: RequestCache,
+                 retry_failed: bool, console: Console, worker: str) -> None:
+        self.config, self.stages, self.engine, self.store, self.cache = config, stages, engine, store, cache
+        self.retry_failed, self.console = retry_failed, console
+        self.spec = engine.spec
+        self.episodes = config_episodes(config)
+        camera = config.camera or (self.episodes[0].cameras[0] if self.episodes else "")
+        self.setup = Setup(config, stages, camera, self.spec.card, self.spec.sampling, model_identity(self.spec.card),
+                           cache.path, self.spec.backend, dict(os.environ), os.getpid())
+        self.runners: dict[Stage, StageRunner] = make_stages(StageContext(config, self.spec.card, camera, self.spec.sampling), stages)
+        self.workers = default_prepare_workers() if config.prepare_workers is None else config.prepare_workers
+        self.report = StagesReport(worker)
+        self.events: queue.SimpleQueue[tuple[str, object, Future]] = queue.SimpleQueue()  # completions, from any thread
+        self.pool: Executor | None = None
+        self.preparing = 0  # tasks handed to the pool, not yet handled
+        self.continuing: deque[_Open] = deque()  # open episodes whose next stage (or retry) is to be prepared
+        self.sendable: deque[tuple[_Open, int, Item]] = deque()  # prepared requests waiting for an engine slot
+        self.waiting: dict[str, list[tuple[_Open, int]]] = {}  # key of a request at the engine -> who waits for it
+        self.failure: BaseException | None = None  # the engine's: stop sending, drain, raise
+        self.done = 0  # episodes with nothing more to do in this run
 
-    @property
-    def backend(self) -> Backend:
-        if self._backend is None:  # started only when a stage has work, so resumes that are done cost nothing
-            t0 = time.perf_counter()
-            self._backend = create_backend(self.backend_name, self.card, self.config.backend.options)
-            self._load_seconds = time.perf_counter() - t0
-        return self._backend
+    # ---- the loop --------------------------------------------------------------------------
 
-    def close(self) -> None:
-        if self._backend is not None:
-            self._backend.close()
-        if self._cache is not None:
-            self._cache.close()
+    def run(self) -> StagesReport:
+        started, loaded = time.perf_counter(), self.engine.load_seconds
+        todo = self._new_episodes()
+        columns = (TextColumn("[bold]relabel"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[state]}"), TimeElapsedColumn())
+        try:
+            with Progress(*columns, console=self.console, transient=False) as progress:
+                bar = progress.add_task("relabel", total=len(self.episodes), state="")
+                while True:
+                    self._admit(todo)
+                    self._send()
+                    if not self._busy():
+                        break
+                    self._handle(self._next_event())
+                    while True:  # everything else that completed meanwhile
+                        try:
+                            self._handle(self.events.get_nowait())
+                        except queue.Empty:
+                            break
+                    progress.update(bar, completed=self.done, state=self._state())
+                progress.update(bar, completed=self.done, state=self._state())
+        finally:
+            if self.pool is not None:
+                self.pool.shutdown(wait=True, cancel_futures=True)
+        if self.failure is not None:
+            raise self.failure
+        self.report.load_seconds = self.engine.load_seconds - loaded
+        self.report.seconds = max(time.perf_counter() - started - self.report.load_seconds, 0.0)
+        return self.report
 
-    def run(self, stages: Sequence[Stage] = STAGES, export: bool = True, retry_failed: bool = False, lock: bool = True) -> RunSummary:
-        """Run the stages, holding the output folder's lock (a second run on it is refused);
-        `lock=False` when the caller holds it already (the Ray executor's merge pass)."""
-        if not lock:
-            return self._run(stages, export, retry_failed)
-        with output_lock(self.out):
-            return self._run(stages, export, retry_failed)
+    def _busy(self) -> bool:
+        """Whether anything is left to wait for (after a failure: only what is under way)."""
+        return bool(self.preparing or self.waiting or (self.failure is None and (self.sendable or self.continuing)))
 
-    def _run(self, stages: Sequence[Stage], export: bool, retry_failed: bool) -> RunSummary:
-        episodes = load_episodes(self.config)
-        camera = self.config.camera or episodes[0].cameras[0] if episodes else ""
-        ctx = StageContext(self.config, self.card, camera, effective_sampling(self.card, self.config))
-        records = read_labels(self.labels_path)
-        for ep in episodes:
-            rec = records.get(ep.index)
-            if rec is None or (retry_failed and rec.status == "failed"):
-                records[ep.index] = EpisodeLabels(episode_index=ep.index, instruction=ep.instruction, fps=ep.fps, length=ep.length)
-        self.out.mkdir(parents=True, exist_ok=True)
-        if self._cache is None:
-            self._cache = RequestCache(self.out / CACHE_FILE)
-        # The backend starts only if some request has no stored answer.
-        answerer = CachedBackend(lambda: self.backend, self._cache, self.card)
-        hits, misses = self._cache.hits, self._cache.misses
-        summary = RunSummary()
-        worked = sum(records[ep.index].status == "pending" and not all(records[ep.index].finished(s) for s in stages) for ep in episodes)
-        for name in stages:
-            stage = STAGE_CLASSES[name](ctx)
-            t0, loaded_before = time.perf_counter(), self._load_seconds
-            summary.vlm_seconds[name] = self._run_stage(stage, episodes, records, answerer)
-            summary.stage_seconds[name] = time.perf_counter() - t0 - (self._load_seconds - loaded_before)
-        if self.elsewhere is None:
-            mine = Throughput("local", worked, sum(summary.stage_seconds.values()), answerer.sent_tokens, sum(summary.vlm_seconds.values()))
-            summary.workers, summary.total, summary.backend_load_seconds = [mine], replace(mine, worker="total"), self._load_seconds
-            summary.cache_hits, summary.cache_misses = self._cache.hits - hits, self._cache.misses - misses
-        else:
-            e = self.elsewhere
-            summary.workers, summary.total, summary.backend_load_seconds = e.workers, e.total, e.load_seconds
-            summary.cache_hits, summary.cache_misses = e.cache_hits, e.cache_misses
-        for rec in records.values():
-            if rec.status == "pending" and all(rec.finished(s) for s in STAGES):
-                rec.status = "done"
-        write_labels(self.labels_path, records)
-        if export:
-            summary.exports = export_datasets(self.config, [records[ep.index] for ep in episodes])
-        self._summarise(summary, [records[ep.index] for ep in episodes])
-        dump_json(self.out / "summary.json", summary.to_dict())
-        return summary
-
-    def _run_stage(self, stage: StageRunner, episodes: list[Episode], records: dict[int, EpisodeLabels], answerer: Backend) -> float:
-        todo = [
-            ep
-            for ep in episodes
-            if records[ep.index].status == "pending" and not records[ep.index].finished(stage.name) and stage.ready(records[ep.index])
-        ]
-        vlm_seconds = 0.0
-        columns = (TextColumn(f"[bold]{stage.name:<9}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
-        with Progress(*columns, console=self.console, transient=False) as progress:
-            bar = progress.add_task(stage.name, total=len(todo))
-            for batch in _chunks(todo, self.config.batch_size):
-                planned: list[tuple[Episode, list[Request]]] = []
-                for ep in batch:
-                    try:
-                        planned.append((ep, stage.requests(ep, records[ep.index])))
-                    except (EpisodeError, OSError) as e:
-                        records[ep.index].fail(stage.name, str(e))
-                rejected, seconds = self._answer(stage, planned, records, answerer)
-                if rejected:  # asked once more, sampled with another seed; a second rejection fails the episode
-                    for ep, _, why in rejected:
-                        records[ep.index].retried[stage.name] = why
-                    again, more = self._answer(stage, [(ep, [self._retry(r) for r in reqs]) for ep, reqs, _ in rejected], records, answerer)
-                    seconds += more
-                    for ep, reqs, why in again:
-                        records[ep.index].fail(stage.name, f"{why} (rejected again when asked once more with seed {reqs[0].sampling.seed})")
-                vlm_seconds += seconds
-                write_labels(self.labels_path, records)
-                progress.advance(bar, len(batch))
-        return vlm_seconds
-
-    def _answer(
-        self, stage: StageRunner, planned: list[tuple[Episode, list[Request]]], records: dict[int, EpisodeLabels], answerer: Backend
-    ) -> tuple[list[tuple[Episode, list[Request], str]], float]:
-        """Send the planned requests as one batch and store each episode's labels; returns the
-        episodes whose answers a rule rejected (with their requests and why), and the VLM seconds."""
-        answers = answerer.generate([r for _, reqs in planned for r in reqs]) if planned else []
-        rejected = []
-        position = 0
-        for ep, reqs in planned:
-            rec, mine = records[ep.index], answers[position : position + len(reqs)]
-            position += len(reqs)
-            refused = next((a for a in mine if a.error), None)
-            if refused:
-                rec.fail(stage.name, f"{ep.source}: episode {ep.index}: request {refused.request_id}: {refused.error}")
-                continue
+    def _next_event(self) -> tuple[str, object, Future]:
+        while True:
             try:
-                stage.apply(ep, rec, mine)
-            except AnswerRejected as e:
-                rejected.append((ep, reqs, str(e)))
+                return self.events.get(timeout=0.5)  # a timeout keeps Ctrl-C responsive
+            except queue.Empty:
                 continue
-            except (StageError, EpisodeError) as e:
-                rec.fail(stage.name, str(e))
-                continue
-            rec.usage[stage.name] = Usage(
-                requests=len(reqs),
-                prompt_tokens=sum(a.prompt_tokens for a in mine),
-                cached_tokens=sum(a.cached_tokens for a in mine),
-                completion_tokens=sum(a.completion_tokens for a in mine),
-            )
-            rec.provenance[stage.name] = self._provenance(stage, reqs[0].sampling)
-        return rejected, sum(a.seconds for a in answers)
 
-    def _retry(self, request: Request) -> Request:
-        """The request asked once more: seed + 1, sampled at least at the retry temperature."""
-        sampling = request.sampling.model_copy(
-            update={"seed": request.sampling.seed + 1, "temperature": max(request.sampling.temperature, self.config.retry.temperature)}
+    def _state(self) -> str:
+        counts = self.report.stages.values()
+        return (f"{len(self.waiting)} at the engine, {sum(c.hits for c in counts)} from cache, "
+                f"{sum(c.sent for c in counts)} sent")
+
+    def _new_episodes(self) -> Iterator[_Open]:
+        """The run's episodes that have work, opened in order; the others are counted done."""
+        for episode in self.episodes:
+            record = self.store.get(episode.index)
+            fresh = record is None or (self.retry_failed and record.status == "failed")
+            if fresh:
+                record = EpisodeLabels(episode_index=episode.index, instruction=episode.instruction, fps=episode.fps, length=episode.length)
+            assert record is not None
+            stage = self._next_stage(record, 0)
+            if stage is None:
+                if fresh:
+                    self.store.append(record)  # in the labels, even with no stage to run yet
+                self.done += 1
+                continue
+            self.report.episodes += 1
+            yield _Open(episode, record, stage)
+
+    def _next_stage(self, record: EpisodeLabels, first: int) -> int | None:
+        """The position of the first requested stage from `first` on that the episode still needs and can run."""
+        for i in range(first, len(self.stages)):
+            name = self.stages[i]
+            if record.status == "pending" and not record.finished(name) and self.runners[name].ready(record):
+                return i
+        return None
+
+    def _admit(self, todo: Iterator[_Open]) -> None:
+        """Hand the pool tasks while it and the queue of prepared requests have room: episodes in
+        progress first, then new ones."""
+        limit = 2 * max(self.workers, 1)  # tasks queued at the pool: every worker has the next one
+        while self.failure is None and self.preparing < limit and len(self.sendable) + self.preparing < self.config.in_flight:
+            if self.continuing:
+                ep = self.continuing.popleft()
+            else:
+                ep = next(todo, None)
+                if ep is None:
+                    return
+            if self.pool is None:
+                self.pool = _preparation_pool(self.workers, self.setup)
+            task = Task(ep.episode.index, self.stages[ep.stage], ep.record, ep.retry)
+            future = self.pool.submit(prepare, task)
+            self.preparing += 1
+            future.add_done_callback(lambda f, ep=ep: self.events.put(("prepared", ep, f)))
+
+    def _send(self) -> None:
+        while self.failure is None and self.sendable and len(self.waiting) < self.config.in_flight:
+            ep, position, item = self.sendable.popleft()
+            if item.key in self.waiting:  # the same request (another episode's) is at the engine: one answer for both
+                self.waiting[item.key].append((ep, position))
+                continue
+            stored = self.cache.get(item.key, item.request_id)  # answered since it was prepared, for another episode
+            if stored is not None:
+                self._hit(ep, position, stored)
+                continue
+            stage = self.stages[ep.stage]
+            request = replace(item.request, prefix=self.runners[stage].prefix)  # type: ignore[arg-type]
+            try:
+                backend = self.engine.backend  # started here, at the first request that needs it
+                future = backend.submit(request)
+            except BackendError as e:  # it cannot start, or stopped: as if this request had failed
+                self._stop(e)
+                return
+            self.report.slots = min(self.config.in_flight, backend.capacity or self.config.in_flight)
+            if self.report.busy_from is None:
+                self.report.busy_from = time.time()
+            self.waiting[item.key] = [(ep, position)]
+            self.cache.count(hit=False)
+            counts = self.report.stages[stage]
+            counts.requests, counts.sent = counts.requests + 1, counts.sent + 1
+            future.add_done_callback(lambda f, key=item.key: self.events.put(("answered", key, f)))
+
+    # ---- events ----------------------------------------------------------------------------
+
+    def _handle(self, event: tuple[str, object, Future]) -> None:
+        kind, ref, future = event
+        if kind == "prepared":
+            self.preparing -= 1
+            if future.cancelled():
+                return
+            self._prepared(ref, future.result())  # type: ignore[arg-type]  # a bug in preparation raises here
+        else:
+            self._answered(ref, future)  # type: ignore[arg-type]
+
+    def _prepared(self, ep: _Open, prepared: Prepared) -> None:
+        if prepared.error is not None:
+            self._fail(ep, prepared.error)
+            return
+        ep.prepared, ep.answers = prepared, {}
+        if not prepared.items:
+            self._apply(ep)
+        for position, item in enumerate(prepared.items):
+            if item.answer is not None:
+                self._hit(ep, position, item.answer)
+            elif self.failure is None:
+                self.sendable.append((ep, position, item))
+
+    def _hit(self, ep: _Open, position: int, answer: Answer) -> None:
+        """An answer from the request cache."""
+        self.cache.count(hit=True)
+        counts = self.report.stages[self.stages[ep.stage]]
+        counts.requests, counts.hits = counts.requests + 1, counts.hits + 1
+        self._take(ep, position, answer)
+
+    def _take(self, ep: _Open, position: int, answer: Answer) -> None:
+        """One answer of the episode's stage; the last one applies the stage."""
+        ep.answers[position] = answer
+        if len(ep.answers) == len(ep.prepared.items):  # type: ignore[union-attr]
+            self._apply(ep)
+
+    def _answered(self, key: str, future: Future) -> None:
+        waiters = self.waiting.pop(key, None)
+        if waiters is None or future.cancelled():  # None: given up after a failure
+            return
+        error = future.exception()
+        if error is not None:
+            if self.failure is None:
+                self._stop(error)
+            return
+        answer: Answer = future.result()
+        self.report.busy_to = time.time()
+        self.cache.put(key, answer)  # a refusal is not stored: asked again next time
+        self.report.tokens += answer.prompt_tokens + answer.completion_tokens
+        for ep, position in waiters:
+            self.report.stages[self.stages[ep.stage]].engine_seconds += answer.seconds / len(waiters)
+            own_id = ep.prepared.items[position].request_id  # type: ignore[union-attr]
+            self._take(ep, position, answer if answer.request_id == own_id else replace(answer, request_id=own_id))
+
+    def _stop(self, error: BaseException) -> None:
+        """The engine stopped answering: nothing more is sent; what is at the engine is awaited
+        (its answers are stored and applied), then `run` raises the error."""
+        self.failure = error
+        self.sendable.clear()
+        self.continuing.clear()
+        if not isinstance(error, BackendError):  # a bug, not the engine: do not wait for the rest
+            self.waiting.clear()
+
+    # ---- applying a stage's answers --------------------------------------------------------
+
+    def _apply(self, ep: _Open) -> None:
+        assert ep.prepared is not None
+        name = self.stages[ep.stage]
+        stage, record, episode = self.runners[name], ep.record, ep.episode
+        answers = [ep.answers[i] for i in range(len(ep.prepared.items))]
+        refused = next((a for a in answers if a.error), None)
+        if refused is not None:
+            self._fail(ep, f"{episode.source}: episode {episode.index}: request {refused.request_id}: {refused.error}")
+            return
+        try:
+            stage.apply(episode, record, answers)
+        except AnswerRejected as e:
+            if not ep.retry:  # asked once more, sampled with another seed; a second rejection fails the episode
+                record.retried[name] = str(e)
+                ep.retry, ep.rejected = True, str(e)
+                self.continuing.append(ep)
+                return
+            self._fail(ep, f"{e} (rejected again when asked once more with seed {ep.prepared.sampling.seed})")
+            return
+        except (StageError, EpisodeError) as e:
+            self._fail(ep, str(e))
+            return
+        record.usage[name] = Usage(
+            requests=len(answers),
+            prompt_tokens=sum(a.prompt_tokens for a in answers),
+            cached_tokens=sum(a.cached_tokens for a in answers),
+            completion_tokens=sum(a.completion_tokens for a in answers),
         )
-        return replace(request, id=f"{request.id}/retry", sampling=sampling)
+        record.provenance[name] = self._provenance(stage, ep.prepared.sampling)
+        if all(record.finished(s) for s in STAGES):
+            record.status = "done"
+        self.store.append(record)
+        following = self._next_stage(record, ep.stage + 1)
+        if following is None or self.failure is not None:
+            self.done += 1
+            return
+        ep.stage, ep.retry, ep.rejected, ep.prepared, ep.answers = following, False, "", None, {}
+        self.continuing.append(ep)
+
+    def _fail(self, ep: _Open, error: str) -> None:
+        ep.record.fail(self.stages[ep.stage], error)
+        self.store.append(ep.record)
+        self.done += 1
 
     def _provenance(self, stage: StageRunner, sampling: SamplingSettings) -> Provenance:
+        card = self.spec.card
         return Provenance(
-            card=self.card.name,
-            weights=self.card.weights_path(),
-            adapter=None if self.card.adapter is None else str(self.card.adapter_path()),
-            backend=self.backend_name,
+            card=card.name,
+            weights=card.weights_path(),
+            adapter=None if card.adapter is None else str(card.adapter_path()),
+            backend=self.spec.backend,
             prompt_sha256=stage.prompt_sha256,
             sampling=sampling,
             tread_version=__version__,
         )
-
-    def _summarise(self, summary: RunSummary, records: list[EpisodeLabels]) -> None:
-        summary.episodes = len(records)
-        for rec in records:
-            summary.done += rec.status == "done"
-            if rec.status == "failed":
-                summary.failed += 1
-                summary.failures.append((rec.episode_index, rec.failed_stage or "", rec.error or ""))
-            summary.segments += len(rec.segments or []) if rec.status == "done" else 0
-            summary.repairs.update(r.rule for r in rec.repairs)
-            summary.retried.update(rec.retried.keys())
-        for name in STAGES:
-            used = [r.usage[name] for r in records if name in r.usage]
-            summary.tokens[name] = (
-                sum(u.prompt_tokens for u in used),
-                sum(u.cached_tokens for u in used),
-                sum(u.completion_tokens for u in used),
-            )
-        self.console.print(summary_table(summary))
-        for ep, stage, err in summary.failures:
-            self.console.print(f"[red]failed[/red] episode {ep} ({stage}): {err}")
-
-
-def summary_table(summary: RunSummary) -> Table:
-    table = Table(title="tread relabel", show_header=False)
-    table.add_row("episodes", f"{summary.episodes} ({summary.done} done, {summary.failed} failed)")
-    table.add_row("segments", str(summary.segments))
-    table.add_row("repairs", ", ".join(f"{k} {v}" for k, v in sorted(summary.repairs.items())) or "none")
-    table.add_row("asked again", ", ".join(f"{k} {v}" for k, v in sorted(summary.retried.items())) or "none")
-    table.add_row("backend start", f"{summary.backend_load_seconds:.1f} s")
-    table.add_row("request cache", f"{summary.cache_hits} answered from cache, {summary.cache_misses} sent")
-    for name, secs in summary.stage_seconds.items():
-        p, h, c = summary.tokens.get(name, (0, 0, 0))
-        cached = f" ({h} cached)" if h else ""
-        table.add_row(name, f"{secs:.1f} s (VLM {summary.vlm_seconds.get(name, 0):.1f} s), tokens {p} in{cached} / {c} out")
-    for w in [*summary.workers, summary.total] if summary.total.episodes else []:
-        rates = w.to_dict()
-        table.add_row(f"throughput {w.worker}", f"{w.episodes} episodes in {w.seconds:.1f} s: {rates['episodes_per_s']:.2f} episodes/s, "
-                      f"{rates['tokens_per_s']:.0f} tokens/s, engine busy {w.utilisation:.0%}")
-    for x in summary.exports:
-        table.add_row(x.name, f"{x.path}: {x.episodes} episodes, {x.frames} frames, {x.size_ratio:.1%} of source size")
-    return table
-

@@ -17,16 +17,18 @@ import functools
 import itertools
 import json
 import math
-from collections.abc import Callable, Sequence
+import os
+import uuid
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TypeVar
+from typing import TextIO, TypeVar
 
 import numpy as np
 from PIL import Image, ImageDraw
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from tread_local.formats.lerobot_v3 import NewEpisode, write_dataset
+from tread_local.formats.lerobot_v3 import NewEpisode, first_and_all, write_dataset
 
 AGENT_CAMERA = "observation.images.image"
 WRIST_CAMERA = "observation.images.wrist_image"
@@ -839,45 +841,63 @@ def make_episode(
     return SampleEpisode(task, scene, traj, frames)
 
 
+def iter_sample_episodes(
+    *, episodes: int, seed: int, fps: int, cameras: Sequence[str] = (AGENT_CAMERA, WRIST_CAMERA)
+) -> Iterator[SampleEpisode]:
+    """Episode i does task i mod len(TASKS), from its own rng stream (so the first n match for any count);
+    each is rendered when asked for, so a writer can release one before the next is made."""
+    names = list(TASKS)
+    for i in range(episodes):
+        yield make_episode(names[i % len(names)], np.random.default_rng([seed, i]), fps=fps, cameras=cameras)
+
+
 def sample_episodes(
     *, episodes: int, seed: int, fps: int, cameras: Sequence[str] = (AGENT_CAMERA, WRIST_CAMERA)
 ) -> list[SampleEpisode]:
-    """Episode i does task i mod len(TASKS), from its own rng stream (so the first n match for any count)."""
-    names = list(TASKS)
-    return [
-        make_episode(names[i % len(names)], np.random.default_rng([seed, i]), fps=fps, cameras=cameras)
-        for i in range(episodes)
-    ]
+    """The episodes of iter_sample_episodes as a list (all frames in memory at once: for a few episodes)."""
+    return list(iter_sample_episodes(episodes=episodes, seed=seed, fps=fps, cameras=cameras))
 
 
-def write_sample_dataset(root: Path, episodes: Sequence[SampleEpisode]) -> Path:
-    """Write episodes as a LeRobot v3.0 dataset at root plus root/ground_truth.jsonl; returns root."""
+def write_sample_dataset(root: Path, episodes: Iterable[SampleEpisode]) -> Path:
+    """Write episodes as a LeRobot v3.0 dataset at root plus root/ground_truth.jsonl; returns root.
+
+    Episodes are written one at a time as `episodes` yields them (a generator's are released once
+    written), their ground-truth lines to a file beside root that moves into it at the end.
+    """
     root = Path(root)
-    rates = {e.trajectory.fps for e in episodes}
-    if len(rates) != 1:
-        raise ValueError(f"{root}: episodes must share one fps to be written together, got {sorted(rates)}")
-    (fps,) = rates
-    write_dataset(
-        root,
-        fps=fps,
-        robot_type=ROBOT_TYPE,
-        episodes=(
-            NewEpisode(
-                task=e.instruction,
-                frames=e.frames,
-                arrays={"observation.state": e.trajectory.state, "action": e.trajectory.action},
+    first, stream = first_and_all(episodes)
+    if first is None:
+        raise ValueError(f"{root}: no episodes to write")
+    fps = first.trajectory.fps
+    del first  # `stream` yields it again and then lets it go
+    root.parent.mkdir(parents=True, exist_ok=True)
+    truth_file = root.parent / f".{root.name}.{GROUND_TRUTH_FILE}.tmp-{uuid.uuid4().hex[:12]}"
+
+    def new_episodes(lines: TextIO) -> Iterator[NewEpisode]:
+        for i, episode in enumerate(stream):
+            if episode.trajectory.fps != fps:
+                raise ValueError(
+                    f"{root}: episode {i}: field 'fps': {episode.trajectory.fps}, but episode 0 has {fps}; "
+                    "episodes must share one fps to be written together"
+                )
+            truth = GroundTruthEpisode(episode_index=i, instruction=episode.instruction, segments=episode.trajectory.segments)
+            lines.write(truth.model_dump_json() + "\n")
+            yield NewEpisode(
+                task=episode.instruction,
+                frames=episode.frames,
+                arrays={"observation.state": episode.trajectory.state, "action": episode.trajectory.action},
             )
-            for e in episodes
-        ),
-    )
-    truths = [
-        GroundTruthEpisode(episode_index=i, instruction=e.instruction, segments=e.trajectory.segments)
-        for i, e in enumerate(episodes)
-    ]
-    (root / GROUND_TRUTH_FILE).write_text("".join(gt.model_dump_json() + "\n" for gt in truths))
+
+    try:
+        with truth_file.open("w") as lines:
+            write_dataset(root, fps=fps, robot_type=ROBOT_TYPE, episodes=new_episodes(lines))
+        os.replace(truth_file, root / GROUND_TRUTH_FILE)
+    finally:
+        truth_file.unlink(missing_ok=True)
     return root
 
 
 def generate_sample_dataset(root: Path, *, episodes: int = 8, seed: int = 0, fps: int = 10) -> Path:
-    """The default sample dataset: both cameras, tasks in turn, deterministic for a seed; returns root."""
-    return write_sample_dataset(root, sample_episodes(episodes=episodes, seed=seed, fps=fps))
+    """The default sample dataset: both cameras, tasks in turn, deterministic for a seed; returns root.
+    Episodes are rendered and written one at a time: memory does not grow with `episodes`."""
+    return write_sample_dataset(root, iter_sample_episodes(episodes=episodes, seed=seed, fps=fps))

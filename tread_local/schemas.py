@@ -9,7 +9,10 @@ allowed values (lm-format-enforcer ignores minimum/maximum, and an unbounded num
 from __future__ import annotations
 
 import functools
+import hashlib
+import itertools
 import json
+from collections.abc import Iterator, Sequence
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, create_model
@@ -47,7 +50,9 @@ def time_grid(duration_s: float, resolution_s: float) -> list[float]:
     return grid
 
 
-@functools.lru_cache(maxsize=4096)  # the segment stage asks for the same model when it sends and when it validates
+# The segment stage asks for the same model when it sends (in a preparation worker) and when it
+# validates (in the runner); a model class costs ~100 KB, so only the last few are kept per process.
+@functools.lru_cache(maxsize=32)
 def segmentation_model(plan: tuple[str, ...], duration_s: float, resolution_s: float) -> type[_Answer]:
     """Stage 2 (segment): start/end seconds for each sub-task of `plan`, in plan order.
 
@@ -101,3 +106,50 @@ class Caption(_Answer):
     """A captioning request's answer: one caption of an image or a video clip."""
 
     caption: Annotated[str, Field(pattern=CAPTION_PATTERN)]
+
+
+def simplest_answer(schema: dict[str, Any], texts: Sequence[str] = ()) -> str:
+    """A JSON answer that `schema` (objects, arrays, strings, enums, consts, local $refs) allows,
+    made without a model: the dry run's answers, and tests' fake servers'. Strings are distinct
+    within the answer, salted with a digest of `texts` (the request's text) when given; arrays take
+    min(3, maxItems) items (at least minItems); the enum fields (stage 2's times) take evenly spaced
+    values from the first allowed to the last, consecutive pairs sharing one, so sub-tasks tile."""
+    salt = "answer " + hashlib.sha256(json.dumps(list(texts)).encode()).hexdigest()[:8] if texts else "the answer"
+    filled = _fill(schema, schema, itertools.count(), itertools.count(), _count_enums(schema, schema), salt)
+    return json.dumps(filled, separators=(",", ":"))
+
+
+def _resolve(node: dict[str, Any], root: dict[str, Any]) -> dict[str, Any]:
+    return root["$defs"][node["$ref"].rsplit("/", 1)[1]] if "$ref" in node else node
+
+
+def _items(node: dict[str, Any]) -> int:
+    return max(node.get("minItems", 1), min(3, node.get("maxItems", 3)))
+
+
+def _count_enums(node: dict[str, Any], root: dict[str, Any]) -> int:
+    node = _resolve(node, root)
+    if "enum" in node:
+        return 1
+    if node.get("type") == "object":
+        return sum(_count_enums(sub, root) for sub in node["properties"].values())
+    if node.get("type") == "array":
+        return _items(node) * _count_enums(node["items"], root)
+    return 0
+
+
+def _fill(node: dict[str, Any], root: dict[str, Any], names: Iterator[int], enums: Iterator[int], total: int, salt: str) -> object:
+    node = _resolve(node, root)
+    if "const" in node:
+        return node["const"]
+    if "enum" in node:
+        k, values = next(enums), node["enum"]
+        share = ((k + 1) // 2) / max(total // 2, 1)  # 0, 1/n, 1/n, 2/n, 2/n, ... 1
+        return values[min(round(share * (len(values) - 1)), len(values) - 1)]
+    if node.get("type") == "object":
+        return {key: _fill(sub, root, names, enums, total, salt) for key, sub in node["properties"].items()}
+    if node.get("type") == "array":
+        return [_fill(node["items"], root, names, enums, total, salt) for _ in range(_items(node))]
+    if node.get("type") == "string":
+        return f"variant {next(names)} of {salt}"
+    raise ValueError(f"no simple answer for schema {node}")

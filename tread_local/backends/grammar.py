@@ -34,8 +34,15 @@ from typing import Any
 import numpy as np
 import torch
 from interegular.fsm import FSM, anything_else
-from lmformatenforcer import CharacterLevelParser, CharacterLevelParserConfig, JsonSchemaParser, TokenEnforcer
-from lmformatenforcer import TokenEnforcerTokenizerData, UnionParser, jsonschemaparser
+from lmformatenforcer import (
+    CharacterLevelParser,
+    CharacterLevelParserConfig,
+    JsonSchemaParser,
+    TokenEnforcer,
+    TokenEnforcerTokenizerData,
+    UnionParser,
+    jsonschemaparser,
+)
 from lmformatenforcer.consts import WHITESPACE_CHARACTERS
 from lmformatenforcer.exceptions import LMFormatEnforcerException
 from lmformatenforcer.external.jsonschemaobject import JsonSchemaObject

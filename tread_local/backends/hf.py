@@ -8,15 +8,30 @@ whatever the card's `structured_outputs` says (that section is for the vLLM engi
 from __future__ import annotations
 
 import logging
+import queue
+import threading
 import time
-from collections.abc import Iterator
+from collections import deque
+from collections.abc import Sequence
+from concurrent.futures import Future
 from typing import Any
 
 import torch
-from transformers import AutoProcessor, GenerationConfig, Qwen2_5_VLForConditionalGeneration
+from transformers import (
+    AutoProcessor,
+    GenerationConfig,
+    Qwen2_5_VLForConditionalGeneration,
+)
 
-from tread_local.backends.base import Answer, AnswerCallback, Backend, BackendError, Request
+from tread_local.backends.base import (
+    Answer,
+    Backend,
+    BackendError,
+    Request,
+    take_queued,
+)
 from tread_local.backends.grammar import AllowedTokens, GrammarError, JsonGrammar
+from tread_local.backends.options import TransformersOptions
 from tread_local.backends.qwen_inputs import conversation, model_inputs, prompt_text
 from tread_local.cards import CardError, ModelCard, weights_error
 
@@ -24,22 +39,19 @@ log = logging.getLogger(__name__)
 
 
 class TransformersBackend(Backend):
-    """Qwen2.5-VL through `transformers`; requests run `batch_size` at a time."""
+    """Qwen2.5-VL through `transformers`, in one thread of this process: the requests submitted are
+    generated in order, up to `batch_size` of the same sampling settings together."""
 
     name = "transformers"
+    capacity = 1  # one model: a batch's time is shared out among its requests
 
-    def __init__(self, card: ModelCard, device: str = "cpu", batch_size: int = 1, threads: int | None = None) -> None:
-        """`threads`: CPU threads for torch in this whole process (default: torch's, one per core).
-        On a shared or busy CPU, 1 can be several times faster than contending for every core."""
-        if batch_size < 1:
-            raise ValueError(f"batch_size must be at least 1, got {batch_size}")
-        if threads is not None:
-            if threads < 1:
-                raise ValueError(f"threads must be at least 1, got {threads}")
-            torch.set_num_threads(threads)
+    def __init__(self, card: ModelCard, options: TransformersOptions | None = None) -> None:
+        options = options or TransformersOptions()
+        if options.threads is not None:
+            torch.set_num_threads(options.threads)
         self.card = card
-        self.device = device
-        self.batch_size = batch_size
+        self.device = options.device
+        self.batch_size = options.batch_size
         weights = card.weights_path()
         try:
             self._processor = AutoProcessor.from_pretrained(weights, revision=card.revision, local_files_only=True)
@@ -58,17 +70,52 @@ class TransformersBackend(Backend):
         # requests' own settings wherever a field is left unset.
         self._end_id = self._tokenizer.eos_token_id
         model.generation_config = GenerationConfig(eos_token_id=self._end_id, pad_token_id=self._tokenizer.pad_token_id)
-        self._model = model.to(device).eval()
+        self._model = model.to(self.device).eval()
         self._grammar = JsonGrammar(self._tokenizer, end_token_id=self._end_id)
+        self._queue: queue.SimpleQueue[list[tuple[Request, Future[Answer]]] | None] = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._serve, name="transformers-engine", daemon=True)
+        self._thread.start()
 
-    def generate(self, requests: list[Request], *, on_answer: AnswerCallback | None = None) -> list[Answer]:
-        answers: list[Answer] = []
-        for batch in _batches(requests, self.batch_size):
-            for answer in self._generate_batch(batch):  # reported after each micro-batch
-                if on_answer is not None:
-                    on_answer(len(answers), answer)
-                answers.append(answer)
-        return answers
+    def submit(self, request: Request) -> Future[Answer]:
+        return self.submit_all([request])[0]
+
+    def submit_all(self, requests: Sequence[Request]) -> list[Future[Answer]]:
+        """Queued together: batches form from them as if they had come at once."""
+        items = [(request, Future()) for request in requests]
+        self._queue.put(items)
+        return [future for _, future in items]
+
+    def _serve(self) -> None:
+        """The engine thread: everything queued so far, generated in order in batches of up to
+        `batch_size` consecutive requests of the same sampling settings; None stops it."""
+        pending: deque[tuple[Request, Future[Answer]]] = deque()
+        while True:
+            items = take_queued(self._queue, wait=not pending)
+            if None in items:  # close(): what is queued is given up
+                for _, future in pending:
+                    future.cancel()
+                return
+            for item in items:
+                pending.extend(item)  # type: ignore[arg-type]
+            batch = [pending.popleft()]
+            while pending and len(batch) < self.batch_size and pending[0][0].sampling == batch[0][0].sampling:
+                batch.append(pending.popleft())
+            batch = [(r, f) for r, f in batch if f.set_running_or_notify_cancel()]  # cancelled: never generated
+            if not batch:
+                continue
+            try:
+                answers = self._generate_batch([r for r, _ in batch])
+            except Exception as e:  # noqa: BLE001 - handed to the requests' futures
+                for _, f in batch:
+                    f.set_exception(e)
+                continue
+            for (_, f), answer in zip(batch, answers, strict=True):
+                f.set_result(answer)
+
+    def close(self) -> None:
+        """Stops the engine thread after the batch it is generating; queued requests are cancelled."""
+        self._queue.put(None)
+        self._thread.join()
 
     def _generate_batch(self, batch: list[Request]) -> list[Answer]:
         started = time.perf_counter()
@@ -87,7 +134,7 @@ class TransformersBackend(Backend):
                 for i, r in enumerate(batch)
             ]
         constraints = [self._constraint(request) for request in batch]
-        sampling = batch[0].sampling  # a batch shares its settings (see _batches)
+        sampling = batch[0].sampling  # a batch shares its settings (see _serve)
         max_new_tokens = min(sampling.max_tokens, self.card.max_model_len - max(prompt_tokens))
         if sampling.temperature > 0:
             # top_k=0: no top-k cut (transformers' default is 50; vLLM's, none)
@@ -147,18 +194,6 @@ def with_adapter(model: Any, card: ModelCard) -> Any:
         return PeftModel.from_pretrained(model, str(path), is_trainable=False).merge_and_unload()
     except (OSError, ValueError, RuntimeError, KeyError) as e:
         raise BackendError(f"card {card.name!r}: cannot apply the adapter in {path} to {card.weights_path()} ({type(e).__name__}: {e})") from e
-
-
-def _batches(requests: list[Request], size: int) -> Iterator[list[Request]]:
-    """Consecutive runs of requests with the same sampling settings, at most `size` long."""
-    batch: list[Request] = []
-    for request in requests:
-        if batch and (len(batch) == size or request.sampling != batch[0].sampling):
-            yield batch
-            batch = []
-        batch.append(request)
-    if batch:
-        yield batch
 
 
 def _context_error(card: ModelCard, prompt_tokens: int) -> str:

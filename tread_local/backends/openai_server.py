@@ -1,9 +1,12 @@
-"""An OpenAI-compatible server (vLLM's first; `tread serve` starts one): requests go out
-concurrently, at most `concurrency` in flight, and the server batches them.
+"""An OpenAI-compatible server (vLLM's first; `tread serve` starts one): every submitted request
+goes out on one of `concurrency` connections as soon as one is free, whatever episode or stage it
+belongs to, and the server batches what it holds.
 
 Answers are constrained with `response_format` json_schema (the request's own schema). Images
 travel as PNG data URLs and videos as lossless H.264 (libx264rgb, rate = the clip's fps) data
-URLs, so the server decodes exactly the pixels and the time axis the other engines see. Pixel
+URLs, so the server decodes exactly the pixels and the time axis the other engines see. The
+episode's own images and clips are encoded where the request is prepared (`encode`, in the
+runner's worker processes); a stage's fixed prefix (the few-shot clips) once per backend. Pixel
 budgets and frame sampling are the server's settings (vLLM refuses per-request ones unless
 started with --trust-request-mm-kwargs): `tread serve` sets the card's budgets and tells vLLM to
 keep every frame sent; a server started otherwise uses its own.
@@ -14,8 +17,7 @@ then waits for the server: it is sent again with exponential backoff (1 s doubli
 the server answers (a restarted server, the same URL) or `server_wait_s` have passed since its
 failure began; then BackendStopped ends the run (finished episodes are kept, a rerun resumes). A
 request the server refuses (400, e.g. longer than the context) fails its episode alone; any other
-4xx is a BackendError at once. Every answer is handed to `on_answer` as it arrives, in the calling
-thread, so a caller can store it before the rest of the batch is done.
+4xx is a BackendError at once. `close()` makes requests waiting for the server give up.
 """
 
 from __future__ import annotations
@@ -25,32 +27,36 @@ import io
 import logging
 import threading
 import time
-from collections.abc import Iterator
-from concurrent.futures import Future, ThreadPoolExecutor, as_completed
+from collections.abc import Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import replace
 from fractions import Fraction
 from typing import Any
 
 import av
 import numpy as np
 import openai
+from openai.types.chat import ChatCompletion
 from PIL import Image as PILImage
 
 from tread_local.backends.base import (
     Answer,
-    AnswerCallback,
     Backend,
     BackendError,
     BackendStopped,
+    DataURL,
+    Image,
+    Message,
+    Part,
     Request,
     Video,
 )
-from tread_local.backends.qwen_inputs import conversation
+from tread_local.backends.options import OpenAIOptions
+from tread_local.backends.qwen_inputs import check_image, check_video
 from tread_local.backends.vllm_engine import lora_name
 from tread_local.cards import ModelCard
 
 log = logging.getLogger(__name__)
-
-DEFAULT_URL = "http://127.0.0.1:8000/v1"
 
 
 class OpenAIServerBackend(Backend):
@@ -59,40 +65,22 @@ class OpenAIServerBackend(Backend):
     backoff_first_s = 1.0
     backoff_max_s = 30.0
 
-    def __init__(
-        self,
-        card: ModelCard,
-        url: str = DEFAULT_URL,
-        model: str | None = None,
-        api_key: str = "EMPTY",
-        concurrency: int = 8,
-        timeout_s: float = 600.0,
-        retries: int = 3,
-        server_wait_s: float = 600.0,
-    ) -> None:
-        """`url`: the server's OpenAI API root (ending in /v1; a list in the config is the ray executor's
-        pool of servers, one per worker); `model`: the served model name
-        (default: whichever of the card's name and weights the server serves); `concurrency`:
-        requests in flight at once; `timeout_s`: per request; `retries`: the client's, after the
-        first try; `server_wait_s`: how long a request then keeps waiting, with backoff, for a
-        server that is down or failing (0: stop at once)."""
-        if isinstance(url, list):  # a pool of servers: the ray executor gives each worker one of them
-            raise ValueError(  # noqa: TRY004 - a config error, reported as the others are
-                f"field 'backend.options.url': a list of servers ({url!r}) is for the ray executor, whose worker n "
-                "talks to url[n % len(url)]; a local run talks to one server: give one URL, or set executor.kind=ray")
-        if concurrency < 1:
-            raise ValueError(f"concurrency must be at least 1, got {concurrency} (field 'backend.options.concurrency')")
-        if server_wait_s < 0:
-            raise ValueError(f"server_wait_s must be at least 0, got {server_wait_s} (field 'backend.options.server_wait_s')")
-        self.card = card
-        self.url = url
-        self.concurrency = concurrency
-        self.server_wait_s = server_wait_s
-        self._client = openai.OpenAI(base_url=url, api_key=api_key, timeout=timeout_s, max_retries=retries)
+    def __init__(self, card: ModelCard, options: OpenAIOptions) -> None:
+        if not isinstance(options.url, str):  # the ray executor gives each worker one of a list
+            raise BackendError(f"field 'backend.options.url': one server URL, not {options.url!r}")
+        self.card, self.options = card, options
+        self.url = options.url
+        self.capacity = options.concurrency
+        self.server_wait_s = options.server_wait_s
+        self._client = openai.OpenAI(base_url=self.url, api_key=options.api_key, timeout=options.timeout_s, max_retries=options.retries)
         self._waiting_client = self._client.with_options(max_retries=0)  # while waiting, our backoff paces the tries
         self._outage_lock = threading.Lock()
         self._outage_since: float | None = None  # when requests started waiting for the server (for the log)
-        self.model = self._served_model(model)
+        self._closing = threading.Event()  # set by close(): requests waiting for the server give up
+        self._prefix_lock = threading.Lock()
+        self._prefixes: dict[int, tuple[tuple[Message, ...], list[dict[str, Any]]]] = {}  # id -> (prefix kept alive, chat)
+        self.model = self._served_model(options.model)
+        self._pool = ThreadPoolExecutor(max_workers=options.concurrency, thread_name_prefix="openai")
 
     def _served_model(self, model: str | None) -> str:
         try:
@@ -123,60 +111,33 @@ class OpenAIServerBackend(Backend):
         adapter = "" if self.card.adapter is None else f" --adapter {self.card.adapter_path()}"
         return f"tread serve --card {self.card.name}{adapter}"
 
-    def generate(self, requests: list[Request], *, on_answer: AnswerCallback | None = None) -> list[Answer]:
-        """Up to `concurrency` requests in flight; `on_answer` is called in this thread as each
-        one completes. When one fails (BackendError), no more are sent, the ones in flight are
-        awaited (their answers still reach `on_answer`) and the first failure is raised."""
-        if not requests:
-            return []
-        encoded: dict[int, str] = {}  # few-shot clips recur in every stage-2 request: encoded once per call
-        messages = [chat_messages(request, encoded) for request in requests]
-        answers: list[Answer | None] = [None] * len(requests)
-        failure: BaseException | None = None
-        stop = threading.Event()  # set on the first failure: requests waiting for the server give up
-        with ThreadPoolExecutor(max_workers=min(self.concurrency, len(requests))) as pool:
-            futures: dict[Future[Answer], int] = {
-                pool.submit(self._one, request, chat, stop): i for i, (request, chat) in enumerate(zip(requests, messages, strict=True))
-            }
-            try:
-                for future in as_completed(futures):
-                    if future.cancelled():
-                        continue
-                    error = future.exception()
-                    if error is not None:
-                        if failure is None:
-                            failure = error
-                            stop.set()
-                            for other in futures:
-                                other.cancel()  # not started yet: never sent
-                        continue
-                    i = futures[future]
-                    answers[i] = future.result()
-                    if on_answer is not None:
-                        on_answer(i, answers[i])
-            except BaseException:  # on_answer failed, or an interrupt: stop as soon as the ones in flight end
-                stop.set()
-                for other in futures:
-                    other.cancel()
-                raise
-        if failure is not None:
-            raise failure
-        return answers  # type: ignore[return-value]
+    def submit(self, request: Request) -> Future[Answer]:
+        return self._pool.submit(self._one, request)
 
-    def _one(self, request: Request, messages: list[dict[str, Any]], stop: threading.Event) -> Answer:
+    def _prefix_chat(self, prefix: tuple[Message, ...]) -> list[dict[str, Any]]:
+        """The stage's fixed prefix in the chat format, encoded the first time it is seen."""
+        with self._prefix_lock:
+            if id(prefix) not in self._prefixes:
+                self._prefixes[id(prefix)] = (prefix, chat_messages(prefix))
+            return self._prefixes[id(prefix)][1]
+
+    def _one(self, request: Request) -> Answer:
+        body = {
+            "model": self.model,
+            "messages": self._prefix_chat(request.prefix) + chat_messages(request.messages, request.id),
+            "temperature": request.sampling.temperature,
+            "top_p": request.sampling.top_p,
+            "max_tokens": request.sampling.max_tokens,
+            "seed": request.sampling.seed,
+            "response_format": {"type": "json_schema", "json_schema": {"name": "answer", "schema": request.schema}},
+        }
         client, failing_since, pause = self._client, None, self.backoff_first_s
         while True:
             started = time.perf_counter()
             try:
-                response = client.chat.completions.create(
-                    model=self.model,
-                    messages=messages,
-                    temperature=request.sampling.temperature,
-                    top_p=request.sampling.top_p,
-                    max_tokens=request.sampling.max_tokens,
-                    seed=request.sampling.seed,
-                    response_format={"type": "json_schema", "json_schema": {"name": "answer", "schema": request.schema}},
-                )
+                # The client's low-level post: chat.completions.create() first walks the whole body (base64
+                # clips, the schema's enums) to transform typed dicts, which costs more CPU than the request.
+                response = client.post("/chat/completions", body=body, cast_to=ChatCompletion)
                 break
             except openai.BadRequestError as e:  # this request only (too long, refused input)
                 self._answering()
@@ -199,8 +160,8 @@ class OpenAIServerBackend(Backend):
                     f"(backend.options.server_wait_s = {self.server_wait_s:g}); last error: {_why(fault)}"
                 )
             self._waiting(fault)
-            if stop.wait(min(pause, self.server_wait_s - waited)):  # another request of the call failed
-                raise BackendStopped(f"request {request.id}: given up waiting for the server at {self.url}: another request failed")
+            if self._closing.wait(min(pause, self.server_wait_s - waited)):
+                raise BackendStopped(f"request {request.id}: given up waiting for the server at {self.url}: the run is stopping")
             pause = min(2 * pause, self.backoff_max_s)
         self._answering()
         choice, usage = response.choices[0], response.usage
@@ -238,6 +199,12 @@ class OpenAIServerBackend(Backend):
                 log.warning("the server at %s answers again after %.0f s", self.url, time.monotonic() - self._outage_since)
                 self._outage_since = None
 
+    def close(self) -> None:
+        """Requests not yet sent are dropped, requests waiting for the server give up; the ones on the
+        wire finish in their threads (at most timeout_s)."""
+        self._closing.set()
+        self._pool.shutdown(wait=False, cancel_futures=True)
+
 
 def _why(error: openai.APIError) -> str:
     if isinstance(error, openai.APIStatusError):
@@ -245,35 +212,40 @@ def _why(error: openai.APIError) -> str:
     return f"{error.message} ({error.__cause__})" if error.__cause__ else error.message
 
 
-def chat_messages(request: Request, encoded: dict[int, str] | None = None) -> list[dict[str, Any]]:
-    """The request in the OpenAI chat format, images and videos inlined as data URLs.
-    `encoded`: data URLs already made, by id() of the pixels or video, for requests that share them."""
-    chat = conversation(request)  # checks every image and video
-    encoded = {} if encoded is None else encoded
-    images, videos = iter(chat.images), iter(chat.videos)
-    messages: list[dict[str, Any]] = []
-    for message in chat.messages:
-        content = [_inline(part, images, videos, encoded) for part in message["content"]]
+def encode(request: Request) -> Request:
+    """The episode's own images and clips as data URLs, made where the request is prepared (the
+    stage's prefix is encoded once, by the backend, at its first request)."""
+    return replace(request, messages=tuple(Message(m.role, tuple(_encoded(request.id, p) for p in m.content)) for m in request.messages))
+
+
+def chat_messages(messages: Sequence[Message], request_id: str = "") -> list[dict[str, Any]]:
+    """Messages in the OpenAI chat format: images and clips inlined as data URLs (DataURL parts,
+    made by `encode`, as they are); a message of text alone is one string."""
+    chat: list[dict[str, Any]] = []
+    for message in messages:
+        content = [_inline(_encoded(request_id, part)) for part in message.content]
         if all(part["type"] == "text" for part in content):
-            messages.append({"role": message["role"], "content": "".join(part["text"] for part in content)})
+            chat.append({"role": message.role, "content": "".join(part["text"] for part in content)})
         else:
-            messages.append({"role": message["role"], "content": content})
-    return messages
+            chat.append({"role": message.role, "content": content})
+    return chat
 
 
-def _inline(part: dict[str, Any], images: Iterator[np.ndarray], videos: Iterator[Video], encoded: dict[int, str]) -> dict[str, Any]:
-    """A chat-template placeholder part with its image or video as a data URL."""
-    if part["type"] == "image":
-        pixels = next(images)
-        if id(pixels) not in encoded:
-            encoded[id(pixels)] = _data_url("image/png", _png(pixels))
-        return {"type": "image_url", "image_url": {"url": encoded[id(pixels)]}}
-    if part["type"] == "video":
-        video = next(videos)
-        if id(video) not in encoded:
-            encoded[id(video)] = _data_url("video/mp4", lossless_mp4(video))
-        return {"type": "video_url", "video_url": {"url": encoded[id(video)]}}
+def _encoded(request_id: str, part: Part) -> str | DataURL:
+    """A message part with its image or clip (checked first) as a data URL."""
+    if isinstance(part, Image):
+        check_image(request_id, part)
+        return DataURL("image", _data_url("image/png", _png(part.pixels)))
+    if isinstance(part, Video):
+        check_video(request_id, part)
+        return DataURL("video", _data_url("video/mp4", lossless_mp4(part)))
     return part
+
+
+def _inline(part: str | DataURL) -> dict[str, Any]:
+    if isinstance(part, DataURL):
+        return {"type": f"{part.kind}_url", f"{part.kind}_url": {"url": part.url}}
+    return {"type": "text", "text": part}
 
 
 def _data_url(mime: str, data: bytes) -> str:

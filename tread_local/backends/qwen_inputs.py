@@ -29,17 +29,17 @@ def conversation(request: Request) -> Conversation:
     images: list[np.ndarray] = []
     videos: list[Video] = []
     messages: list[dict[str, Any]] = []
-    for message in request.messages:
+    for message in request.chat:
         content: list[dict[str, str]] = []
         for part in message.content:
             if isinstance(part, str):
                 content.append({"type": "text", "text": part})
             elif isinstance(part, Image):
-                _check_image(request.id, part)
+                check_image(request.id, part)
                 images.append(part.pixels)
                 content.append({"type": "image"})
             elif isinstance(part, Video):
-                _check_video(request.id, part)
+                check_video(request.id, part)
                 videos.append(part)
                 content.append({"type": "video"})
             else:
@@ -48,11 +48,11 @@ def conversation(request: Request) -> Conversation:
     return Conversation(messages, images, videos)
 
 
-def _check_image(request_id: str, image: Image) -> None:
+def check_image(request_id: str, image: Image) -> None:
     _check_pixels(request_id, "image", image.pixels, ndim=3)
 
 
-def _check_video(request_id: str, video: Video) -> None:
+def check_video(request_id: str, video: Video) -> None:
     _check_pixels(request_id, "video", video.frames, ndim=4)
     if len(video.frame_indices) != len(video.frames):
         raise BackendError(

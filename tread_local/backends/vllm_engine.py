@@ -1,7 +1,9 @@
-"""The vLLM engine in this process: every request of a batch is submitted at once and vLLM
-schedules them together (continuous batching, automatic prefix caching of the shared few-shot
-prefix). Answers are constrained by vLLM's structured outputs with the request's own JSON schema.
-A card's LoRA adapter goes with every request (vLLM's LoRA support: `enable_lora`, a LoRARequest).
+"""The vLLM engine in this process, fed continuously: one engine thread adds each submitted request
+to vLLM's engine as it arrives (rendered exactly as `LLM.generate` renders it) and steps the engine
+while it holds any, so vLLM schedules whatever is in flight together (continuous batching,
+automatic prefix caching of the shared few-shot prefix) and never waits for a batch to fill.
+Answers are constrained by vLLM's structured outputs with the request's own JSON schema. A card's
+LoRA adapter goes with every request (vLLM's LoRA support: `enable_lora`, a LoRARequest).
 
 `vllm` is imported only when this backend is chosen. vLLM starts a separate engine process by
 default; scripts that build this backend then need an `if __name__ == "__main__":` guard
@@ -11,13 +13,31 @@ default; scripts that build this backend then need an `if __name__ == "__main__"
 from __future__ import annotations
 
 import hashlib
+import itertools
 import logging
 import os
+import queue
+import threading
 import time
+from concurrent.futures import Future
 from typing import Any
 
-from tread_local.backends.base import Answer, AnswerCallback, Backend, BackendError, BackendStopped, Request, SamplingSettings, Video
-from tread_local.backends.qwen_inputs import conversation, processor_kwargs, video_metadata
+from tread_local.backends.base import (
+    Answer,
+    Backend,
+    BackendError,
+    BackendStopped,
+    Request,
+    SamplingSettings,
+    Video,
+    take_queued,
+)
+from tread_local.backends.options import VllmOptions
+from tread_local.backends.qwen_inputs import (
+    conversation,
+    processor_kwargs,
+    video_metadata,
+)
 from tread_local.cards import ModelCard, weights_error
 
 log = logging.getLogger(__name__)
@@ -74,9 +94,10 @@ def lora_name(card: ModelCard) -> str:
 
 
 def sampling_params(sampling: SamplingSettings, schema: dict[str, Any]) -> Any:
-    """vLLM SamplingParams for one request; whitespace outside strings is never allowed."""
+    """vLLM SamplingParams for one request; whitespace outside strings is never allowed; only the
+    final output is reported (as LLM.generate asks)."""
     from vllm import SamplingParams
-    from vllm.sampling_params import StructuredOutputsParams
+    from vllm.sampling_params import RequestOutputKind, StructuredOutputsParams
 
     return SamplingParams(
         temperature=sampling.temperature,
@@ -84,22 +105,25 @@ def sampling_params(sampling: SamplingSettings, schema: dict[str, Any]) -> Any:
         max_tokens=sampling.max_tokens,
         seed=sampling.seed if sampling.temperature > 0 else None,
         structured_outputs=StructuredOutputsParams(json=schema, whitespace_pattern=""),
+        output_kind=RequestOutputKind.FINAL_ONLY,
     )
 
 
 class VllmBackend(Backend):
-    """Qwen2.5-VL on `vllm.LLM`; `engine_args` go to vllm.LLM as they are (e.g.
+    """Qwen2.5-VL on `vllm.LLM`; the options' vllm.LLM arguments go to it as they are (e.g.
     tensor_parallel_size, gpu_memory_utilization, enforce_eager), except those the card sets."""
 
     name = "vllm"
 
-    def __init__(self, card: ModelCard, separate_engine_process: bool = True, **engine_args: Any) -> None:
+    def __init__(self, card: ModelCard, options: VllmOptions | None = None) -> None:
+        options = options or VllmOptions()
         settings = engine_settings(card)
+        engine_args = options.llm_args()
         clash = sorted(set(engine_args) & set(settings))
         if clash:
-            raise ValueError(f"backend.options {clash} are set by the model card {card.name!r}; change them there")
+            raise BackendError(f"backend.options {clash} are set by the model card {card.name!r}; change them there")
         os.environ["HF_HUB_OFFLINE"] = "1"  # weights come from a folder or the local cache, never a download
-        os.environ["VLLM_ENABLE_V1_MULTIPROCESSING"] = "1" if separate_engine_process else "0"
+        os.environ["VLLM_ENABLE_V1_MULTIPROCESSING"] = "1" if options.separate_engine_process else "0"
         from transformers import AutoProcessor
         from vllm import LLM
 
@@ -110,37 +134,58 @@ class VllmBackend(Backend):
         except (OSError, ValueError, RuntimeError) as e:
             raise BackendError(weights_error(card, e)) from e
         self._lora = None if card.adapter is None else self._load_lora(card)
+        self._queue: queue.SimpleQueue[tuple[Request, Future[Answer]] | None] = queue.SimpleQueue()
+        self._ids = itertools.count()
+        self._thread = threading.Thread(target=self._serve, name="vllm-engine", daemon=True)
+        self._thread.start()
 
-    def generate(self, requests: list[Request], *, on_answer: AnswerCallback | None = None) -> list[Answer]:
-        if not requests:
-            return []
-        prompts = [self._prompt(request) for request in requests]
-        params = [sampling_params(request.sampling, request.schema) for request in requests]
+    def submit(self, request: Request) -> Future[Answer]:
+        future: Future[Answer] = Future()
+        self._queue.put((request, future))
+        return future
+
+    def _serve(self) -> None:
+        """The engine thread: add what was submitted, step while vLLM holds requests; None stops it."""
         from vllm.exceptions import VLLMClientError
 
-        started = time.perf_counter()
-        try:
-            outputs = self._llm.generate(prompts, params, use_tqdm=False, lora_request=self._lora)
-        except (VLLMClientError, ValueError) as e:  # one request vLLM refuses (e.g. too long) fails the call
-            if len(requests) == 1:
-                answers = [Answer.refused(requests[0].id, f"vLLM refused the request: {e}")]
-            else:  # one at a time: the refused one fails alone, the others are answered
-                answers = []
-                for request in requests:
-                    (answer,) = self.generate([request])
-                    if on_answer is not None:
-                        on_answer(len(answers), answer)
-                    answers.append(answer)
-                return answers
-        except Exception as e:  # the engine died or broke: nothing more can be answered
-            raise BackendStopped(f"vLLM engine failed on requests {requests[0].id}..{requests[-1].id}: {type(e).__name__}: {e}") from e
-        else:
-            seconds = (time.perf_counter() - started) / len(requests)
-            answers = [self._answer(request, output, seconds) for request, output in zip(requests, outputs, strict=True)]
-        if on_answer is not None:  # vLLM's generate returns the whole batch at once
-            for i, answer in enumerate(answers):
-                on_answer(i, answer)
-        return answers
+        engine = self._llm.llm_engine
+        pending: dict[str, tuple[Request, Future[Answer], float]] = {}  # vLLM request id -> request, future, added at
+        stopping = False
+        while not stopping:
+            for item in take_queued(self._queue, wait=not pending):
+                if item is None:
+                    stopping = True
+                    continue
+                request, future = item
+                if not future.set_running_or_notify_cancel():  # cancelled before it was sent
+                    continue
+                rid = str(next(self._ids))
+                try:  # rendered as LLM.generate renders a prompt (chat template, multimodal processor)
+                    engine.add_request(rid, self._llm._preprocess_cmpl_one(self._prompt(request)),
+                                       sampling_params(request.sampling, request.schema), lora_request=self._lora)
+                except (VLLMClientError, ValueError) as e:  # this request only (e.g. longer than the context)
+                    future.set_result(Answer.refused(request.id, f"vLLM refused the request: {e}"))
+                    continue
+                except Exception as e:  # noqa: BLE001 - e.g. a BackendError for bad pixels: the caller's to raise
+                    future.set_exception(e)
+                    continue
+                pending[rid] = (request, future, time.perf_counter())
+            if stopping or not pending:
+                continue
+            try:
+                outputs = engine.step()
+            except Exception as e:  # noqa: BLE001 - the engine died or broke: nothing more can be answered
+                stopped = BackendStopped(f"vLLM engine failed with {len(pending)} requests in flight: {type(e).__name__}: {e}")
+                for _, future, _ in pending.values():
+                    future.set_exception(stopped)
+                pending.clear()
+                continue
+            for output in outputs:
+                if output.finished and output.request_id in pending:
+                    request, future, added = pending.pop(output.request_id)
+                    future.set_result(self._answer(request, output, time.perf_counter() - added))
+        for _, future, _ in pending.values():
+            future.set_exception(BackendStopped("the vLLM engine was closed with this request unanswered"))
 
     def _load_lora(self, card: ModelCard) -> Any:
         """The adapter's LoRARequest, loaded now so that an adapter vLLM cannot apply fails at start."""
@@ -150,7 +195,7 @@ class VllmBackend(Backend):
         try:
             self._llm.llm_engine.add_lora(request)
         except Exception as e:  # vLLM raises several kinds here (ValueError, RuntimeError, its own)
-            self.close()
+            self._llm.llm_engine.engine_core.shutdown()
             raise BackendError(f"card {card.name!r}: vLLM cannot load the adapter in {card.adapter_path()} "
                                f"({type(e).__name__}: {e}); `tread finetune merge` writes a checkpoint instead") from e
         return request
@@ -179,6 +224,11 @@ class VllmBackend(Backend):
         )
 
     def close(self) -> None:
+        """Stops the engine thread (requests in flight get BackendStopped) and vLLM's engine."""
+        thread = self.__dict__.pop("_thread", None)
+        if thread is not None:
+            self._queue.put(None)
+            thread.join()
         llm = self.__dict__.pop("_llm", None)
         if llm is not None:
             llm.llm_engine.engine_core.shutdown()

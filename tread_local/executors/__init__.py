@@ -1,3 +1,28 @@
-"""Executors: where the runner's stages run. `local` is tread_local.runner.Runner in this process;
-`ray` (ray_executor.py) runs the same Runner on shards of the episode list in Ray actors and merges
-their outputs (shards.py). The stages never know which one runs them."""
+"""Executors: where a run's stages run. Each is one module with a `run(config, stages, *, export,
+retry_failed, console)` that calls tread_local.runner.run_stages (in this process, or in workers
+on parts of the episode list) and then tread_local.finish.finish_run once; the stages never know
+which one runs them. `config.executor.kind` picks one."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from importlib import import_module
+
+from rich.console import Console
+
+from tread_local.config import RunConfig
+from tread_local.finish import RunSummary
+from tread_local.labels import STAGES, Stage
+
+EXECUTORS: dict[str, str] = {
+    "local": "tread_local.executors.local",
+    "ray": "tread_local.executors.ray_executor",
+}
+
+
+def relabel(
+    config: RunConfig, stages: Sequence[Stage] = STAGES, *, export: bool = True, retry_failed: bool = False, console: Console | None = None
+) -> RunSummary:
+    """Run the stages with the config's executor, then finish the run (labels, exports, summary)."""
+    executor = import_module(EXECUTORS[config.executor.kind])
+    return executor.run(config, stages, export=export, retry_failed=retry_failed, console=console)

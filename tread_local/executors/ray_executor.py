@@ -1,19 +1,20 @@
 """The Ray executor: the run's episodes cut into shards, each run by a Ray actor that holds one
-engine and calls the ordinary Runner on it, then merged and exported by the ordinary Runner.
+engine and calls the same `run_stages` as a local run on it; the driver merges the shards and
+finishes the run with the same `finish_run`.
 
     driver (this process, holds <output>/.tread.lock)
       plan shards -> skip those with done.json -> actors (one engine each) pull shards until none
-      are left -> merge shard labels + caches into <output> -> Runner over <output>: every stage is
-      finished, so it asks nothing, marks episodes done, exports D_A/D_H, writes summary.json
+      are left, each streaming its shard into <output>/shards/<id>/ (labels, request cache) ->
+      merge shard labels + caches into <output> -> finish_run: export D_A/D_H, summary.json
 
 A shard whose worker dies (SIGKILL, preemption, node lost) goes back to the front of the queue and
 is retried ELSEWHERE: the next free worker that has not lost it takes it (the worker that lost it
 only when every live worker has), up to `executor.max_retries` times per shard. Ray restarts the
 dead actor (`max_restarts`, never retrying the call in place: `max_task_retries=0`) and it takes
-another shard; an actor whose restarts are used up is dropped. The retried shard's Runner resumes
-from the shard's labels.jsonl and request cache like a local rerun, so nothing stored is asked
-again, and a finished shard (done.json) is never redone. Labels depend only on the answers, so with
-greedy decoding the merged labels.jsonl is byte-identical to a local run's.
+another shard; an actor whose restarts are used up is dropped. The retried shard resumes from the
+shard's labels and request cache like a local rerun, so nothing stored is asked again, and a
+finished shard (done.json) is never redone. Labels depend only on the answers, so with greedy
+decoding the merged labels.jsonl is byte-identical to a local run's.
 
 With the openai backend, `backend.options.url` may list several servers: worker n talks to
 url[n % len(url)] (a single URL: every worker the same server).
@@ -26,54 +27,34 @@ import io
 import os
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 from rich.console import Console
 
-from tread_local.backends.base import Answer, AnswerCallback, Backend, BackendError, BackendStopped, Request
-from tread_local.backends.registry import create_backend
-from tread_local.config import RunConfig
-from tread_local.executors.shards import Shard, finished, mark_finished, merge_caches, merge_labels, plan_shards, seed_shard
-from tread_local.labels import STAGES, Stage, dump_json, read_labels
+from tread_local.backends.base import Backend, BackendStopped
+from tread_local.config import ConfigError, RunConfig
+from tread_local.engine import Engine, EngineSpec, engine_spec
+from tread_local.executors.shards import (
+    Shard,
+    finished,
+    mark_finished,
+    merge_caches,
+    merge_labels,
+    plan_shards,
+    seed_shards,
+)
+from tread_local.finish import RunSummary, finish_run
+from tread_local.labels import LABELS_FILE, STAGES, LabelStore, Stage
 from tread_local.lock import output_lock
-from tread_local.runner import Runner, RunSummary, Throughput, WorkersReport, effective_card, load_episodes
+from tread_local.runner import StagesReport, run_stages
+from tread_local.sources import config_episodes
 
 # Environment a worker needs to find the same weights and stay offline, wherever it runs.
 PASSED_ENV = ("TREAD_HOME", "HF_HOME", "HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE", "VLLM_CPU_KVCACHE_SPACE")
 
-BackendFactory = Callable[[RunConfig], Backend]
-
-
-def registry_backend(config: RunConfig) -> Backend:
-    """The engine the config names, built by the backend registry (what a local run builds)."""
-    card = effective_card(config)
-    return create_backend(config.backend.name or card.backend, card, config.backend.options)
-
-
-class _SharedEngine(Backend):
-    """The actor's one engine, lent to each shard's Runner: started at the first request any shard
-    sends (a shard whose answers are all stored starts nothing); `close()` from a Runner keeps it."""
-
-    name = "shared"
-
-    def __init__(self, make: Callable[[], Backend]) -> None:
-        self._make, self.engine, self.load_seconds = make, None, 0.0
-
-    def generate(self, requests: list[Request], *, on_answer: AnswerCallback | None = None) -> list[Answer]:
-        if self.engine is None:
-            t0 = time.perf_counter()
-            self.engine = self._make()
-            self.load_seconds = time.perf_counter() - t0
-        return self.engine.generate(requests, on_answer=on_answer)
-
-    def close(self) -> None:
-        pass  # the actor's engine outlives a shard
-
-    def shutdown(self) -> None:
-        if self.engine is not None:
-            self.engine.close()
+BackendFactory = Callable[[EngineSpec], Backend]
 
 
 @dataclass
@@ -81,62 +62,48 @@ class ShardResult:
     shard: str
     worker: str  # "worker-<n>"
     pid: int  # of the actor's process (a restarted actor has another)
-    throughput: Throughput
-    load_seconds: float  # engine start in this call (0 when the actor's engine was already up)
-    cache_hits: int
-    cache_misses: int
+    report: StagesReport  # what run_stages did on the shard (engine start included when it started the engine)
 
 
 class ShardWorker:
-    """A Ray actor's body: one engine, and the ordinary Runner for each shard it is handed."""
+    """A Ray actor's body: one engine, started at the first request any shard sends (a shard whose
+    answers are all stored starts nothing), and `run_stages` for each shard it is handed."""
 
     def __init__(self, config: RunConfig, worker: int, make_backend: BackendFactory | None) -> None:
         self.config, self.worker = config, worker
-        make = make_backend or registry_backend
-        self.engine = _SharedEngine(lambda: make(config))
+        spec = engine_spec(config)
+        self.engine = Engine(spec) if make_backend is None else Engine(spec, make_backend)
 
     def run_shard(self, shard: Shard, out: str, stages: Sequence[Stage], retry_failed: bool) -> ShardResult:
         folder = shard.folder(Path(out))
+        # Preparation processes: the actor's share of its node's CPUs, not every core of the node.
+        prepare = self.config.prepare_workers
         config = self.config.model_copy(update={
             "episodes": list(shard.episodes),
             "output": folder,
-            "batch_size": self.config.executor.in_flight or self.config.batch_size,
+            "prepare_workers": max(1, int(self.config.executor.cpus_per_worker)) if prepare is None else prepare,
         })
-        loaded = self.engine.load_seconds
-        runner = Runner(config, Console(file=io.StringIO(), width=200), backend=self.engine)  # its table goes nowhere
-        try:
-            summary = runner.run(stages, export=False, retry_failed=retry_failed)
-        finally:
-            runner.close()  # the shard's cache; the engine stays
-        mark_finished(shard, Path(out), stages)
-        load = self.engine.load_seconds - loaded  # inside the Runner's stage time: taken out of it here
         name = f"worker-{self.worker}"  # the same name after Ray restarted the actor
-        mine = replace(summary.total, worker=name, seconds=max(summary.total.seconds - load, 0.0))
-        return ShardResult(shard.id, name, os.getpid(), mine, load, summary.cache_hits, summary.cache_misses)
+        with output_lock(folder):
+            report = run_stages(config, stages, engine=self.engine, retry_failed=retry_failed,
+                                console=Console(file=io.StringIO(), width=200), worker=name)  # its progress goes nowhere
+            LabelStore(folder / LABELS_FILE).compact()
+        mark_finished(shard, Path(out), stages)
+        return ShardResult(shard.id, name, os.getpid(), report)
 
     def pid(self) -> int:
         return os.getpid()
 
     def shutdown(self) -> None:
-        self.engine.shutdown()
+        self.engine.close()
 
 
-class _NoEngine(Backend):
-    """The merge pass's backend: every stage is finished there, so a request reaching it is a bug."""
-
-    name = "none"
-
-    def generate(self, requests: list[Request], *, on_answer: AnswerCallback | None = None) -> list[Answer]:
-        raise BackendError(f"ray executor: {len(requests)} requests unanswered after the shards were merged (first: {requests[0].id})")
-
-
-def _gpus(config: RunConfig, ray: Any) -> int:
+def _gpus(config: RunConfig, spec: EngineSpec, ray: Any) -> int:
     if config.executor.gpus_per_worker is not None:
         return config.executor.gpus_per_worker
-    card = effective_card(config)
-    if (config.backend.name or card.backend) == "openai":  # a client of a server pool computes nothing itself
+    if spec.backend in ("openai", "dryrun"):  # a client of a server pool computes nothing itself
         return 0
-    return card.tensor_parallel if ray.cluster_resources().get("GPU", 0) > 0 else 0
+    return spec.card.tensor_parallel if ray.cluster_resources().get("GPU", 0) > 0 else 0
 
 
 def _with_options(config: RunConfig, **options: Any) -> RunConfig:
@@ -151,7 +118,7 @@ def worker_config(config: RunConfig, worker: int) -> RunConfig:
     if not isinstance(urls, list):
         return config
     if not urls or not all(isinstance(url, str) for url in urls):
-        raise ValueError(f"field 'backend.options.url': a server URL or a non-empty list of them, got {urls!r}")
+        raise ConfigError(f"field 'backend.options.url': a server URL or a non-empty list of them, got {urls!r}")
     return _with_options(config, url=urls[worker % len(urls)])
 
 
@@ -265,8 +232,9 @@ def _run_shards(config: RunConfig, todo: list[Shard], stages: Sequence[Stage], r
                 make_backend: BackendFactory | None, console: Console) -> tuple[list[ShardResult], list[LostShard], float]:
     ray, started = _init_ray(config)
     ex = config.executor
-    gpus = _gpus(config, ray)
-    if gpus > 1 and (config.backend.name or effective_card(config).backend) == "vllm" and "tensor_parallel_size" not in config.backend.options:
+    spec = engine_spec(config)
+    gpus = _gpus(config, spec, ray)
+    if gpus > 1 and spec.backend == "vllm" and "tensor_parallel_size" not in config.backend.options:
         config = _with_options(config, tensor_parallel_size=gpus)
     env = {k: os.environ[k] for k in PASSED_ENV if k in os.environ}
     actor_class = ray.remote(ShardWorker).options(  # a dead actor is restarted, its call not retried in place
@@ -299,52 +267,41 @@ def _run_shards(config: RunConfig, todo: list[Shard], stages: Sequence[Stage], r
             ray.shutdown()
 
 
-def _workers_report(results: list[ShardResult], wall: float) -> WorkersReport:
-    workers: dict[str, Throughput] = {}
+def _per_worker(results: list[ShardResult]) -> list[StagesReport]:
+    """Each worker's shards added up (a restarted actor keeps its worker name)."""
+    workers: dict[str, StagesReport] = {}
     for r in results:
-        w = workers.setdefault(r.worker, Throughput(r.worker))
-        w.episodes, w.seconds, w.tokens = w.episodes + r.throughput.episodes, w.seconds + r.throughput.seconds, w.tokens + r.throughput.tokens
-        w.busy_seconds += r.throughput.busy_seconds
-    total = Throughput("total", sum(w.episodes for w in workers.values()), wall, sum(w.tokens for w in workers.values()),
-                       sum(w.busy_seconds for w in workers.values()), max(len(workers), 1))
-    return WorkersReport(sorted(workers.values(), key=lambda w: w.worker), total, sum(r.load_seconds for r in results),
-                         sum(r.cache_hits for r in results), sum(r.cache_misses for r in results))
+        workers.setdefault(r.worker, StagesReport(r.worker)).add(r.report)
+    return [workers[name] for name in sorted(workers)]
 
 
-def run_on_ray(
+def run(
     config: RunConfig,
-    console: Console | None = None,
     stages: Sequence[Stage] = STAGES,
+    *,
     export: bool = True,
     retry_failed: bool = False,
+    console: Console | None = None,
     make_backend: BackendFactory | None = None,
 ) -> RunSummary:
-    """Relabel on Ray (config.executor), then merge and export; returns the merged run's summary.
-    `make_backend(config)` builds each worker's engine (default: the registry, like a local run;
+    """Relabel on Ray (config.executor), then merge and finish the run; returns its summary.
+    `make_backend(spec)` builds each worker's engine (default: the registry, like a local run;
     it is pickled to the workers)."""
     out, console = config.output_dir, console or Console(stderr=True)
-    with output_lock(out):  # held to the end, the merge pass included
-        episodes = [ep.index for ep in load_episodes(config)]
-        shards = plan_shards(episodes, config.executor.shard_size)
-        records = read_labels(out / "labels.jsonl")
+    engine_spec(config)  # the config's engine checked before any actor starts
+    with output_lock(out):  # held to the end, the merge included
+        LabelStore(out / LABELS_FILE).compact()  # what a killed local run left in the journal
+        shards = plan_shards([ep.index for ep in config_episodes(config)], config.executor.shard_size)
         todo = [s for s in shards if not finished(s, out, stages, retry_failed)]
-        for shard in todo:
-            seed_shard(shard, out, records)
+        seed_shards(todo, out)
         results, lost, wall = _run_shards(config, todo, stages, retry_failed, make_backend, console) if todo else ([], [], 0.0)
         merge_labels(shards, out)
         merge_caches(todo, out)
-        # The merge pass: the ordinary Runner over the merged folder finds every stage finished, so it
-        # asks nothing; it marks episodes done, exports and writes summary.json as a local run does,
-        # reporting the workers' throughput, engine starts and cache use instead of its own (none).
-        runner = Runner(config, console, backend=_NoEngine())
-        runner.elsewhere = _workers_report(results, wall)
-        try:
-            summary = runner.run(stages, export=export, retry_failed=False, lock=False)
-        finally:
-            runner.close()
         shards_run = {"planned": len(shards), "run": [{"shard": r.shard, "worker": r.worker, "pid": r.pid} for r in results],
                       "lost": [asdict(x) for x in lost]}
-        dump_json(out / "summary.json", {**summary.to_dict(), "shards": shards_run})
+        workers = _per_worker(results)
+        wall -= max((w.load_seconds for w in workers), default=0.0)  # the engines start side by side
+        summary = finish_run(config, workers, max(wall, 0.0), export=export, console=console, extra={"shards": shards_run})
     console.print(f"ray executor: {len(results)} of {len(shards)} shards run ({len(shards) - len(todo)} finished before)"
                   + (f"; {len(lost)} lost with their worker and run again elsewhere" if lost else ""))
     return summary

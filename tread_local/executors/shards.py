@@ -1,21 +1,31 @@
 """Shards of a run: planning, the finished marker, and merging shard outputs into the run's folder.
 
 A shard is a slice of the run's episode list with its own output folder `<output>/shards/<id>/`,
-written by an ordinary Runner (labels.jsonl, cache.sqlite, summary.json, its own lock). When that
-Runner has returned, `done.json` is written atomically: a shard with it is never run again for the
-stages it names. Pure planning and file I/O; nothing here imports Ray.
+written by `run_stages` (labels.jsonl and its journal, cache.sqlite, its own lock). When that has
+returned, `done.json` is written atomically: a shard with it is never run again for the stages it
+names. Labels are seeded and merged by streaming the files (memory: an entry per shard, not per
+record). Pure planning and file I/O; nothing here imports Ray.
 """
 
 from __future__ import annotations
 
+import heapq
 import json
 import sqlite3
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 from tread_local.cache import CACHE_FILE, RequestCache
-from tread_local.labels import EpisodeLabels, dump_json, read_labels, write_labels
+from tread_local.labels import (
+    LABELS_FILE,
+    LabelStore,
+    atomic_writer,
+    dump_json,
+    episode_lines,
+    journal_of,
+    read_labels,
+)
 
 SHARDS_DIR = "shards"
 DONE_FILE = "done.json"
@@ -54,24 +64,42 @@ def mark_finished(shard: Shard, out: Path, stages: Sequence[str]) -> None:
     dump_json(shard.folder(out) / DONE_FILE, {"episodes": list(shard.episodes), "stages": list(stages), "failed": failed})
 
 
-def seed_shard(shard: Shard, out: Path, records: dict[int, EpisodeLabels]) -> None:
+def seed_shards(shards: Sequence[Shard], out: Path) -> None:
     """Before a shard's first run, give it what the run's labels.jsonl already holds for its
-    episodes (an earlier local run, or shards of another size), so nothing finished is redone."""
-    path = shard.folder(out) / "labels.jsonl"
-    mine = {i: records[i] for i in shard.episodes if i in records}
-    if mine and not path.exists():
-        write_labels(path, mine)
+    episodes (an earlier local run, or shards of another size), so nothing finished is redone: one
+    pass over the run's labels, each record appended to its shard's labels journal."""
+    new = {i: shard for shard in shards if not (shard.folder(out) / LABELS_FILE).exists() for i in shard.episodes}
+    if not new:
+        return
+    for shard in {id(s): s for s in new.values()}.values():
+        journal_of(shard.folder(out) / LABELS_FILE).unlink(missing_ok=True)  # a seeding cut short: start it again
+    for episode, line in episode_lines(out / LABELS_FILE):
+        if episode in new:
+            journal = journal_of(new[episode].folder(out) / LABELS_FILE)
+            journal.parent.mkdir(parents=True, exist_ok=True)
+            with journal.open("ab") as f:
+                f.write(line)
 
 
-def merge_labels(shards: Sequence[Shard], out: Path) -> dict[int, EpisodeLabels]:
-    """The run's records: `<output>/labels.jsonl` with each shard's records for its episodes put
-    in; written atomically in episode order, as the local runner writes them."""
-    records = read_labels(out / "labels.jsonl")
+def merge_labels(shards: Sequence[Shard], out: Path) -> None:
+    """The run's labels.jsonl with each shard's records for its episodes put in, in episode order
+    (as a local run writes it), written atomically: a streaming merge of the sorted files."""
+    mine = {i for shard in shards for i in shard.episodes}
+
+    def tagged(lines: Iterator[tuple[int, bytes]], rank: int, keep: set[int] | None) -> Iterator[tuple[int, int, bytes]]:
+        return ((episode, rank, line) for episode, line in lines if keep is None or episode in keep)
+
+    sources = [tagged(episode_lines(out / LABELS_FILE), 1, None)]
     for shard in shards:
-        theirs = read_labels(shard.folder(out) / "labels.jsonl")
-        records.update({i: theirs[i] for i in shard.episodes if i in theirs})
-    write_labels(out / "labels.jsonl", records)
-    return records
+        labels = shard.folder(out) / LABELS_FILE
+        LabelStore(labels).compact()  # a shard whose worker was killed after its last journal line
+        sources.append(tagged(episode_lines(labels), 0, set(shard.episodes) & mine))
+    with atomic_writer(out / LABELS_FILE, "wb") as f:
+        last = None
+        for episode, _, line in heapq.merge(*sources):  # a shard's record (rank 0) before the run's
+            if episode != last:
+                f.write(line)
+                last = episode
 
 
 def merge_caches(shards: Sequence[Shard], out: Path) -> int:

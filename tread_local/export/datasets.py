@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -37,27 +37,38 @@ class ExportResult:
         return {**asdict(self), "path": str(self.path), "size_ratio": self.size_ratio}
 
 
-def sub_episodes(records: Sequence[EpisodeLabels], variant: str) -> list[SubEpisode]:
-    task_of = VARIANTS[variant]
-    items = []
-    for rec in sorted(records, key=lambda r: r.episode_index):
+def variant_plans(records: Iterable[EpisodeLabels], variants: Sequence[str] = tuple(VARIANTS)) -> dict[str, list[SubEpisode]]:
+    """Each variant's sub-episodes (one per segment of a done episode), from records in episode
+    order (as labels.jsonl holds them), in one pass: the records need not be in memory."""
+    plans: dict[str, list[SubEpisode]] = {variant: [] for variant in variants}
+    last = -1
+    for rec in records:
+        assert rec.episode_index > last, f"records out of episode order at episode {rec.episode_index}"
+        last = rec.episode_index
         if rec.status != "done":
             continue
         for seg in rec.segments or []:
-            task = task_of(seg)
-            assert task, f"episode {rec.episode_index}: done but segment {seg.label!r} has no {variant} task"
-            items.append(SubEpisode(rec.episode_index, seg.start_frame, seg.end_frame, task))
-    return items
+            for variant, items in plans.items():
+                task = VARIANTS[variant](seg)
+                assert task, f"episode {rec.episode_index}: done but segment {seg.label!r} has no {variant} task"
+                items.append(SubEpisode(rec.episode_index, seg.start_frame, seg.end_frame, task))
+    return plans
 
 
-def export_datasets(config: RunConfig, records: Sequence[EpisodeLabels], out: Path | None = None) -> list[ExportResult]:
-    """Write D_A and D_H for the finished episodes into the run's output folder (atomically each).
+def sub_episodes(records: Iterable[EpisodeLabels], variant: str) -> list[SubEpisode]:
+    """One variant's sub-episodes, from records in any order."""
+    return variant_plans(sorted(records, key=lambda r: r.episode_index), (variant,))[variant]
+
+
+def export_datasets(config: RunConfig, records: Iterable[EpisodeLabels], out: Path | None = None) -> list[ExportResult]:
+    """Write D_A and D_H for the finished episodes (records in episode order) into the run's output
+    folder (atomically each).
 
     Their episodes point into a LeRobot v3.0 dataset's mp4 files, so LIBERO HDF5 input is first
     converted once to `<out>/D` (kept while complete and current) and D_A/D_H point into that.
     """
     out = out or config.output_dir
-    plans = {variant: items for variant in VARIANTS if (items := sub_episodes(records, variant))}
+    plans = {variant: items for variant, items in variant_plans(records).items() if items}
     if not plans:
         return []
     source, results = config.dataset, []

@@ -3,7 +3,8 @@
 Datasets that tread-local writes get the file when they are written (the v3.0 writer's ``finish``);
 this recomputes it from the data parquet for any other dataset, e.g. one whose ``meta/stats.json``
 quantiles are lerobot's histogram approximations. The layout and how it differs from openpi's own
-``compute_norm_stats`` are described in ``tread_local.formats.openpi_norm``.
+``compute_norm_stats`` are described in ``tread_local.formats.openpi_norm``. The data files are
+streamed in batches (``tread_local.formats.stats``), so memory does not grow with the dataset.
 """
 
 from __future__ import annotations
@@ -13,8 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from tread_local.formats.lerobot_v3 import DatasetError, LeRobotV3Dataset, exact_stats
+from tread_local.formats.lerobot_v3 import DatasetError, LeRobotV3Dataset
 from tread_local.formats.openpi_norm import NORM_STATS_FILE, OPENPI_KEYS, NormStats, serialize
+from tread_local.formats.stats import moments_of, quantiles
 from tread_local.labels import write_atomic
 
 
@@ -29,20 +31,22 @@ def compute_norm_stats(root: str | Path, keys: Mapping[str, str] = OPENPI_KEYS) 
             )
     if not dataset.episodes:
         raise DatasetError(f"{dataset.root}: no episodes, so no normalisation stats")
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in keys}
-    for meta in dataset.episodes:
-        arrays = dataset.read_arrays(meta.index)
-        for key, feature in keys.items():
-            parts[key].append(arrays[feature])
-    stats = {}
-    for key, feature in keys.items():
-        values = np.concatenate(parts[key])
-        if not np.isfinite(values).all():
+    features = list(dict.fromkeys(keys.values()))
+    frames = sum(meta.length for meta in dataset.episodes)
+    moments = moments_of(dataset.feature_batches(features))
+    for feature in features:
+        found = moments[feature].count if feature in moments else 0
+        if found != frames:
+            raise DatasetError(
+                f"{dataset.root}: field {feature!r}: {found} frames in the data files, "
+                f"but the episodes' field 'length' adds up to {frames}"
+            )
+        if found and not all(np.isfinite(v).all() for v in (moments[feature].minimum, moments[feature].maximum)):
             raise DatasetError(f"{dataset.root}: field {feature!r}: NaN or infinite values, so no normalisation stats")
-        if len(values) < 2:
-            raise DatasetError(f"{dataset.root}: field {feature!r}: need at least 2 frames for normalisation stats, got {len(values)}")
-        stats[key] = NormStats.from_stats(exact_stats(values.reshape(len(values), -1)))
-    return stats
+        if found < 2:
+            raise DatasetError(f"{dataset.root}: field {feature!r}: need at least 2 frames for normalisation stats, got {found}")
+    exact = quantiles(lambda: dataset.feature_batches(features), moments)
+    return {key: NormStats.from_stats(moments[feature].stats() | exact[feature]) for key, feature in keys.items()}
 
 
 def write_norm_stats(root: str | Path, out: str | Path | None = None) -> tuple[Path, dict[str, NormStats]]:

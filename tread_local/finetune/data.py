@@ -37,6 +37,7 @@ from tread_local.backends.base import (
 from tread_local.backends.qwen_inputs import conversation, model_inputs, prompt_text
 from tread_local.cards import ModelCard
 from tread_local.config import RunConfig
+from tread_local.engine import run_sampling
 from tread_local.episodes import Episode, EpisodeError, FrameReader
 from tread_local.formats.lerobot_v3 import DatasetError, decode_nearest
 from tread_local.labels import (
@@ -49,9 +50,9 @@ from tread_local.labels import (
 )
 from tread_local.prompts import PromptTemplate, load_prompt
 from tread_local.repair import RepairRejected, repair_paraphrases
-from tread_local.runner import effective_sampling
 from tread_local.schemas import Caption, json_schema, segmentation_json, time_grid
 from tread_local.sources import open_source
+from tread_local.stages import make_stages
 from tread_local.stages.base import StageContext, StageError, validate
 from tread_local.stages.decompose import DecomposeStage
 from tread_local.stages.diversify import DiversifyStage
@@ -108,10 +109,9 @@ def labels_examples(labels_path: Path, run: RunConfig, card: ModelCard, stages: 
     if not by_index:
         raise FinetuneDataError(f"{run.dataset}: the source dataset of {labels_path} has no episodes")
     camera = run.camera or next(iter(by_index.values())).cameras[0]
-    ctx = StageContext(run, card, camera, effective_sampling(card, run))
+    ctx = StageContext(run, card, camera, run_sampling(card, run))
     try:
-        builders = {"decompose": DecomposeStage, "segment": SegmentStage, "diversify": DiversifyStage}
-        runners = {s: builders[s](ctx) for s in stages}
+        runners = make_stages(ctx, stages)
     except (FileNotFoundError, ValueError) as e:
         raise FinetuneDataError(f"stage settings of the run: {e}") from None
     examples: list[Example] = []

@@ -16,9 +16,11 @@ What the writers produce (lerobot's ``LeRobotDataset`` reads both; see tests/tes
 
 * ``write_dataset`` encodes one mp4 per episode and camera, ``videos/<key>/chunk-{e // 1000}/
   file-{e % 1000}.mp4`` (so every ``from_timestamp`` is 0), with lerobot's encoder settings
-  (yuv420p, GOP 2, CRF 30). All frames go into one data parquet file.
+  (yuv420p, GOP 2, CRF 30).
 * ``write_subepisodes`` links (or copies) the source's mp4 files under the same relative paths and
   points each new episode into them with a shifted ``from_timestamp``; video is never decoded.
+* Both put the rows of 1000 episodes in each data parquet file (``data/chunk-{f // 1000}/file-{f % 1000}
+  .parquet`` for the f-th), one row group per episode.
 
 Stats: numeric features get exact min/max/mean/std (population)/count and q01/q10/q50/q90/q99
 (``numpy.quantile``, linear), per episode and over the whole dataset; lerobot's own writer estimates
@@ -29,6 +31,13 @@ samples frames and pixels; its ``count`` is the number of frames used, ours the 
 combination of the episodes' (as lerobot aggregates). Datasets with ``observation.state`` and
 ``action`` also get openpi's ``norm_stats.json`` at their root, from the same exact dataset-level
 stats (``tread_local.formats.openpi_norm``).
+
+Cost: O(1) time and memory per episode. The reader holds each episode's metadata (about 1 KB) and
+reads its rows and stats on demand: it indexes a data or meta/episodes file once, from its
+episode_index column (an episode's rows are contiguous), then reads only the row groups holding the
+episode asked for. The writers hold one episode and a few hundred meta/episodes rows; the
+dataset-level stats come from passes over the data files at the end (``tread_local.formats.stats``),
+the same computation as ``tread stats``, to the bit.
 """
 
 from __future__ import annotations
@@ -41,21 +50,22 @@ import itertools
 import json
 import os
 import shutil
+import threading
 import uuid
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Collection, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from fractions import Fraction
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 import av
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from tread_local.episodes import EpisodeError
 from tread_local.formats.openpi_norm import NORM_STATS_FILE, openpi_norm_stats, serialize
+from tread_local.formats.stats import QUANTILES, Moments, Stats, moments_of, quantiles
 
 CODEBASE_VERSION = "v3.0"
 CHUNK_SIZE = 1000  # files per chunk folder, lerobot's default
@@ -76,13 +86,18 @@ BOOKKEEPING_FEATURES: dict[str, dict[str, Any]] = {
     "task_index": {"dtype": "int64", "shape": [1], "names": None},
 }
 
-_QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
 _VIDEO_ENCODERS = {"h264": "h264", "hevc": "hevc", "libsvtav1": "libsvtav1", "av1": "libsvtav1"}
 _VIDEO_PIX_FMT = "yuv420p"
 # Errors of os.link that mean "this filesystem cannot hard-link here", so copying is the answer.
 _NO_HARDLINK_ERRNOS = {errno.EXDEV, errno.EPERM, errno.EMLINK, errno.ENOTSUP, errno.EOPNOTSUPP}
+_BATCH_ROWS = 1 << 16  # rows per batch when streaming a data file (0.5 MiB per float64 dimension)
+_EPISODE_ROWS_PER_WRITE = 256  # meta/episodes rows a writer buffers (about 30 KB each as Python objects)
+# Episodes per data file the writers write. A ParquetWriter keeps about 5 KB of metadata per row group (one per
+# episode) until it closes, so a new file every so many episodes keeps the writer's memory bounded.
+_EPISODES_PER_DATA_FILE = 1000
 
-Stats = dict[str, np.ndarray]  # "min", "max", "mean", "std", "count", "q01", ... -> values
+
+T = TypeVar("T")
 
 
 class DatasetError(ValueError):
@@ -134,10 +149,13 @@ class LeRobotV3Dataset:
             k for k, ft in self.features.items() if _is_numeric(ft) and k not in BOOKKEEPING_FEATURES
         )
         self.tasks: tuple[str, ...] = _load_tasks(self.root / TASKS_PATH)
-        self._episodes_table, self.episodes = _load_episodes(self.root, self.video_keys)
+        self.episodes = _load_episodes(self.root, self.video_keys)
         self._row_of = {meta.index: row for row, meta in enumerate(self.episodes)}
-        # Episodes are usually visited in order and share data files, so keep the last files read.
-        self._read_data_file = functools.lru_cache(maxsize=2)(self._load_data_file)
+        # Episodes are usually visited in order and share data (and meta/episodes) files and row groups: keep the
+        # last few indexed / read.
+        self._data_file = functools.lru_cache(maxsize=4)(_index_data_file)
+        self._row_group = functools.lru_cache(maxsize=2)(_read_row_group)
+        self._lock = threading.Lock()  # one ParquetFile per data file, shared by whoever reads episodes
 
     def episode(self, index: int) -> EpisodeMeta:
         row = self._row_of.get(index)
@@ -173,14 +191,19 @@ class LeRobotV3Dataset:
             )
         return path
 
+    def data_path(self, meta: EpisodeMeta) -> Path:
+        """The data parquet file holding an episode's rows."""
+        return self.root / self.info["data_path"].format(chunk_index=meta.data_chunk_index, file_index=meta.data_file_index)
+
     def episode_table(self, index: int) -> pa.Table:
-        """All data-parquet rows of one episode, in frame order, with the file's own column types."""
+        """All data-parquet rows of one episode, in frame order, with the file's own column types.
+
+        Reads only the row groups holding the episode (the file is indexed once, from its episode_index column);
+        DatasetError if the file does not keep each episode's rows together.
+        """
         meta = self.episode(index)
-        path = self.root / self.info["data_path"].format(
-            chunk_index=meta.data_chunk_index, file_index=meta.data_file_index
-        )
-        table = self._read_data_file(path)
-        rows = table.filter(pc.equal(table["episode_index"], index)).sort_by("frame_index")
+        path = self.data_path(meta)
+        rows = self._episode_rows(path, index).sort_by("frame_index")
         if rows.num_rows != meta.length:
             raise EpisodeError(
                 f"{path}: episode {index}: field 'episode_index': {rows.num_rows} rows, "
@@ -188,18 +211,43 @@ class LeRobotV3Dataset:
             )
         return rows
 
+    def _episode_rows(self, path: Path, index: int) -> pa.Table:
+        """The rows of episode `index` in data (or meta/episodes) file `path`, in file order, reading only the row
+        groups holding them."""
+        with self._lock:
+            data = self._data_file(path)
+            start, stop = data.spans.get(index, (0, 0))
+            if start == stop:
+                return data.parquet.schema_arrow.empty_table()
+            first, last = np.searchsorted(data.group_starts, [start, stop - 1], side="right") - 1
+            groups = [self._row_group(data, int(g)) for g in range(first, last + 1)]
+        return pa.concat_tables(groups).slice(start - int(data.group_starts[first]), stop - start)
+
+    def feature_batches(self, keys: Sequence[str]) -> Iterator[dict[str, np.ndarray]]:
+        """Every frame's values of numeric features `keys`, data file by data file, in batches of at most
+        _BATCH_ROWS rows ({key: (rows, *shape)}): dataset-level stats without reading episode by episode."""
+        shapes = {key: tuple(self.features[key]["shape"]) for key in keys}
+        return _feature_batches(list(dict.fromkeys(self.data_path(meta) for meta in self.episodes)), shapes)
+
     def read_arrays(self, index: int) -> dict[str, np.ndarray]:
         """Numeric non-video features of one episode, each (length, *feature shape), e.g. action (T, A)."""
         table = self.episode_table(index)
         return {key: self._column_values(table, key, index) for key in self.numeric_keys}
 
-    def episode_stats(self, index: int) -> dict[str, Stats]:
-        """The episode's stats/<feature>/<stat> columns of meta/episodes, as arrays."""
-        self.episode(index)
-        row = self._episodes_table.slice(self._row_of[index], 1).to_pylist()[0]
+    def episode_stats(self, index: int, features: Collection[str] | None = None) -> dict[str, Stats]:
+        """The episode's stats/<feature>/<stat> columns of meta/episodes, as arrays (of `features` only, if given:
+        converting one row's hundred-odd columns to Python costs about a millisecond). Read from the file when
+        asked for, like the data rows, rather than held for every episode."""
+        table = self._episode_rows(self.episode(index).meta_file, index)
+        columns = [
+            name
+            for name in table.column_names
+            if name.startswith("stats/") and (features is None or name[len("stats/") :].rsplit("/", 1)[0] in features)
+        ]
+        row = table.select(columns).to_pylist()[0]
         stats: dict[str, Stats] = {}
         for name, value in row.items():
-            if name.startswith("stats/") and value is not None:
+            if value is not None:
                 feature, stat = name[len("stats/") :].rsplit("/", 1)
                 stats.setdefault(feature, {})[stat] = np.asarray(value)
         return stats
@@ -244,11 +292,68 @@ class LeRobotV3Dataset:
         except (ValueError, pa.ArrowInvalid) as exc:
             raise EpisodeError(f"{self.root}: episode {index}: field {key!r}: {exc}") from exc
 
-    @staticmethod
-    def _load_data_file(path: Path) -> pa.Table:
+
+@dataclass(frozen=True, eq=False)  # hashed by identity: the row-group cache is keyed by it
+class _DataFile:
+    """One data parquet file, indexed once: the rows each episode occupies and where each row group starts."""
+
+    parquet: pq.ParquetFile
+    group_starts: np.ndarray  # (row groups + 1,): the first row of each row group, then the file's row count
+    spans: Mapping[int, tuple[int, int]]  # episode_index -> its rows [start, stop)
+
+
+def _index_data_file(path: Path) -> _DataFile:
+    """Index a data file from its episode_index column alone, read in batches (bounded memory). LeRobot v3.0
+    addresses an episode's rows as one range (dataset_from_index..dataset_to_index), so they must be contiguous."""
+    if not path.is_file():
+        raise DatasetError(f"{path}: data file missing")
+    parquet = pq.ParquetFile(path)
+    if "episode_index" not in parquet.schema_arrow.names:
+        raise DatasetError(f"{path}: field 'episode_index': column missing from the data parquet")
+    spans: dict[int, tuple[int, int]] = {}
+    row = 0
+    for batch in parquet.iter_batches(batch_size=_BATCH_ROWS, columns=["episode_index"]):
+        column = batch.column(0)
+        if column.null_count:
+            raise DatasetError(f"{path}: field 'episode_index': {column.null_count} empty values")
+        values = column.to_numpy()
+        bounds = [0, *(np.flatnonzero(np.diff(values)) + 1).tolist(), len(values)]  # runs of one episode
+        for start, stop in itertools.pairwise(bounds):
+            episode = int(values[start])
+            first, end = spans.get(episode, (row + start, row + start))
+            if end != row + start:  # a run continues only across a batch boundary
+                raise DatasetError(
+                    f"{path}: episode {episode}: field 'episode_index': rows not contiguous (rows {first}-{end - 1}, "
+                    f"then from row {row + start}); LeRobot v3.0 keeps each episode's rows together"
+                )
+            spans[episode] = (first, row + stop)
+        row += len(values)
+    sizes = [parquet.metadata.row_group(g).num_rows for g in range(parquet.metadata.num_row_groups)]
+    return _DataFile(parquet, np.cumsum([0, *sizes]), spans)
+
+
+def _read_row_group(data: _DataFile, group: int) -> pa.Table:
+    return data.parquet.read_row_group(group)
+
+
+def _feature_batches(paths: Sequence[Path], shapes: Mapping[str, tuple[int, ...]]) -> Iterator[dict[str, np.ndarray]]:
+    """The numeric features `shapes` of data files `paths`, in order, at most _BATCH_ROWS rows at a time
+    ({key: (rows, *shape)}): the same batches for the writers' dataset-level stats and `tread stats`."""
+    for path in paths:
         if not path.is_file():
             raise DatasetError(f"{path}: data file missing")
-        return pq.read_table(path)
+        parquet = pq.ParquetFile(path)
+        missing = [key for key in shapes if key not in parquet.schema_arrow.names]
+        if missing:
+            raise DatasetError(f"{path}: field {missing[0]!r}: column missing from the data parquet")
+        for batch in parquet.iter_batches(batch_size=_BATCH_ROWS, columns=list(shapes)):
+            values = {}
+            for key, shape in shapes.items():
+                try:
+                    values[key] = _column_to_numpy(batch.column(key), shape)
+                except (ValueError, pa.ArrowInvalid) as exc:
+                    raise DatasetError(f"{path}: field {key!r}: {exc}") from exc
+            yield values
 
 
 def _load_info(root: Path) -> dict[str, Any]:
@@ -296,7 +401,7 @@ def _load_tasks(path: Path) -> tuple[str, ...]:
     return tuple(by_index[i] for i in range(len(by_index)))
 
 
-def _load_episodes(root: Path, video_keys: Sequence[str]) -> tuple[pa.Table, list[EpisodeMeta]]:
+def _load_episodes(root: Path, video_keys: Sequence[str]) -> list[EpisodeMeta]:
     files = sorted((root / EPISODES_DIR).glob("chunk-*/file-*.parquet"))
     if not files:
         raise DatasetError(f"{root / EPISODES_DIR}: no episode metadata (chunk-*/file-*.parquet)")
@@ -306,24 +411,21 @@ def _load_episodes(root: Path, video_keys: Sequence[str]) -> tuple[pa.Table, lis
     ]  # fmt: skip
     for key in video_keys:
         required += [f"videos/{key}/chunk_index", f"videos/{key}/file_index", f"videos/{key}/from_timestamp"]
-    tables, metas = [], []
+    metas = []
     for path in files:
-        table = pq.read_table(path)
-        missing = [c for c in required if c not in table.column_names]
+        names = pq.read_schema(path).names
+        missing = [c for c in required if c not in names]
         if missing:
             raise DatasetError(f"{path}: columns missing: {', '.join(missing)}")
-        for row in table.select(
-            required
-            + [f"videos/{k}/to_timestamp" for k in video_keys if f"videos/{k}/to_timestamp" in table.column_names]
-        ).to_pylist():
-            metas.append(_episode_meta(row, video_keys, path))
-        tables.append(table)
+        columns = required + [f"videos/{k}/to_timestamp" for k in video_keys if f"videos/{k}/to_timestamp" in names]
+        for batch in pq.ParquetFile(path).iter_batches(batch_size=CHUNK_SIZE, columns=columns):
+            metas += [_episode_meta(row, video_keys, path) for row in batch.to_pylist()]
     seen: set[int] = set()
     for meta in metas:
         if meta.index in seen:
             raise DatasetError(f"{meta.meta_file}: episode {meta.index}: field 'episode_index' appears twice")
         seen.add(meta.index)
-    return pa.concat_tables(tables, promote_options="permissive"), metas
+    return metas
 
 
 def _episode_meta(row: dict[str, Any], video_keys: Sequence[str], path: Path) -> EpisodeMeta:
@@ -362,9 +464,9 @@ def _is_numeric(feature: Mapping[str, Any]) -> bool:
         return False
 
 
-def _column_to_numpy(column: pa.ChunkedArray, shape: tuple[int, ...]) -> np.ndarray:
+def _column_to_numpy(column: pa.ChunkedArray | pa.Array, shape: tuple[int, ...]) -> np.ndarray:
     """A (nested) list or scalar column as an array (rows, *shape)."""
-    values = column.combine_chunks()
+    values = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
     rows = len(values)
     if values.null_count:
         raise ValueError(f"{values.null_count} empty values")
@@ -389,10 +491,24 @@ class _BadStream(Exception):
     pass
 
 
+# Wanted frames further apart than this are reached by a seek, not by decoding every frame between
+# them (LeRobot encodes a keyframe every 2 frames; an episode's first and last frame, or its
+# segments' first frames, are seconds apart). Closer ones (a 2 fps clip of a 10-30 fps video) are
+# decoded in one forward pass.
+SEEK_GAP_S = 1.0
+
+
 def decode_nearest(path: Path, times: Sequence[float], fps: float) -> list[np.ndarray | None]:
     """For each sorted time (seconds), the RGB frame whose pts time is nearest, if within half a
     frame at the dataset's `fps`, which the stream's own frame rate must match."""
     tolerance = 0.5 / fps
+    runs: list[list[float]] = []  # times close enough to be decoded in one pass
+    for t in times:
+        if runs and t - runs[-1][-1] <= SEEK_GAP_S:
+            runs[-1].append(t)
+        else:
+            runs.append([t])
+    best: list[av.VideoFrame | None] = []
     with av.open(str(path)) as container:
         if not container.streams.video:
             raise _BadStream("no video stream")
@@ -400,12 +516,15 @@ def decode_nearest(path: Path, times: Sequence[float], fps: float) -> list[np.nd
         rate = stream.average_rate or stream.guessed_rate
         if rate and abs(float(rate) - fps) > 0.01 * fps:  # frames would be matched to the wrong times
             raise _BadStream(f"the video stream runs at {float(rate):g} fps but field 'fps' of {INFO_PATH} says {fps:g}")
-        stream.thread_type = "AUTO"
-        seek_from = max(times[0] - tolerance, 0.0)
-        best, first_time = _scan(container, stream, seek_from, times, tolerance)
-        if first_time is not None and first_time > times[0] + tolerance and seek_from > 0:
-            # The seek landed after the first wanted frame (unusual keyframe index): decode from the start.
-            best, _ = _scan(container, stream, 0.0, times, tolerance)
+        # PyAV's default (slice threads): frame threading ("AUTO") costs more than it saves on the few
+        # frames one request needs, and preparation already runs a process per core.
+        for run in runs:
+            seek_from = max(run[0] - tolerance, 0.0)
+            found, first_time = _scan(container, stream, seek_from, run, tolerance)
+            if first_time is not None and first_time > run[0] + tolerance and seek_from > 0:
+                # The seek landed after the first wanted frame (unusual keyframe index): decode from the start.
+                found, _ = _scan(container, stream, 0.0, run, tolerance)
+            best += found
     return [frame.to_ndarray(format="rgb24") if frame is not None else None for frame in best]
 
 
@@ -461,24 +580,30 @@ class WriteReport:
 
 
 class _DatasetBuilder:
-    """Collects episodes of a dataset being written under `root` and writes its metadata at the end."""
+    """Collects episodes of a dataset being written under `root` and writes its metadata at the end.
+
+    Memory does not grow with the episodes: rows go to the data files as they come, meta/episodes rows in
+    batches, and the dataset-level stats come from passes over the data files at the end.
+    """
 
     def __init__(self, root: Path, fps: float, features: dict[str, dict[str, Any]]) -> None:
         self.root, self.fps, self.features = root, fps, features
         self.video_keys = [k for k, ft in features.items() if ft["dtype"] == "video"]
         self.numeric_keys = [k for k, ft in features.items() if _is_numeric(ft)]
+        self.episodes = 0
         self.frames = 0
         self._tasks: dict[str, int] = {}
-        self._episode_rows: list[dict[str, Any]] = []
-        self._values: dict[str, list[np.ndarray]] = {k: [] for k in self.numeric_keys}
-        self._video_stats: dict[str, list[Stats]] = {k: [] for k in self.video_keys}
+        self._episode_rows: list[dict[str, Any]] = []  # not yet written to meta/episodes
+        self._video_stats: dict[str, _WeightedStats] = {}
+        self._data_paths: list[Path] = []  # one per _EPISODES_PER_DATA_FILE episodes
         self._writer: pq.ParquetWriter | None = None
+        self._episodes_writer: pq.ParquetWriter | None = None
 
     def add_episode(
         self, data: pa.Table, length: int, task: str, videos: Mapping[str, VideoRef], video_stats: Mapping[str, Stats]
     ) -> None:
         """Append one episode: `data` holds its non-bookkeeping columns (any bookkeeping ones are renumbered)."""
-        episode = len(self._episode_rows)
+        episode = self.episodes
         task_index = self._tasks.setdefault(task, len(self._tasks))
         bookkeeping = {
             "timestamp": pa.array(np.arange(length) / self.fps, pa.float32()),
@@ -495,18 +620,17 @@ class _DatasetBuilder:
             for n in names
         ]
         table = pa.Table.from_arrays(columns, names=names)
-        if self._writer is None:
-            path = self.root / DEFAULT_DATA_PATH.format(chunk_index=0, file_index=0)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            self._writer = pq.ParquetWriter(path, table.schema.remove_metadata())
+        data_chunk, data_file = divmod(episode // _EPISODES_PER_DATA_FILE, CHUNK_SIZE)
+        if episode % _EPISODES_PER_DATA_FILE == 0:
+            self._open_data_file(data_chunk, data_file, table.schema.remove_metadata())
         self._writer.write_table(table.select(self._writer.schema.names).cast(self._writer.schema))
 
         row: dict[str, Any] = {
             "episode_index": episode,
             "tasks": [task],
             "length": length,
-            "data/chunk_index": 0,
-            "data/file_index": 0,
+            "data/chunk_index": data_chunk,
+            "data/file_index": data_file,
             "dataset_from_index": self.frames,
             "dataset_to_index": self.frames + length,
         }
@@ -520,36 +644,65 @@ class _DatasetBuilder:
         for key in self.video_keys:
             if key in video_stats:
                 episode_stats[key] = dict(video_stats[key])
-                self._video_stats[key].append(episode_stats[key])
-        for key in self.numeric_keys:
-            values = _column_to_numpy(table[key], tuple(self.features[key]["shape"]))
-            self._values[key].append(values)
-            episode_stats[key] = exact_stats(values)
+                if key in self._video_stats:
+                    self._video_stats[key].add(episode_stats[key])
+                elif episode == 0:  # dataset-level video stats only where every episode has them
+                    self._video_stats[key] = _WeightedStats.of(episode_stats[key])
+            else:
+                self._video_stats.pop(key, None)
+        arrays = {key: _column_to_numpy(table[key], tuple(self.features[key]["shape"])) for key in self.numeric_keys}
+        moments = {key: Moments.of(values) for key, values in arrays.items()}
+        episode_quantiles = quantiles(lambda: (arrays,), moments)
+        for key, part in moments.items():
+            episode_stats[key] = part.stats() | episode_quantiles[key]
         for key, stats in episode_stats.items():
             for name, value in stats.items():
                 row[f"stats/{key}/{name}"] = value.tolist()
         row["meta/episodes/chunk_index"] = 0
         row["meta/episodes/file_index"] = 0
         self._episode_rows.append(row)
+        if len(self._episode_rows) == _EPISODE_ROWS_PER_WRITE:
+            self._write_episode_rows()
+        self.episodes += 1
         self.frames += length
+
+    def _open_data_file(self, chunk_index: int, file_index: int, schema: pa.Schema) -> None:
+        """Close the data file being written, if any, and start the next one (with the first one's schema)."""
+        if self._writer is not None:
+            schema = self._writer.schema
+            self._writer.close()
+        self._data_paths.append(self.root / DEFAULT_DATA_PATH.format(chunk_index=chunk_index, file_index=file_index))
+        self._writer = pq.ParquetWriter(_parent_made(self._data_paths[-1]), schema)
+
+    def _write_episode_rows(self) -> None:
+        """Append the buffered rows to meta/episodes; the first batch's column types are the file's."""
+        if self._episodes_writer is None:
+            table = pa.Table.from_pylist(self._episode_rows)
+            self._episodes_writer = pq.ParquetWriter(_parent_made(self.root / EPISODES_FILE), table.schema)
+        else:
+            table = pa.Table.from_pylist(self._episode_rows, schema=self._episodes_writer.schema)
+        self._episodes_writer.write_table(table)
+        self._episode_rows = []
 
     def finish(self, info: Mapping[str, Any]) -> None:
         """Write meta/ from `info` (fps, features, robot_type, video_path, ...) plus the totals."""
         if self._writer is None:
             raise DatasetError(f"{self.root}: no episodes to write")
         self._writer.close()
-        pq.write_table(pa.Table.from_pylist(self._episode_rows), _parent_made(self.root / EPISODES_FILE))
+        if self._episode_rows:
+            self._write_episode_rows()
+        self._episodes_writer.close()
         _write_tasks(self.root / TASKS_PATH, list(self._tasks))
-        stats: dict[str, Stats] = {}
-        for key, parts in self._video_stats.items():
-            if parts and len(parts) == len(self._episode_rows):
-                stats[key] = _aggregate_stats(parts)
-        for key, parts in self._values.items():
-            stats[key] = exact_stats(np.concatenate(parts))
+        stats = {key: aggregate.stats() for key, aggregate in self._video_stats.items()}
+        # From the data files, batch by batch as `tread stats` reads them, so that both give the same bits.
+        shapes = {key: tuple(self.features[key]["shape"]) for key in self.numeric_keys}
+        moments = moments_of(_feature_batches(self._data_paths, shapes))
+        exact = quantiles(lambda: _feature_batches(self._data_paths, shapes), moments)
+        for key in self.numeric_keys:
+            stats[key] = moments[key].stats() | exact[key]
         _write_json(self.root / STATS_PATH, {k: {n: v.tolist() for n, v in s.items()} for k, s in stats.items()})
         if (norm := openpi_norm_stats(stats)) is not None:
             (self.root / NORM_STATS_FILE).write_text(serialize(norm))
-        episodes = len(self._episode_rows)
         full_info = {
             "codebase_version": CODEBASE_VERSION,
             "robot_type": None,
@@ -557,54 +710,45 @@ class _DatasetBuilder:
             "data_files_size_in_mb": 100,  # lerobot's file size limits, kept for its own later appends
             "video_files_size_in_mb": 200,
             **info,
-            "total_episodes": episodes,
+            "total_episodes": self.episodes,
             "total_frames": self.frames,
             "total_tasks": len(self._tasks),
             "fps": self.fps,
-            "splits": {"train": f"0:{episodes}"},
+            "splits": {"train": f"0:{self.episodes}"},
             "data_path": DEFAULT_DATA_PATH,
             "features": self.features,
         }
         _write_json(self.root / INFO_PATH, full_info)
 
     def close(self) -> None:
-        """Release the data file after a failure (finish closes it on success)."""
-        if self._writer is not None and self._writer.is_open:
-            self._writer.close()
+        """Release the data and meta/episodes files after a failure (finish closes them on success)."""
+        for writer in (self._writer, self._episodes_writer):
+            if writer is not None and writer.is_open:
+                writer.close()
 
 
-def exact_stats(values: np.ndarray) -> Stats:
-    """Stats over frames (axis 0), shaped like one frame's value: the keys lerobot writes (quantiles exact)."""
-    as_float = values.astype(np.float64)
-    stats = {
-        "min": values.min(axis=0),
-        "max": values.max(axis=0),
-        "mean": as_float.mean(axis=0),
-        "std": as_float.std(axis=0),
-        "count": np.array([len(values)]),
-    }
-    stats.update({name: np.quantile(as_float, q, axis=0) for name, q in _QUANTILES.items()})
-    return stats
+@dataclass
+class _WeightedStats:
+    """Episodes' stats combined count-weighted, as lerobot aggregates them (quantiles are averaged, not exact),
+    as running sums: moments, and the sum of count x quantile over the episodes (a quantile one lacks is dropped)."""
 
+    moments: Moments
+    quantile_sums: dict[str, np.ndarray]
 
-def _aggregate_stats(parts: Sequence[Stats]) -> Stats:
-    """Count-weighted combination, as lerobot aggregates episodes (quantiles are averaged, not exact)."""
-    counts = np.array([p["count"][0] for p in parts], dtype=np.float64)
-    weights = (counts / counts.sum()).reshape((-1,) + (1,) * np.ndim(parts[0]["mean"]))
-    means = np.stack([p["mean"] for p in parts])
-    mean = (weights * means).sum(axis=0)
-    variance = (weights * (np.stack([p["std"] for p in parts]) ** 2 + (means - mean) ** 2)).sum(axis=0)
-    combined = {
-        "min": np.min(np.stack([p["min"] for p in parts]), axis=0),
-        "max": np.max(np.stack([p["max"] for p in parts]), axis=0),
-        "mean": mean,
-        "std": np.sqrt(variance),
-        "count": np.array([int(counts.sum())]),
-    }
-    for name in _QUANTILES:
-        if all(name in p for p in parts):
-            combined[name] = (weights * np.stack([p[name] for p in parts])).sum(axis=0)
-    return combined
+    @classmethod
+    def of(cls, stats: Stats) -> _WeightedStats:
+        moments = Moments.from_stats(stats)
+        return cls(moments, {name: moments.count * np.asarray(stats[name], np.float64) for name in QUANTILES if name in stats})
+
+    def add(self, stats: Stats) -> None:
+        part = _WeightedStats.of(stats)
+        self.moments = self.moments.merged(part.moments)
+        self.quantile_sums = {
+            name: total + part.quantile_sums[name] for name, total in self.quantile_sums.items() if name in part.quantile_sums
+        }
+
+    def stats(self) -> Stats:
+        return self.moments.stats() | {name: s / self.moments.count for name, s in self.quantile_sums.items()}
 
 
 def _write_tasks(path: Path, tasks: Sequence[str]) -> None:
@@ -697,15 +841,16 @@ def write_dataset(
         raise DatasetError(f"{root}: unsupported vcodec {vcodec!r} (use one of {', '.join(_VIDEO_ENCODERS)})")
     if not isinstance(fps, int) or fps <= 0:
         raise DatasetError(f"{root}: fps must be a positive int, not {fps!r}")
-    stream = iter(episodes)
-    first = next(stream, None)
+    first, stream = first_and_all(episodes)
     if first is None:
         raise DatasetError(f"{root}: no episodes to write")
     features = _new_features(root, first, fps, encoder)
+    video_path = DEFAULT_VIDEO_PATH if first.frames else None
+    del first  # `stream` yields it again and then lets it go
     with staged_dir(root) as stage:
         builder = _DatasetBuilder(stage, fps, features)
         try:
-            for e, episode in enumerate(itertools.chain([first], stream)):
+            for e, episode in enumerate(stream):
                 length = _check_new_episode(root, e, episode, features)
                 videos, video_stats = {}, {}
                 for key, frames in episode.frames.items():
@@ -718,9 +863,23 @@ def write_dataset(
                     [_numpy_to_column(values) for values in episode.arrays.values()], names=list(episode.arrays)
                 )
                 builder.add_episode(data, length, episode.task, videos, video_stats)
-            builder.finish({"robot_type": robot_type, "video_path": DEFAULT_VIDEO_PATH if first.frames else None})
+            builder.finish({"robot_type": robot_type, "video_path": video_path})
         finally:
             builder.close()
+
+
+def first_and_all(items: Iterable[T]) -> tuple[T | None, Iterator[T]]:
+    """The first of `items` (None if there is none) and an iterator over all of them that lets go of each once
+    passed on, so that a stream of episodes stays one (itertools.chain would keep the first to the end)."""
+    stream = iter(items)
+    first = next(stream, None)
+    return first, _then(first, stream)
+
+
+def _then(first: T, rest: Iterator[T]) -> Iterator[T]:
+    yield first
+    del first
+    yield from rest
 
 
 def _new_features(root: Path, first: NewEpisode, fps: int, encoder: str) -> dict[str, dict[str, Any]]:
@@ -848,7 +1007,7 @@ def _image_stats(frames: np.ndarray) -> Stats:
         "mean": mean,
         "std": np.sqrt((hist * (levels - mean[:, None]) ** 2).sum(axis=1) / n),
     }
-    for name, q in _QUANTILES.items():
+    for name, q in QUANTILES.items():
         position = (n - 1) * q
         low = int(position)
         below, above = kth_smallest(low), kth_smallest(min(low + 1, n - 1))
@@ -894,11 +1053,15 @@ def write_subepisodes(
         raise DatasetError(f"{out_root}: no sub-episodes to write")
     for n, item in enumerate(items):
         _check_item(source, n, item)
-    video_files = {  # checked before anything is written
-        source.video_relpath(item.source_episode, key): source.video_file(item.source_episode, key).resolve()
-        for item in items
-        for key in source.video_keys
-    }
+    video_files: dict[str, Path] = {}  # checked before anything is written, each file once
+    for item in items:
+        for key in source.video_keys:
+            relpath = source.video_relpath(item.source_episode, key)
+            if relpath not in video_files:
+                video_files[relpath] = source.video_file(item.source_episode, key).resolve()
+    # Consecutive items are mostly parts of one source episode: read its rows and stats once for them.
+    episode_table = functools.lru_cache(maxsize=1)(source.episode_table)
+    video_stats_of = functools.lru_cache(maxsize=1)(functools.partial(source.episode_stats, features=source.video_keys))
 
     with staged_dir(out_root) as stage:
         builder = _DatasetBuilder(stage, source.fps, source.features)
@@ -907,7 +1070,7 @@ def write_subepisodes(
         try:
             for item in items:
                 meta = source.episode(item.source_episode)
-                rows = source.episode_table(meta.index).slice(item.start, item.end - item.start)
+                rows = episode_table(meta.index).slice(item.start, item.end - item.start)
                 videos = {}
                 for key in source.video_keys:
                     relpath = source.video_relpath(meta.index, key)
@@ -922,7 +1085,7 @@ def write_subepisodes(
                         ref.from_timestamp + item.start / source.fps,
                         ref.from_timestamp + item.end / source.fps,
                     )
-                video_stats = {k: v for k, v in source.episode_stats(meta.index).items() if k in source.video_keys}
+                video_stats = video_stats_of(meta.index)
                 builder.add_episode(rows, item.end - item.start, item.task, videos, video_stats)
             builder.finish(source.info)
         finally:

@@ -5,7 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from tread_local.episodes import Episode
+from tread_local.config import RunConfig
+from tread_local.episodes import Episode, EpisodeError
 from tread_local.formats.lerobot_v3 import INFO_PATH, DatasetError
 
 SourceKind = Literal["lerobot_v3", "libero_hdf5"]
@@ -17,7 +18,10 @@ def source_kind(path: str | Path) -> SourceKind:
     path = Path(path)
     if path.is_dir() and (path / INFO_PATH).is_file():
         return "lerobot_v3"
-    from tread_local.sources.libero_hdf5 import SUFFIXES, is_hdf5_path  # h5py only where it is needed
+    from tread_local.sources.libero_hdf5 import (  # h5py only where it is needed
+        SUFFIXES,
+        is_hdf5_path,
+    )
 
     if is_hdf5_path(path):
         return "libero_hdf5"
@@ -43,3 +47,15 @@ def open_source(path: str | Path, camera: str | None = None) -> list[Episode]:
     from tread_local.sources.libero_hdf5 import open_libero_hdf5
 
     return open_libero_hdf5(path, camera)
+
+
+def config_episodes(config: RunConfig) -> list[Episode]:
+    """The episodes a run config names (`episodes`, in its order; default: all), metadata only."""
+    episodes = open_source(config.dataset, config.camera)
+    if config.episodes is not None:
+        by_index = {ep.index: ep for ep in episodes}
+        missing = [i for i in config.episodes if i not in by_index]
+        if missing:
+            raise EpisodeError(f"{config.dataset}: episodes {missing} not in the dataset (field 'episodes')")
+        episodes = [by_index[i] for i in config.episodes]
+    return episodes

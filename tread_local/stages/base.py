@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 from pydantic import BaseModel, ValidationError
 
-from tread_local.backends.base import Answer, Request, SamplingSettings
+from tread_local.backends.base import Answer, Message, Request, SamplingSettings
 from tread_local.cards import ModelCard
 from tread_local.config import RunConfig
 from tread_local.episodes import Episode
@@ -34,6 +34,9 @@ class StageContext:
 class StageRunner(ABC):
     name: Stage
     prompt_sha256: str
+    # The fixed opening of every request of the stage (system prompt, few-shot turns): first in
+    # the prompt so that engines with prefix caching reuse it; one object, shared by every request.
+    prefix: tuple[Message, ...] = ()
 
     def __init__(self, ctx: StageContext) -> None:
         self.ctx = ctx
@@ -44,7 +47,8 @@ class StageRunner(ABC):
 
     @abstractmethod
     def requests(self, episode: Episode, labels: EpisodeLabels) -> list[Request]:
-        """The requests this stage sends for one episode (raises EpisodeError on bad input)."""
+        """The requests this stage sends for one episode (raises EpisodeError on bad input). Changes
+        nothing: it runs in the preparation workers, on a copy of the labels."""
 
     @abstractmethod
     def apply(self, episode: Episode, labels: EpisodeLabels, answers: list[Answer]) -> None:

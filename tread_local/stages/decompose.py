@@ -20,6 +20,7 @@ class DecomposeStage(StageRunner):
         self.prompt_sha256 = self.prompt.sha256
         self.model = plan_model(ctx.config.decompose.max_subtasks)
         self.schema = json_schema(self.model)
+        self.prefix = (Message("system", (self.prompt.render_system(),)),)
 
     def requests(self, episode: Episode, labels: EpisodeLabels) -> list[Request]:
         if not episode.instruction.strip():
@@ -27,11 +28,8 @@ class DecomposeStage(StageRunner):
         episode.check(min_frames(self.ctx.config.segment.min_segment_s, episode.fps))
         first = episode.frames(self.ctx.camera, [0])[0]
         text = self.prompt.render_user(instruction=episode.instruction, max_subtasks=self.ctx.config.decompose.max_subtasks)
-        messages = (
-            Message("system", (self.prompt.render_system(),)),
-            Message("user", (Image(first), text)),
-        )
-        return [Request(self.request_id(episode), messages, self.schema, self.ctx.sampling)]
+        messages = (Message("user", (Image(first), text)),)
+        return [Request(self.request_id(episode), messages, self.schema, self.ctx.sampling, self.prefix)]
 
     def apply(self, episode: Episode, labels: EpisodeLabels, answers: list[Answer]) -> None:
         answer = validate(self.model, answers[0], episode, self.name)

@@ -23,6 +23,7 @@ class DiversifyStage(StageRunner):
         self.k = ctx.config.diversify.k
         self.model = paraphrases_model(self.k)
         self.schema = json_schema(self.model)
+        self.prefix = (Message("system", (self.prompt.render_system(),)),)
 
     def ready(self, labels: EpisodeLabels) -> bool:
         return labels.finished("segment")
@@ -30,13 +31,13 @@ class DiversifyStage(StageRunner):
     def requests(self, episode: Episode, labels: EpisodeLabels) -> list[Request]:
         assert labels.segments is not None
         firsts = episode.frames(self.ctx.camera, [s.start_frame for s in labels.segments])
-        system = Message("system", (self.prompt.render_system(),))
         return [
             Request(
                 self.request_id(episode, i),
-                (system, Message("user", (Image(frame), self.prompt.render_user(label=seg.label, k=self.k)))),
+                (Message("user", (Image(frame), self.prompt.render_user(label=seg.label, k=self.k))),),
                 self.schema,
                 self.ctx.sampling,
+                self.prefix,
             )
             for i, (seg, frame) in enumerate(zip(labels.segments, firsts, strict=True))
         ]

@@ -13,11 +13,23 @@ from tread_local.episodes import Episode
 from tread_local.kinematics import REFINE_RULE, candidates, refine_starts
 from tread_local.labels import EpisodeLabels, Segment
 from tread_local.prompts import load_prompt
-from tread_local.repair import FrameRange, Repair, RepairRejected, frame_to_seconds, min_frames, repair_segments
-from tread_local.schemas import json_schema, segmentation_json, segmentation_model, segmentation_times
+from tread_local.repair import (
+    FrameRange,
+    Repair,
+    RepairRejected,
+    frame_to_seconds,
+    min_frames,
+    repair_segments,
+)
+from tread_local.schemas import (
+    json_schema,
+    segmentation_json,
+    segmentation_model,
+    segmentation_times,
+)
 from tread_local.sources.lerobot_v3 import open_lerobot_v3
 from tread_local.stages.base import AnswerRejected, StageContext, StageRunner, validate
-from tread_local.video import VideoSampling, episode_video
+from tread_local.video import episode_video, sample_indices
 
 
 class FewShotExample(BaseModel):
@@ -75,23 +87,24 @@ class SegmentStage(StageRunner):
         self.prompt_sha256 = hashlib.sha256((self.prompt.sha256 + few_shot_sha).encode()).hexdigest()
         # Fixed instructions and worked examples come first, identical for every episode, so
         # engines with prefix caching reuse them; the episode's own video and text come last.
-        self.prefix: tuple[Message, ...] = (Message("system", (self.prompt.render_system(),)),)
+        prefix: tuple[Message, ...] = (Message("system", (self.prompt.render_system(),)),)
         if few_shot.examples:
             by_index = {ep.index: ep for ep in open_lerobot_v3(few_shot.dataset, few_shot.camera)}
             for ex in few_shot.examples:
                 if ex.episode not in by_index:
                     raise ValueError(f"{ctx.config.segment.few_shot}: example episode {ex.episode} not in {few_shot.dataset}")
                 ep = by_index[ex.episode]
-                turn, _ = self._user_turn(ep, ex.plan, ep.cameras[0])  # cameras[0]: few_shot.camera or the first
-                self.prefix += (turn, Message("assistant", (segmentation_json(ex.plan, ex.segments),)))
+                turn = self._user_turn(ep, ex.plan, ep.cameras[0])  # cameras[0]: few_shot.camera or the first
+                prefix += (turn, Message("assistant", (segmentation_json(ex.plan, ex.segments),)))
+        self.prefix = prefix
 
     def ready(self, labels: EpisodeLabels) -> bool:
         return labels.finished("decompose")
 
-    def _user_turn(self, episode: Episode, plan: list[str], camera: str) -> tuple[Message, VideoSampling]:
-        video, sampling = episode_video(episode, camera, self.ctx.card.video)
+    def _user_turn(self, episode: Episode, plan: list[str], camera: str) -> Message:
+        video, _ = episode_video(episode, camera, self.ctx.card.video)
         text = self.prompt.render_user(duration=episode.duration, instruction=episode.instruction, plan=plan)
-        return Message("user", (video, text)), sampling
+        return Message("user", (video, text))
 
     def _answer_model(self, episode: Episode, plan: list[str]) -> type[BaseModel]:
         return segmentation_model(tuple(plan), episode.duration, self.ctx.config.segment.time_resolution_s)
@@ -99,9 +112,8 @@ class SegmentStage(StageRunner):
     def requests(self, episode: Episode, labels: EpisodeLabels) -> list[Request]:
         assert labels.plan is not None
         model = self._answer_model(episode, labels.plan)
-        turn, labels.video = self._user_turn(episode, labels.plan, self.ctx.camera)
-        messages = self.prefix + (turn,)
-        return [Request(self.request_id(episode), messages, json_schema(model), self.ctx.sampling)]
+        turn = self._user_turn(episode, labels.plan, self.ctx.camera)
+        return [Request(self.request_id(episode), (turn,), json_schema(model), self.ctx.sampling, self.prefix)]
 
     def apply(self, episode: Episode, labels: EpisodeLabels, answers: list[Answer]) -> None:
         assert labels.plan is not None
@@ -116,6 +128,7 @@ class SegmentStage(StageRunner):
             ranges, snapped = kinematic_refinement(ranges, episode, self.ctx.config.refine.window_s, shortest)
             repairs = repairs + snapped
         labels.answered_times = times
+        labels.video = sample_indices(episode.length, episode.fps, self.ctx.card.video)[1]  # what `requests` showed
         labels.repairs.extend(repairs)
         labels.segments = [
             Segment(
