@@ -122,7 +122,9 @@ class StagesReport:
             mine.engine_seconds += c.engine_seconds
 
     def to_dict(self) -> dict[str, object]:
-        per_s = (lambda n: n / self.seconds) if self.seconds > 0 else (lambda n: 0.0)
+        def per_s(n: float) -> float:
+            return n / self.seconds if self.seconds > 0 else 0.0
+
         return {"worker": self.worker, "episodes": self.episodes, "seconds": self.seconds, "load_seconds": self.load_seconds,
                 "episodes_per_s": per_s(self.episodes), "tokens": self.tokens, "tokens_per_s": per_s(self.tokens),
                 "slots": self.slots, "engine_seconds": self.engine_seconds, "engine_window": self.engine_window,

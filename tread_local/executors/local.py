@@ -26,7 +26,7 @@ def run(
 ) -> RunSummary:
     """Relabel holding the output folder's lock (a second run on it is refused). `backend`: an
     engine to use instead of the config's (tests); it is not closed here."""
-    engine = Engine(engine_spec(config)) if backend is None else Engine(engine_spec(config), lambda _: backend)
+    engine = Engine(engine_spec(config), None if backend is None else lambda _: backend)
     console = console or Console(stderr=True)
     with output_lock(config.output_dir):
         try:
