@@ -358,14 +358,17 @@ def main() -> None:
     console = Console(width=200)
     console.print(f"machine speed probe (a pure-Python loop; lower is faster): {probe:.2f} s before, {_cpu_probe():.2f} s after")
     cores = len(os.sched_getaffinity(0))
-    t = Table(title=f"pipeline cost with an instant engine, 100 episodes, {cores} cores (ms per episode; old: batch_size "
-                    f"{args.batch_size}, new: in_flight {args.in_flight})")
-    for col in ("engine", "old: stages", "new: stages", "old: whole run", "new: whole run", "speed-up (stages)"):
+    t = Table(title=f"pipeline cost with an instant engine, {cores} cores (ms per episode; old: batch_size "
+                    f"{args.batch_size}, new: in_flight {args.in_flight}; at N=100 the workers' start is a large share)")
+    for col in ("engine", "N", "old: stages", "new: stages", "old: whole run", "new: whole run", "speed-up (stages)"):
         t.add_column(col, justify="right")
-    for engine in ("instant", "server"):
-        o, n = results[("old", engine, 100)], results[("new", engine, 100)]
-        t.add_row(engine, f"{o['stages'] * 10:.1f}", f"{n['stages'] * 10:.1f}", f"{o['wall'] * 10:.1f}", f"{n['wall'] * 10:.1f}",
-                  f"{o['stages'] / n['stages']:.1f}x")
+    for (which, engine, size) in sorted(results, key=lambda k: (k[1] != "instant", k[2])):
+        if which != "new" or engine == "sim" or ("old", engine, size) not in results:
+            continue
+        o, n = results[("old", engine, size)], results[("new", engine, size)]
+        per = 1000 / size
+        t.add_row(engine, f"{size:,}", f"{o['stages'] * per:.1f}", f"{n['stages'] * per:.1f}", f"{o['wall'] * per:.1f}",
+                  f"{n['wall'] * per:.1f}", f"{o['stages'] / n['stages']:.1f}x")
     console.print(t)
     t = Table(title=f"a simulated engine of {SIM_SLOTS} slots x {SIM_LATENCY_S} s per request, {args.sim_episodes} episodes")
     for col in ("runner", "episodes/s (stages)", "engine busy (its own count)", "engine busy (the run reports)"):

@@ -203,10 +203,20 @@ def _count_row_group_reads(monkeypatch: pytest.MonkeyPatch) -> list[int]:
     return reads
 
 
-def test_an_episode_reads_only_its_row_group(source: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_row_groups_hold_whole_episodes_up_to_a_size(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Episodes are buffered into row groups of at least _ROWS_PER_GROUP rows (the last one: what is left)."""
+    monkeypatch.setattr(lerobot_v3, "_ROWS_PER_GROUP", 10)
+    write_dataset(tmp_path / "d", fps=FPS, episodes=[_episode(e, n) for e, n in enumerate(LENGTHS)])
+    meta = pq.ParquetFile(tmp_path / "d/data/chunk-000/file-000.parquet").metadata
+    assert [meta.row_group(g).num_rows for g in range(meta.num_row_groups)] == [5 + 9, 3 + 12, 7]
+
+
+def test_an_episode_reads_only_its_row_group(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(lerobot_v3, "_ROWS_PER_GROUP", 1)  # a row group per episode
+    write_dataset(tmp_path / "d", fps=FPS, episodes=[_episode(e, n) for e, n in enumerate(LENGTHS)])
     reads = _count_row_group_reads(monkeypatch)
-    ds = LeRobotV3Dataset(source)
-    assert pq.ParquetFile(source / "data/chunk-000/file-000.parquet").metadata.num_row_groups == len(LENGTHS)
+    ds = LeRobotV3Dataset(tmp_path / "d")
+    assert pq.ParquetFile(tmp_path / "d/data/chunk-000/file-000.parquet").metadata.num_row_groups == len(LENGTHS)
     for e in (3, 3, 1, 4, 0, 2):
         np.testing.assert_array_equal(ds.read_arrays(e)["action"], _episode(e, LENGTHS[e]).arrays["action"])
     assert reads == [3, 1, 4, 0, 2]  # one row group each; the repeat came from the cache

@@ -99,7 +99,7 @@ class RequestCache:
         self.path = path
         if readonly:
             self._db = sqlite3.connect(f"file:{path}?mode=ro", uri=True, isolation_level=None)
-            self._run: str | None = None
+            self._counts = [0, 0]
             return
         path.parent.mkdir(parents=True, exist_ok=True)
         self._db = sqlite3.connect(path, isolation_level=None)  # autocommit: a kill loses nothing stored
@@ -110,7 +110,8 @@ class RequestCache:
             "cached_tokens INTEGER, completion_tokens INTEGER, seconds REAL, stored_at TEXT, sent INTEGER NOT NULL DEFAULT 1)"
         )
         self._db.execute("CREATE TABLE IF NOT EXISTS runs (started TEXT PRIMARY KEY, hits INTEGER, misses INTEGER)")
-        self._run = None  # this run's row in `runs`, made at the first count
+        self._run: str | None = None  # this run's row in `runs`, made when its first counts are written
+        self._counts = [0, 0]  # this run's hits and misses so far
 
     def get(self, key: str, request_id: str) -> Answer | None:
         """The stored answer (with seconds 0: it cost no engine time now), or None."""
@@ -121,25 +122,32 @@ class RequestCache:
         return Answer(request_id, text, prompt, completion, 0.0, cached_tokens=cached)
 
     def count(self, *, hit: bool) -> None:
-        """One request of this run answered from the cache (hit) or sent to the engine (miss)."""
-        if self._run is None:
-            self._run = datetime.now(UTC).isoformat(timespec="microseconds")
-            self._db.execute("INSERT INTO runs VALUES (?, 0, 0)", (self._run,))
-        column = "hits" if hit else "misses"
-        self._db.execute(f"UPDATE runs SET {column} = {column} + 1 WHERE started = ?", (self._run,))
+        """One request of this run answered from the cache (hit) or sent to the engine (miss). Counted
+        here and written with the next answer stored (one commit for both) and at close: a kill loses
+        at most the counts since the last answer stored, never an answer."""
+        self._counts[0 if hit else 1] += 1
 
     def put(self, key: str, answer: Answer) -> None:
         if answer.error is not None:  # refusals are not answers: asked again next time
             return
         # `sent` counts how often the request reached a backend: more than 1 means an answer was paid twice.
-        self._db.execute(
-            "INSERT INTO answers VALUES (?, ?, ?, ?, ?, ?, ?, 1) ON CONFLICT(key) DO UPDATE SET text = excluded.text, "
-            "prompt_tokens = excluded.prompt_tokens, cached_tokens = excluded.cached_tokens, "
-            "completion_tokens = excluded.completion_tokens, seconds = excluded.seconds, stored_at = excluded.stored_at, "
-            "sent = sent + 1",
-            (key, answer.text, answer.prompt_tokens, answer.cached_tokens, answer.completion_tokens, answer.seconds,
-             datetime.now(UTC).isoformat(timespec="seconds")),
-        )
+        with self._db:  # one transaction: the answer and this run's counts
+            self._db.execute("BEGIN")
+            self._db.execute(
+                "INSERT INTO answers VALUES (?, ?, ?, ?, ?, ?, ?, 1) ON CONFLICT(key) DO UPDATE SET text = excluded.text, "
+                "prompt_tokens = excluded.prompt_tokens, cached_tokens = excluded.cached_tokens, "
+                "completion_tokens = excluded.completion_tokens, seconds = excluded.seconds, stored_at = excluded.stored_at, "
+                "sent = sent + 1",
+                (key, answer.text, answer.prompt_tokens, answer.cached_tokens, answer.completion_tokens, answer.seconds,
+                 datetime.now(UTC).isoformat(timespec="seconds")),
+            )
+            self._write_counts()
+
+    def _write_counts(self) -> None:
+        if any(self._counts):
+            self._run = self._run or datetime.now(UTC).isoformat(timespec="microseconds")
+            self._db.execute("INSERT INTO runs VALUES (?, ?, ?) ON CONFLICT(started) DO UPDATE SET hits = excluded.hits, "
+                             "misses = excluded.misses", (self._run, *self._counts))
 
     def stats(self) -> CacheStats:
         entries, resent = self._db.execute("SELECT COUNT(*), COUNT(*) FILTER (WHERE sent > 1) FROM answers").fetchone()
@@ -147,4 +155,6 @@ class RequestCache:
         return CacheStats(entries, resent, [tuple(r) for r in runs])
 
     def close(self) -> None:
+        if any(self._counts):
+            self._write_counts()
         self._db.close()

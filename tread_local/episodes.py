@@ -45,10 +45,7 @@ class Episode:
 
     def frames(self, camera: str, indices: Sequence[int]) -> np.ndarray:
         if camera not in self.cameras:
-            raise EpisodeError(
-                f"{self.source}: episode {self.index}: unknown camera key {camera!r} "
-                f"(field 'camera'; available: {', '.join(self.cameras)})"
-            )
+            raise self.unknown_camera(camera)
         bad = [i for i in indices if not 0 <= i < self.length]
         if bad:
             raise EpisodeError(
@@ -56,13 +53,20 @@ class Episode:
             )
         return self.read_frames(camera, list(indices))
 
+    def unknown_camera(self, camera: str) -> EpisodeError:
+        return EpisodeError(
+            f"{self.source}: episode {self.index}: unknown camera key {camera!r} "
+            f"(field 'camera'; available: {', '.join(self.cameras)})"
+        )
+
     def arrays(self) -> dict[str, np.ndarray]:
         return self.read_arrays()
 
-    def check(self, min_frames: int) -> None:
+    def check(self, min_frames: int) -> dict[str, np.ndarray]:
         """What the stages and the exports rely on, checked before an episode's first request:
         at least one minimum segment of frames, finite numeric columns, and every camera's video
-        decodable at its first and last frame (a truncated file fails here, not half-way)."""
+        decodable at its first and last frame (a truncated file fails here, not half-way).
+        Returns each camera's first frame, decoded for the check (stage 1 shows one)."""
         if self.length < min_frames:
             raise EpisodeError(
                 f"{self.source}: episode {self.index}: field 'length': {self.length} frame{'s' * (self.length != 1)}, fewer than one "
@@ -75,5 +79,4 @@ class Episode:
                     f"{self.source}: episode {self.index}: field {key!r}: NaN or infinite values in "
                     f"{len(rows)} frames, the first at frame {rows[0]}"
                 )
-        for camera in self.cameras:
-            self.frames(camera, [0, self.length - 1])
+        return {camera: self.frames(camera, [0, self.length - 1])[0] for camera in self.cameras}

@@ -16,6 +16,7 @@ the order answers arrive in changes nothing written.
 from __future__ import annotations
 
 import multiprocessing
+import multiprocessing.forkserver
 import os
 import queue
 import time
@@ -137,13 +138,21 @@ def default_prepare_workers() -> int:
     return len(os.sched_getaffinity(0))
 
 
-def _preparation_pool(workers: int, setup: Setup) -> Executor:
-    """`workers` processes forked from a clean forkserver (never from this process, whose engine
-    threads a fork would copy mid-flight), each started once with the setup; 0: one thread here."""
-    if workers == 0:
-        return ThreadPoolExecutor(1, thread_name_prefix="prepare", initializer=start, initargs=(setup,))
+def _forkserver() -> multiprocessing.context.BaseContext:
+    """The context of the preparation workers: forked from a clean forkserver (never from this
+    process, whose engine threads a fork would copy mid-flight) that has imported what they run.
+    The server is started here, in the background, if it is not running yet: its imports (about a
+    second) overlap the runner's own start instead of delaying the first request."""
     context = multiprocessing.get_context("forkserver")
     context.set_forkserver_preload(["tread_local.prepare"])
+    multiprocessing.forkserver.ensure_running()
+    return context
+
+
+def _preparation_pool(workers: int, setup: Setup, context: multiprocessing.context.BaseContext | None) -> Executor:
+    """`workers` processes of `context`, each started once with the setup; 0: one thread here."""
+    if workers == 0:
+        return ThreadPoolExecutor(1, thread_name_prefix="prepare", initializer=start, initargs=(setup,))
     return ProcessPoolExecutor(workers, mp_context=context, initializer=start, initargs=(setup,))
 
 
@@ -188,12 +197,13 @@ class _Scheduler:
         self.config, self.stages, self.engine, self.store, self.cache = config, stages, engine, store, cache
         self.retry_failed, self.console = retry_failed, console
         self.spec = engine.spec
+        self.workers = default_prepare_workers() if config.prepare_workers is None else config.prepare_workers
+        self.context = _forkserver() if self.workers else None
         self.episodes = config_episodes(config)
         camera = config.camera or (self.episodes[0].cameras[0] if self.episodes else "")
         self.setup = Setup(config, stages, camera, self.spec.card, self.spec.sampling, model_identity(self.spec.card),
                            cache.path, self.spec.backend, dict(os.environ), os.getpid())
         self.runners: dict[Stage, StageRunner] = make_stages(StageContext(config, self.spec.card, camera, self.spec.sampling), stages)
-        self.workers = default_prepare_workers() if config.prepare_workers is None else config.prepare_workers
         self.report = StagesReport(worker)
         self.events: queue.SimpleQueue[tuple[str, object, Future]] = queue.SimpleQueue()  # completions, from any thread
         self.pool: Executor | None = None
@@ -288,7 +298,7 @@ class _Scheduler:
                 if ep is None:
                     return
             if self.pool is None:
-                self.pool = _preparation_pool(self.workers, self.setup)
+                self.pool = _preparation_pool(self.workers, self.setup, self.context)
             task = Task(ep.episode.index, self.stages[ep.stage], ep.record, ep.retry)
             future = self.pool.submit(prepare, task)
             self.preparing += 1

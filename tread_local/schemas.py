@@ -8,14 +8,25 @@ allowed values (lm-format-enforcer ignores minimum/maximum, and an unbounded num
 
 from __future__ import annotations
 
+import copy
 import functools
 import hashlib
 import itertools
 import json
 from collections.abc import Iterator, Sequence
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field, create_model
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    Strict,
+    ValidationInfo,
+    WithJsonSchema,
+    create_model,
+    model_validator,
+)
 
 # A sub-task label or paraphrase: starts with a letter, at most 80 characters, no control
 # characters or quotes, so that the text is safe as a LeRobot task string and a prompt.
@@ -50,28 +61,69 @@ def time_grid(duration_s: float, resolution_s: float) -> list[float]:
     return grid
 
 
-# The segment stage asks for the same model when it sends (in a preparation worker) and when it
-# validates (in the runner); a model class costs ~100 KB, so only the last few are kept per process.
-@functools.lru_cache(maxsize=32)
-def segmentation_model(plan: tuple[str, ...], duration_s: float, resolution_s: float) -> type[_Answer]:
-    """Stage 2 (segment): start/end seconds for each sub-task of `plan`, in plan order.
+@functools.lru_cache(maxsize=64)
+def time_type(duration_s: float, resolution_s: float) -> Any:
+    """A stage-2 time: one of `time_grid(duration_s, resolution_s)`, a JSON number (strict: no strings).
+
+    The JSON schema is the one pydantic writes for a Literal of the grid (an enum of numbers), but
+    checking membership in a set costs pydantic far less to build than a Literal of a hundred
+    values, and stage 2 builds a model per episode duration."""
+    grid = time_grid(duration_s, resolution_s)
+    allowed = frozenset(grid)
+
+    def on_grid(t: float) -> float:
+        if t not in allowed:
+            raise ValueError(f"{t} is not one of the allowed times (multiples of {resolution_s:g} s from 0 to {duration_s:g})")
+        return t
+
+    return Annotated[float, Strict(), AfterValidator(on_grid), WithJsonSchema({"enum": grid, "type": "number"})]
+
+
+class _Segmentation(_Answer):
+    @model_validator(mode="after")
+    def _labels_of_the_plan(self, info: ValidationInfo) -> _Segmentation:
+        plan = (info.context or {}).get("plan")
+        if plan is None or len(plan) != len(type(self).model_fields):
+            raise ValueError(f"a segmentation of {len(type(self).model_fields)} sub-tasks is validated with context={{'plan': [...]}}")
+        for key, label in zip(type(self).model_fields, plan, strict=True):
+            if getattr(self, key).subtask != label:
+                raise ValueError(f"{key}.subtask is {getattr(self, key).subtask!r}, not the plan's {label!r}")
+        return self
+
+
+@functools.lru_cache(maxsize=64)
+def segmentation_model(subtasks: int, duration_s: float, resolution_s: float) -> type[_Answer]:
+    """Stage 2 (segment): start/end seconds for each of `subtasks` sub-tasks, in plan order.
 
     The number and order of the sub-tasks are fixed by the schema: one required key per
-    sub-task (`subtask_1`, `subtask_2`, ...), each holding the sub-task's label as a constant,
-    and times drawn from `time_grid(duration_s, resolution_s)`.
+    sub-task (`subtask_1`, `subtask_2`, ...), each holding the sub-task's label, and times drawn
+    from `time_grid(duration_s, resolution_s)`. The labels are the episode's plan: an answer is
+    validated with `context={"plan": plan}` (another label is an error) and asked for with
+    `segmentation_schema(plan, ...)`, this model's schema with each label a constant. One model per
+    count and grid rather than per plan: pydantic takes milliseconds to build one, and every episode
+    has its own plan.
     """
-    Time = Literal[tuple(time_grid(duration_s, resolution_s))]  # type: ignore[valid-type]
+    Time = time_type(duration_s, resolution_s)
     fields: dict[str, Any] = {}
-    for i, label in enumerate(plan, start=1):
-        segment = create_model(
-            f"Segment{i}",
-            __base__=_Answer,
-            subtask=(Literal[label], ...),  # type: ignore[valid-type]
-            start=(Time, ...),
-            end=(Time, ...),
-        )
+    for i in range(1, subtasks + 1):
+        segment = create_model(f"Segment{i}", __base__=_Answer, subtask=(str, ...), start=(Time, ...), end=(Time, ...))
         fields[f"subtask_{i}"] = (segment, ...)
-    return create_model("Segmentation", __base__=_Answer, **fields)
+    return create_model("Segmentation", __base__=_Segmentation, **fields)
+
+
+@functools.lru_cache(maxsize=64)
+def _segmentation_schema(subtasks: int, duration_s: float, resolution_s: float) -> dict[str, Any]:
+    return json_schema(segmentation_model(subtasks, duration_s, resolution_s))
+
+
+def segmentation_schema(plan: Sequence[str], duration_s: float, resolution_s: float) -> dict[str, Any]:
+    """The decoder's JSON schema for stage 2: `segmentation_model`'s, with each sub-task's label the
+    constant that the plan gives it (what validating with context={"plan": plan} accepts): the schema
+    pydantic writes for a `Literal` of the label."""
+    schema = copy.deepcopy(_segmentation_schema(len(plan), duration_s, resolution_s))
+    for i, label in enumerate(plan, start=1):
+        schema["$defs"][f"Segment{i}"]["properties"]["subtask"] = {"const": label, "title": "Subtask", "type": "string"}
+    return schema
 
 
 def segmentation_times(answer: BaseModel) -> list[tuple[float, float]]:

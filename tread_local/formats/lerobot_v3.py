@@ -92,9 +92,12 @@ _VIDEO_PIX_FMT = "yuv420p"
 _NO_HARDLINK_ERRNOS = {errno.EXDEV, errno.EPERM, errno.EMLINK, errno.ENOTSUP, errno.EOPNOTSUPP}
 _BATCH_ROWS = 1 << 16  # rows per batch when streaming a data file (0.5 MiB per float64 dimension)
 _EPISODE_ROWS_PER_WRITE = 256  # meta/episodes rows a writer buffers (about 30 KB each as Python objects)
-# Episodes per data file the writers write. A ParquetWriter keeps about 5 KB of metadata per row group (one per
-# episode) until it closes, so a new file every so many episodes keeps the writer's memory bounded.
+# Episodes per data file the writers write. A ParquetWriter keeps about 5 KB of metadata per row group until it
+# closes, so a new file every so many episodes keeps the writer's memory bounded.
 _EPISODES_PER_DATA_FILE = 1000
+# Rows of a data file's row groups: episodes are buffered until this many rows (or the file's end), as one
+# write per short sub-episode costs more than its rows and makes row groups of a few dozen rows.
+_ROWS_PER_GROUP = 1 << 12
 
 
 T = TypeVar("T")
@@ -516,8 +519,10 @@ def decode_nearest(path: Path, times: Sequence[float], fps: float) -> list[np.nd
         rate = stream.average_rate or stream.guessed_rate
         if rate and abs(float(rate) - fps) > 0.01 * fps:  # frames would be matched to the wrong times
             raise _BadStream(f"the video stream runs at {float(rate):g} fps but field 'fps' of {INFO_PATH} says {fps:g}")
-        # PyAV's default (slice threads): frame threading ("AUTO") costs more than it saves on the few
-        # frames one request needs, and preparation already runs a process per core.
+        # One decoding thread: preparation already runs a process per core, and FFmpeg's threads cost
+        # more to start than they save on the few small frames one request needs (a first frame of the
+        # sample data: 1.7 ms, against 3.2 ms with PyAV's default threading).
+        stream.thread_type, stream.thread_count = "NONE", 1
         for run in runs:
             seek_from = max(run[0] - tolerance, 0.0)
             found, first_time = _scan(container, stream, seek_from, run, tolerance)
@@ -597,6 +602,7 @@ class _DatasetBuilder:
         self._video_stats: dict[str, _WeightedStats] = {}
         self._data_paths: list[Path] = []  # one per _EPISODES_PER_DATA_FILE episodes
         self._writer: pq.ParquetWriter | None = None
+        self._rows: list[pa.Table] = []  # episodes' rows not yet written to the data file
         self._episodes_writer: pq.ParquetWriter | None = None
 
     def add_episode(
@@ -623,7 +629,9 @@ class _DatasetBuilder:
         data_chunk, data_file = divmod(episode // _EPISODES_PER_DATA_FILE, CHUNK_SIZE)
         if episode % _EPISODES_PER_DATA_FILE == 0:
             self._open_data_file(data_chunk, data_file, table.schema.remove_metadata())
-        self._writer.write_table(table.select(self._writer.schema.names).cast(self._writer.schema))
+        self._rows.append(table.select(self._writer.schema.names).cast(self._writer.schema))
+        if sum(t.num_rows for t in self._rows) >= _ROWS_PER_GROUP:
+            self._write_rows()
 
         row: dict[str, Any] = {
             "episode_index": episode,
@@ -669,10 +677,17 @@ class _DatasetBuilder:
     def _open_data_file(self, chunk_index: int, file_index: int, schema: pa.Schema) -> None:
         """Close the data file being written, if any, and start the next one (with the first one's schema)."""
         if self._writer is not None:
+            self._write_rows()
             schema = self._writer.schema
             self._writer.close()
         self._data_paths.append(self.root / DEFAULT_DATA_PATH.format(chunk_index=chunk_index, file_index=file_index))
         self._writer = pq.ParquetWriter(_parent_made(self._data_paths[-1]), schema)
+
+    def _write_rows(self) -> None:
+        """The buffered episodes' rows, as one row group of the data file being written."""
+        if self._rows:
+            self._writer.write_table(pa.concat_tables(self._rows))
+            self._rows = []
 
     def _write_episode_rows(self) -> None:
         """Append the buffered rows to meta/episodes; the first batch's column types are the file's."""
@@ -688,6 +703,7 @@ class _DatasetBuilder:
         """Write meta/ from `info` (fps, features, robot_type, video_path, ...) plus the totals."""
         if self._writer is None:
             raise DatasetError(f"{self.root}: no episodes to write")
+        self._write_rows()
         self._writer.close()
         if self._episode_rows:
             self._write_episode_rows()

@@ -59,9 +59,9 @@ class StageRunner(ABC):
         return f"{self.name}/{episode.index}/{i}"
 
 
-def validate(model: type[BaseModel], answer: Answer, episode: Episode, stage: str) -> BaseModel:
+def validate(model: type[BaseModel], answer: Answer, episode: Episode, stage: str, context: dict[str, object] | None = None) -> BaseModel:
     try:
-        return model.model_validate_json(answer.text)
+        return model.model_validate_json(answer.text, context=context)
     except ValidationError as e:
         err = e.errors()[0]
         field = ".".join(map(str, err["loc"])) or "(answer)"

@@ -25,8 +25,10 @@ class DecomposeStage(StageRunner):
     def requests(self, episode: Episode, labels: EpisodeLabels) -> list[Request]:
         if not episode.instruction.strip():
             raise EpisodeError(f"{episode.source}: episode {episode.index}: field 'task': no instruction to decompose")
-        episode.check(min_frames(self.ctx.config.segment.min_segment_s, episode.fps))
-        first = episode.frames(self.ctx.camera, [0])[0]
+        firsts = episode.check(min_frames(self.ctx.config.segment.min_segment_s, episode.fps))
+        if self.ctx.camera not in firsts:
+            raise episode.unknown_camera(self.ctx.camera)
+        first = firsts[self.ctx.camera]
         text = self.prompt.render_user(instruction=episode.instruction, max_subtasks=self.ctx.config.decompose.max_subtasks)
         messages = (Message("user", (Image(first), text)),)
         return [Request(self.request_id(episode), messages, self.schema, self.ctx.sampling, self.prefix)]

@@ -22,9 +22,9 @@ from tread_local.repair import (
     repair_segments,
 )
 from tread_local.schemas import (
-    json_schema,
     segmentation_json,
     segmentation_model,
+    segmentation_schema,
     segmentation_times,
 )
 from tread_local.sources.lerobot_v3 import open_lerobot_v3
@@ -106,19 +106,17 @@ class SegmentStage(StageRunner):
         text = self.prompt.render_user(duration=episode.duration, instruction=episode.instruction, plan=plan)
         return Message("user", (video, text))
 
-    def _answer_model(self, episode: Episode, plan: list[str]) -> type[BaseModel]:
-        return segmentation_model(tuple(plan), episode.duration, self.ctx.config.segment.time_resolution_s)
-
     def requests(self, episode: Episode, labels: EpisodeLabels) -> list[Request]:
         assert labels.plan is not None
-        model = self._answer_model(episode, labels.plan)
+        schema = segmentation_schema(labels.plan, episode.duration, self.ctx.config.segment.time_resolution_s)
         turn = self._user_turn(episode, labels.plan, self.ctx.camera)
-        return [Request(self.request_id(episode), (turn,), json_schema(model), self.ctx.sampling, self.prefix)]
+        return [Request(self.request_id(episode), (turn,), schema, self.ctx.sampling, self.prefix)]
 
     def apply(self, episode: Episode, labels: EpisodeLabels, answers: list[Answer]) -> None:
         assert labels.plan is not None
-        model = self._answer_model(episode, labels.plan)
-        times = segmentation_times(validate(model, answers[0], episode, self.name))
+        model = segmentation_model(len(labels.plan), episode.duration, self.ctx.config.segment.time_resolution_s)
+        answer = validate(model, answers[0], episode, self.name, context={"plan": labels.plan})
+        times = segmentation_times(answer)
         shortest = min_frames(self.ctx.config.segment.min_segment_s, episode.fps)
         try:
             ranges, repairs = repair_segments(times, fps=episode.fps, length=episode.length, min_frames=shortest)
