@@ -13,6 +13,7 @@ from tread_local.labels import (
     EpisodeLabels,
     LabelsError,
     LabelStore,
+    dump_json,
     journal_of,
     read_labels,
     write_labels,
@@ -115,3 +116,19 @@ def test_label_bytes_written_grow_linearly_with_the_episodes(tmp_path):
         store.compact()
         per_episode[n] = (journal + store.path.stat().st_size) / n
     assert per_episode[1000] == pytest.approx(per_episode[100], rel=0.02)
+
+
+@pytest.mark.parametrize(("umask", "mode"), [(0o022, 0o644), (0o027, 0o640)], ids=["umask 022", "umask 027"])
+def test_files_made_whole_get_the_umask_mode_not_a_private_one(tmp_path, umask, mode, journalled):
+    """labels.jsonl (written whole and compacted), summary.json and the like: readable by whoever the umask lets
+    read the folder (a team's shared output, Ray workers on a shared file system), as open() would make them."""
+    store, _ = journalled
+    old = os.umask(umask)
+    try:
+        write_labels(tmp_path / "whole" / "labels.jsonl", [_record(0)])
+        dump_json(tmp_path / "whole" / "summary.json", {"done": 1})
+        store.compact()
+    finally:
+        os.umask(old)
+    for path in (tmp_path / "whole" / "labels.jsonl", tmp_path / "whole" / "summary.json", store.path):
+        assert path.stat().st_mode & 0o777 == mode, path

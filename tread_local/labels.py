@@ -225,6 +225,7 @@ def atomic_writer(path: Path, mode: Literal["w", "wb"] = "w") -> Iterator[IO]:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, _new_file_mode())  # mkstemp's 0600 would hide a shared output folder's files from the others
         with os.fdopen(fd, mode) as f:
             yield f
             f.flush()
@@ -233,6 +234,13 @@ def atomic_writer(path: Path, mode: Literal["w", "wb"] = "w") -> Iterator[IO]:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def _new_file_mode() -> int:
+    """The mode open() gives a new file: 0666 less the umask (read by setting a stricter one for an instant)."""
+    umask = os.umask(0o077)
+    os.umask(umask)
+    return 0o666 & ~umask
 
 
 def write_atomic(path: Path, text: str) -> None:
