@@ -14,11 +14,14 @@ from tread_local.prompts import load_prompt
 def test_relative_paths_resolve_against_the_config_file(tmp_path):
     cfg_file = tmp_path / "runs" / "run.yaml"
     cfg_file.parent.mkdir()
-    cfg_file.write_text("dataset: ../data/libero\nin_flight: 4\n")
+    cfg_file.write_text("dataset: ../data/libero\nin_flight: 4\nsegment: {few_shot: my_examples.yaml}\n")
     cfg = load_config(cfg_file)
     assert cfg.dataset == tmp_path / "runs" / ".." / "data" / "libero"
     assert cfg.output_dir == cfg.dataset.with_name("libero.tread")
+    assert cfg.segment.few_shot == tmp_path / "runs" / "my_examples.yaml"  # every path field, not just the two above
     assert cfg.in_flight == 4
+    # A command-line override is relative to the working folder, as any command-line path.
+    assert load_config(cfg_file, {"segment.few_shot": "here.yaml"}).segment.few_shot == Path("here.yaml")
 
 
 def test_overrides_use_dotted_keys_and_yaml_values(tmp_path):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import typing
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal, TypeVar
@@ -160,13 +161,26 @@ def parse_override(text: str) -> tuple[str, Any]:
     return key.strip(), yaml.safe_load(raw)
 
 
+def path_fields(model: type[BaseModel], prefix: str = "") -> list[str]:
+    """Dotted names of the model's Path fields, its sections' included: what resolves against the
+    folder of the settings file that gives them."""
+    names: list[str] = []
+    for name, field in model.model_fields.items():
+        if Path in (typing.get_args(field.annotation) or (field.annotation,)):
+            names.append(prefix + name)
+        elif isinstance(field.annotation, type) and issubclass(field.annotation, BaseModel):
+            names += path_fields(field.annotation, f"{prefix}{name}.")
+    return names
+
+
 def load_settings(
-    model: type[SettingsT], path: Path | None, overrides: dict[str, Any] | None, relative: Sequence[str], what: str = "config",
+    model: type[SettingsT], path: Path | None, overrides: dict[str, Any] | None, what: str = "config",
     renamed: dict[str, str] | None = None,
 ) -> SettingsT:
-    """Read a YAML settings file (`what`: how errors name it), resolve the dotted `relative` path
-    fields against its folder, apply dotted overrides, refuse `renamed` fields (old -> new dotted
-    names) by their new name, validate with `model`."""
+    """Read a YAML settings file (`what`: how errors name it), resolve its relative paths (the
+    model's Path fields) against its folder, apply dotted overrides (relative to the working folder,
+    as command-line paths are), refuse `renamed` fields (old -> new dotted names) by their new name,
+    validate with `model`."""
     renamed = renamed or {}
     data: dict[str, Any] = {}
     if path is not None:
@@ -178,7 +192,7 @@ def load_settings(
             raise ConfigError(f"{path}: not valid YAML: {e}") from None
         if not isinstance(data, dict):
             raise ConfigError(f"{path}: a {what} must be a mapping of settings")
-        for key in relative:
+        for key in path_fields(model):
             *parents, leaf = key.split(".")
             node: Any = data
             for name in parents:
@@ -202,10 +216,10 @@ def load_settings(
 
 
 def load_config(path: Path | None = None, overrides: dict[str, Any] | None = None) -> RunConfig:
-    """Read a run config YAML (its dataset and output paths resolve against its folder), apply
+    """Read a run config YAML (its paths resolve against its folder), apply
     overrides, validate, and check its engine (card, backend options: tread_local/engine.py)."""
     from tread_local.engine import engine_spec  # the engine layer imports this module
 
-    config = load_settings(RunConfig, path, overrides, ("dataset", "output"), renamed=RENAMED)
+    config = load_settings(RunConfig, path, overrides, renamed=RENAMED)
     engine_spec(config, str(path) if path else "config")
     return config

@@ -117,7 +117,7 @@ class FinetuneConfig(_Section):
 
 def load_finetune_config(path: Path | None, overrides: dict[str, Any] | None = None) -> FinetuneConfig:
     """A finetune YAML (relative paths in it resolve against its folder) with dotted overrides."""
-    return load_settings(FinetuneConfig, path, overrides, ("data.labels", "data.captions", "data.run_config", "data.dataset", "output_dir"), "finetune config")
+    return load_settings(FinetuneConfig, path, overrides, "finetune config")
 
 
 def training_card(cfg: FinetuneConfig) -> ModelCard:
