@@ -34,9 +34,12 @@ def one_line_error(result) -> str:
     return errors[0]
 
 
-def test_missing_dataset_folder(tmp_path):
-    line = one_line_error(relabel("--dataset", str(tmp_path / "nope")))
-    assert str(tmp_path / "nope") in line
+@pytest.mark.parametrize("command", ["relabel", "decompose", "export", "mix"])
+def test_missing_dataset_folder_creates_nothing(tmp_path, command):
+    """The error names the path, and no output folder (nor its lock, nor a parent) is made for it."""
+    line = one_line_error(cli.invoke(app, [command, "--dataset", str(tmp_path / "data" / "nope")]))
+    assert str(tmp_path / "data" / "nope") in line
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_folder_that_is_not_a_dataset(tmp_path):
@@ -44,6 +47,7 @@ def test_folder_that_is_not_a_dataset(tmp_path):
     (tmp_path / "photos" / "a.jpg").write_bytes(b"")
     line = one_line_error(relabel("--dataset", str(tmp_path / "photos")))
     assert "not a LeRobot v3.0 dataset" in line and "meta/info.json" in line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["photos"]  # no photos.tread beside it
 
 
 def test_unknown_camera_names_the_field_and_the_choices(sample_dataset, tmp_path):

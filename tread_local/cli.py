@@ -14,7 +14,7 @@ from tread_local.cards import CardError, all_cards, load_card
 from tread_local.config import ConfigError, RunConfig, load_config, parse_override
 from tread_local.episodes import EpisodeError
 from tread_local.labels import LABELS_FILE, STAGES, LabelsError, LabelStore, Stage
-from tread_local.lock import OutputLocked, output_lock
+from tread_local.lock import OutputLocked
 
 app = typer.Typer(help="Relabel robot demonstration datasets with a local vision-language model (TREAD).", no_args_is_help=True)
 model_app = typer.Typer(help="Model cards and the tiny test model.", no_args_is_help=True)
@@ -122,10 +122,11 @@ def _labelled(cfg: RunConfig, what: str) -> LabelStore:
 def export_cmd(config: ConfigOpt = None, dataset: DatasetOpt = None, output: OutputOpt = None, set_: SetOpt = None) -> None:
     """Write D_A and D_H from an existing labels.jsonl (no VLM calls)."""
     from tread_local.export.datasets import export_datasets
+    from tread_local.sources import run_lock
 
     try:
         cfg = _config(config, dataset, output, None, set_)
-        with output_lock(cfg.output_dir):
+        with run_lock(cfg):
             results = export_datasets(cfg, _labelled(cfg, "export").records())
         for x in results:
             console.print(f"{x.name}: {x.path} ({x.episodes} episodes, {x.frames} frames, {x.size_ratio:.1%} of source size)")
@@ -152,10 +153,11 @@ def mix_cmd(
 ) -> None:
     """Build the training mixture of D with D_A or D_H: weights (mixture.json) and one dataset (no VLM calls)."""
     from tread_local.export.mix import build_mixture
+    from tread_local.sources import run_lock
 
     try:
         cfg = _config(config, dataset, output, None, set_)
-        with output_lock(cfg.output_dir):
+        with run_lock(cfg):
             result = build_mixture(
                 cfg, list(_labelled(cfg, "mix").records()), with_, ratio, materialise=materialise, losses=losses, step=step, smoothing=smoothing
             )

@@ -11,8 +11,8 @@ from tread_local.config import RunConfig
 from tread_local.engine import Engine, engine_spec
 from tread_local.finish import RunSummary, finish_run
 from tread_local.labels import STAGES, Stage
-from tread_local.lock import output_lock
 from tread_local.runner import run_stages
+from tread_local.sources import run_lock
 
 
 def run(
@@ -28,7 +28,7 @@ def run(
     engine to use instead of the config's (tests); it is not closed here."""
     engine = Engine(engine_spec(config), None if backend is None else lambda _: backend)
     console = console or Console(stderr=True)
-    with output_lock(config.output_dir):
+    with run_lock(config):
         try:
             report = run_stages(config, stages, engine=engine, retry_failed=retry_failed, console=console)
         finally:

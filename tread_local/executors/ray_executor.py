@@ -49,7 +49,7 @@ from tread_local.finish import RunSummary, finish_run
 from tread_local.labels import LABELS_FILE, STAGES, LabelStore, Stage
 from tread_local.lock import output_lock
 from tread_local.runner import StagesReport, run_stages
-from tread_local.sources import config_episodes
+from tread_local.sources import config_episodes, run_lock
 
 # Environment a worker needs to find the same weights and stay offline, wherever it runs.
 PASSED_ENV = ("TREAD_HOME", "HF_HOME", "HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE", "VLLM_CPU_KVCACHE_SPACE")
@@ -289,7 +289,7 @@ def run(
     it is pickled to the workers)."""
     out, console = config.output_dir, console or Console(stderr=True)
     engine_spec(config)  # the config's engine checked before any actor starts
-    with output_lock(out):  # held to the end, the merge included
+    with run_lock(config):  # held to the end, the merge included
         LabelStore(out / LABELS_FILE).compact()  # what a killed local run left in the journal
         shards = plan_shards([ep.index for ep in config_episodes(config)], config.executor.shard_size)
         todo = [s for s in shards if not finished(s, out, stages, retry_failed)]

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Literal
 
 from tread_local.config import RunConfig
 from tread_local.episodes import Episode, EpisodeError
 from tread_local.formats.lerobot_v3 import INFO_PATH, DatasetError
+from tread_local.lock import output_lock
 
 SourceKind = Literal["lerobot_v3", "libero_hdf5"]
 
@@ -59,3 +62,12 @@ def config_episodes(config: RunConfig) -> list[Episode]:
             raise EpisodeError(f"{config.dataset}: episodes {missing} not in the dataset (field 'episodes')")
         episodes = [by_index[i] for i in config.episodes]
     return episodes
+
+
+@contextmanager
+def run_lock(config: RunConfig) -> Iterator[None]:
+    """The lock of the config's output folder (tread_local/lock.py), taken once its dataset is known
+    to be a dataset: a missing or mistyped dataset path creates no output folder."""
+    source_kind(config.dataset)
+    with output_lock(config.output_dir):
+        yield
