@@ -199,7 +199,8 @@ def test_ray_after_a_local_run_asks_nothing_again(ray_cluster, sample_dataset, t
     before = _tree(out)
     on_ray = _config(sample_dataset, out, in_flight=1, executor={"kind": "ray", "workers": 2, "shard_size": 3})
     summary = run_on_ray(on_ray, make_backend=lambda spec: Refuse())  # the local labels seed the shards
-    assert summary.done == 4 and [w.episodes for w in summary.workers] == [0, 0]
+    # Which workers took the two shards depends on when each actor came up (the first may take both): none had work.
+    assert summary.done == 4 and summary.workers and all(w.episodes == 0 for w in summary.workers)
     assert _tree(out) == before
 
 
