@@ -9,6 +9,7 @@ from concurrent.futures import Future
 from pathlib import Path
 
 import pytest
+from conftest import free_port
 from test_lerobot_v3 import _set_episode_column
 from typer.testing import CliRunner
 
@@ -42,6 +43,13 @@ def test_missing_dataset_folder_creates_nothing(tmp_path, command):
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.parametrize("command", ["export", "mix"])
+def test_an_output_folder_without_labels_is_not_created(sample_dataset, tmp_path, command):
+    line = one_line_error(cli.invoke(app, [command, "--dataset", str(sample_dataset), "--output", str(tmp_path / "o")]))
+    assert "no labels to" in line and "tread relabel" in line
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_folder_that_is_not_a_dataset(tmp_path):
     (tmp_path / "photos").mkdir()
     (tmp_path / "photos" / "a.jpg").write_bytes(b"")
@@ -60,6 +68,23 @@ def test_bad_config_value_names_the_field(sample_dataset, tmp_path):
     cfg.write_text(f"dataset: {sample_dataset}\ndiversify:\n  k: 0\n")
     line = one_line_error(relabel("--config", str(cfg)))
     assert str(cfg) in line and "diversify.k" in line
+
+
+@pytest.mark.parametrize("setting, field", [
+    ("backend.options.urll=http://127.0.0.1:8000/v1", "backend.options.urll"),  # a typo of an option
+    ("executor.address=127.0.0.1:{port}", "executor.address"),  # no Ray cluster there
+])
+def test_configuration_errors_are_one_line_with_exit_code_2(sample_dataset, tmp_path, setting, field):
+    sets = ["--set", "backend.name=openai", "--set", "executor.kind=ray", "--set", setting.format(port=free_port())]
+    line = one_line_error(relabel("--dataset", str(sample_dataset), "--output", str(tmp_path / "o"), *sets))
+    assert f"field '{field}'" in line
+
+
+@pytest.mark.parametrize("command", ["eval", "export"])
+def test_an_output_folder_whose_dataset_is_not_beside_it_says_so(tmp_path, command):
+    (tmp_path / "X.tread").mkdir()
+    line = one_line_error(cli.invoke(app, [command, "--output", str(tmp_path / "X.tread")]))
+    assert f"{tmp_path / 'X'}: no dataset there" in line and "--dataset" in line
 
 
 def test_unknown_card(sample_dataset, tmp_path):

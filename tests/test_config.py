@@ -92,6 +92,18 @@ def test_shipped_cards_validate():
         assert c.video.fps == 2.0
 
 
+def test_model_list_shows_every_card_whole_with_its_settings(monkeypatch):
+    monkeypatch.setenv("COLUMNS", "80")
+    result = CliRunner().invoke(app, ["model", "list"])
+    assert result.exit_code == 0, result.output
+    lines = result.output.splitlines()
+    for card in all_cards():
+        assert any(line.startswith(card.name) for line in lines), card.name  # a title line each, never cut
+        assert f"{card.image.max_pixels:,}" in result.output and f"max_tokens {card.sampling.max_tokens}" in result.output
+    assert "tiny-qwen2.5-vl (the default card)" in result.output
+    assert max(len(line) for line in lines) <= 80
+
+
 def test_card_errors(tmp_path):
     with pytest.raises(CardError, match="unknown model card 'nope'"):
         load_card("nope")

@@ -3,6 +3,7 @@ the adapter round-trips and changes the transformers backend, bad input fails be
 
 from __future__ import annotations
 
+import json
 import shutil
 from concurrent.futures import Future
 from pathlib import Path
@@ -291,8 +292,8 @@ def test_labels_made_with_an_adapter_say_so(sample_dataset, labels, tmp_path):
 
 def test_labels_no_schema_valid_answer_can_say_are_skipped_with_the_reason(sample_dataset, labels, tmp_path):
     records = read_labels(labels)
-    records[0].segments[1].paraphrases = records[0].segments[1].paraphrases[:2]  # k is 3
-    records[1].plan = ['grasp the "red" block', *records[1].plan[1:]]  # quotes: outside the label pattern
+    records[0].segments[1].paraphrases[0] = 'take the "red" block'  # quotes: outside the label pattern
+    records[1].plan = ['grasp the "red" block', *records[1].plan[1:]]
     edited = tmp_path / "edited.tread" / "labels.jsonl"
     write_labels(edited, records)
     run = load_config(None, {"dataset": str(sample_dataset)})
@@ -301,6 +302,23 @@ def test_labels_no_schema_valid_answer_can_say_are_skipped_with_the_reason(sampl
     assert set(why) == {"diversify/0/1", "decompose/1/0"}
     assert "paraphrases" in why["diversify/0/1"] and "subtasks" in why["decompose/1/0"]
     assert len(result.examples) == len(labels_examples(labels, run, load_card(CARD)).examples) - 2
+
+
+def test_a_segment_with_fewer_than_k_paraphrases_is_an_example_asking_for_what_it_holds(sample_dataset, labels, tmp_path):
+    """A run keeps k paraphrases less the duplicates its repair dropped: training takes the segment,
+    asking for as many as it holds, so request, schema and answer agree."""
+    records = read_labels(labels)
+    records[0].segments[1].paraphrases = records[0].segments[1].paraphrases[:2]  # k is 3
+    edited = tmp_path / "edited.tread" / "labels.jsonl"
+    write_labels(edited, records)
+    run = load_config(None, {"dataset": str(sample_dataset)})
+    result = labels_examples(edited, run, load_card(CARD), ["diversify"])
+    assert result.skipped == []
+    two = next(e for e in result.examples if e.id == "diversify/0/1")
+    three = next(e for e in result.examples if e.id == "diversify/0/0")
+    assert json.loads(two.answer)["paraphrases"] == records[0].segments[1].paraphrases
+    assert (two.request.schema["properties"]["paraphrases"]["maxItems"], three.request.schema["properties"]["paraphrases"]["maxItems"]) == (2, 3)
+    assert " 2 " in two.request.messages[-1].content[-1] and " 3 " in three.request.messages[-1].content[-1]
 
 
 def test_full_fine_tuning_trains_the_language_model_and_loads_as_weights(tiny_model, sample_dataset, labels, probe, engine, tmp_path):

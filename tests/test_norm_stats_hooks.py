@@ -10,6 +10,8 @@ import importlib.util
 import json
 import math
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +21,7 @@ from typer.testing import CliRunner
 
 from tread_local.cli import app
 from tread_local.config import load_config
+from tread_local.executors import local
 from tread_local.export.hooks import (
     POLICIES,
     HookError,
@@ -32,7 +35,6 @@ from tread_local.export.norm_stats import compute_norm_stats, write_norm_stats
 from tread_local.formats.lerobot_v3 import DatasetError, LeRobotV3Dataset
 from tread_local.formats.openpi_norm import NORM_STATS_FILE, OPENPI_KEYS
 from tread_local.labels import read_labels
-from tread_local.executors import local
 
 
 def _numpy_stats(root: Path) -> dict[str, dict[str, np.ndarray]]:
@@ -202,6 +204,32 @@ def test_every_lerobot_train_flag_is_a_field_of_lerobots_configs(mixture, policy
     assert flags["dataset.root"] == str(mixture.absolute()) and flags["policy.type"] == POLICIES[policy].type
     assert flags["steps"] == flags["policy.scheduler_decay_steps"] == "3000" and flags["batch_size"] == "16"
     assert LeRobotV3Dataset(flags["dataset.root"]).episodes  # the root is the mixture lerobot will read
+
+
+def test_the_script_runs_lerobot_train_only_where_it_can_start(mixture, tmp_path):
+    """Exit 2 with a message where lerobot-train is missing or its environment lacks lerobot (as in
+    tread-local's .venv); where it starts, it gets the script's arguments and the extra ones."""
+    path, args = write_train_script(mixture, "pi0_fast", output_dir=tmp_path / "run")
+    bin_dir, fake = tmp_path / "bin", tmp_path / "fake"
+    bin_dir.mkdir()
+
+    def run(interpreter: str, **env: str) -> subprocess.CompletedProcess:
+        train = bin_dir / "lerobot-train"
+        train.write_text(f"#!{interpreter}\nimport json, sys\nprint(json.dumps(sys.argv[1:]))\n")
+        train.chmod(0o755)
+        return subprocess.run(["bash", str(path), "--steps=7"], capture_output=True, text=True, check=False,
+                              env={"PATH": f"{bin_dir}:/usr/bin:/bin", **env})
+
+    missing = subprocess.run(["bash", str(path)], capture_output=True, text=True, check=False, env={"PATH": "/usr/bin:/bin"})
+    assert missing.returncode == 2 and "lerobot-train not found" in missing.stderr
+    broken = run(f"{sys.executable} -S")  # no site-packages: no lerobot
+    assert broken.returncode == 2 and "cannot start" in broken.stderr and broken.stdout == ""
+    (fake / "lerobot" / "scripts").mkdir(parents=True)
+    for name in ("lerobot/__init__.py", "lerobot/scripts/__init__.py", "lerobot/scripts/lerobot_train.py"):
+        (fake / name).write_text("")
+    ok = run(f"{sys.executable} -S", PYTHONPATH=str(fake))
+    assert ok.returncode == 0, ok.stderr
+    assert json.loads(ok.stdout) == [*args, "--steps=7"]
 
 
 def test_paper_defaults_and_cli(mixture):

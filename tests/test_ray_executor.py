@@ -122,10 +122,11 @@ def test_shards_are_consecutive_slices_and_marked_per_stage(tmp_path):
     assert plan_shards([], 3) == []
     shard = Shard("x", (1, 2))
     (tmp_path / SHARDS_DIR / "x").mkdir(parents=True)
-    (tmp_path / SHARDS_DIR / "x" / DONE_FILE).write_text('{"episodes": [1, 2], "stages": ["decompose"], "failed": 1}')
-    assert finished(shard, tmp_path, ["decompose"]) and not finished(shard, tmp_path, ["decompose", "segment"])
-    assert not finished(shard, tmp_path, ["decompose"], retry_failed=True)  # a failed episode in it is asked again
-    assert not finished(Shard("x", (1, 3)), tmp_path, ["decompose"])  # another plan: not this shard
+    (tmp_path / SHARDS_DIR / "x" / DONE_FILE).write_text('{"episodes": [1, 2], "fingerprints": {"decompose": "a"}, "failed": 1}')
+    assert finished(shard, tmp_path, {"decompose": "a"}) and not finished(shard, tmp_path, {"decompose": "a", "segment": "b"})
+    assert not finished(shard, tmp_path, {"decompose": "c"})  # run with other settings: run again
+    assert not finished(shard, tmp_path, {"decompose": "a"}, retry_failed=True)  # a failed episode in it is asked again
+    assert not finished(Shard("x", (1, 3)), tmp_path, {"decompose": "a"})  # another plan: not this shard
 
 
 def test_two_workers_with_the_tiny_model_equal_a_local_run(ray_cluster, sample_dataset, tiny_model, tmp_path):
@@ -202,6 +203,29 @@ def test_ray_after_a_local_run_asks_nothing_again(ray_cluster, sample_dataset, t
     # Which workers took the two shards depends on when each actor came up (the first may take both): none had work.
     assert summary.done == 4 and summary.workers and all(w.episodes == 0 for w in summary.workers)
     assert _tree(out) == before
+
+    # A setting of stage 3 changed: the finished shards run again, and only stage 3 asks the model.
+    fewer = _config(sample_dataset, out, in_flight=1, diversify={"k": 2}, executor={"kind": "ray", "workers": 2, "shard_size": 3})
+    summary = run_on_ray(fewer, make_backend=lambda spec: OnlyDiversify())
+    assert summary.done == 4 and summary.total.stages["diversify"].redone == 4 and summary.total.stages["segment"].redone == 0
+    labels = read_labels(out / "labels.jsonl")
+    assert all(len(seg.paraphrases) == 2 for rec in labels.values() for seg in rec.segments)
+    assert all(rec.provenance["diversify"].settings["diversify.k"] == 2 for rec in labels.values())
+
+
+def test_relative_paths_of_the_config_reach_the_workers(ray_cluster, sample_dataset, tmp_path, monkeypatch):
+    """The workers run in another working folder: the dataset given relative to this one is found."""
+    monkeypatch.chdir(sample_dataset.parent)
+    on_ray = _config(Path(sample_dataset.name), tmp_path / "out", episodes=[0, 1], executor={"kind": "ray", "workers": 1})
+    summary = run_on_ray(on_ray, make_backend=lambda spec: SchemaAnswers())
+    assert summary.done == 2 and summary.failed == 0
+
+
+class OnlyDiversify(SchemaAnswers):
+    def submit(self, request: Request) -> Future[Answer]:
+        if not request.id.startswith("diversify/"):
+            raise AssertionError(f"{request.id} was asked again")
+        return super().submit(request)
 
 
 class SimulatedRay:
@@ -419,7 +443,8 @@ def test_the_run_table_shows_the_workers_engine_start_and_cache_use(ray_cluster,
     printed = io.StringIO()
     first = run_on_ray(config, console=Console(file=printed, width=200), make_backend=lambda spec: SlowStart(0.5))
     assert first.load_seconds >= 0.5 and first.cache_hits == 0 and first.cache_misses > 0
-    assert _table_row(printed.getvalue(), "engine start") == f"{first.load_seconds:.1f} s"
+    # The engines start side by side: the row shows the slowest start, not their sum.
+    assert _table_row(printed.getvalue(), "engine start").startswith(f"{max(w.load_seconds for w in first.workers):.1f} s")
     assert _table_row(printed.getvalue(), "request cache") == f"0 answered from cache, {first.cache_misses} sent"
     assert "merge pass" not in printed.getvalue()
 

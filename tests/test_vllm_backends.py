@@ -3,10 +3,12 @@ tiny model on the CPU; relabel runs go through each, faults are caused for real.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import logging
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -448,26 +450,34 @@ def test_a_server_that_stays_down_stops_the_run_resumably(sample_dataset, tmp_pa
 
 
 def test_tread_serve_then_a_server_killed_mid_run_and_restarted(tiny_model, sample_dataset, tmp_path, caplog):
-    """`tread serve` starts a server; it is SIGKILLed (with its engine) as the run's third batch starts,
-    and a new `tread serve` is started on the same port. The same run waits for it (no rerun) and
-    finishes every episode; no request answered before the kill is sent again. (A server that stays
+    """`tread serve` starts a server; `tread serve` is SIGKILLed as the run's third batch starts (its
+    vLLM server ends with it), and a new `tread serve` is started on the same port. The same run
+    waits for it (no rerun) and finishes every episode; no request answered before the kill is sent
+    again. The second `tread serve` stops on SIGTERM, its server with it. (A server that stays
     down: test_a_server_that_stays_down_stops_the_run_resumably.)"""
     port = free_port()
     url = f"http://127.0.0.1:{port}/v1"
-    serve = _tread_serve(port, tmp_path / "serve.log")
+    logs = tmp_path / "serve.log", tmp_path / "serve2.log"
+    serve = _tread_serve(port, logs[0])
     backend = None
     try:
-        _wait_healthy(port, serve, tmp_path / "serve.log")
-        assert f"serving card '{CARD}' at {url}" in (tmp_path / "serve.log").read_text()
+        _wait_healthy(port, serve, logs[0])
+        assert f"serving card '{CARD}' at {url}" in logs[0].read_text()
         cfg = run_config(sample_dataset, tmp_path / "out", {"name": "openai", "options": {"url": url}}, in_flight=1)
-        backend = RestartsServer(load_card(CARD), OpenAIOptions(url=url, retries=1), victim=serve, restart=lambda: _tread_serve(port, tmp_path / "serve2.log"))
+        backend = RestartsServer(load_card(CARD), OpenAIOptions(url=url, retries=1), victim=(serve, logs[0]), restart=lambda: _tread_serve(port, logs[1]))
         with caplog.at_level(logging.WARNING, logger="tread_local.backends.openai_server"):
             summary = local.run(cfg, backend=backend)
         assert serve.returncode == -signal.SIGKILL and backend.replacement.poll() is None
+        backend.replacement.send_signal(signal.SIGTERM)
+        assert backend.replacement.wait(120) == 0 and _ends(_server_pid(logs[1])), logs[1].read_text()[-3000:]
     finally:
-        _kill_group(serve)
-        if backend is not None and backend.replacement is not None:
-            _kill_group(backend.replacement)
+        for process in (serve, backend and backend.replacement):
+            if process is not None:
+                _kill_group(process)
+        for log in logs:  # their servers, where a failure left one running
+            if log.exists() and "(PID" in log.read_text():
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(_server_pid(log), signal.SIGKILL)
     labels = read_labels(cfg.output_dir / "labels.jsonl")
     assert summary.failed == 0 and summary.done == summary.episodes == len(labels) == len(open_lerobot_v3(sample_dataset))
     assert all(rec.status == "done" for rec in labels.values())
@@ -498,7 +508,7 @@ class RestartsServer(OpenAIServerBackend):
 
     backoff_max_s = 4.0  # poll the restarting server often: the test waits less after it is up
 
-    def __init__(self, *args, victim: subprocess.Popen, restart, **kwargs):
+    def __init__(self, *args, victim: tuple[subprocess.Popen, Path], restart, **kwargs):
         super().__init__(*args, **kwargs)
         self.victim, self.restart = victim, restart
         self.replacement: subprocess.Popen | None = None
@@ -508,7 +518,11 @@ class RestartsServer(OpenAIServerBackend):
     def submit(self, request):
         if self.replacement is None and request.id == "decompose/2/0":
             self.before_kill = [r.id for r in self.requests]
-            _kill_group(self.victim)
+            serve, log = self.victim
+            server = _server_pid(log)
+            serve.kill()  # `tread serve` alone: its server, in a session of its own, must end with it
+            serve.wait(30)
+            assert _ends(server), f"the vLLM server (PID {server}) outlived its SIGKILLed tread serve"
             self.replacement = self.restart()
         self.requests.append(request)
         return super().submit(request)
@@ -526,6 +540,24 @@ def _wait_healthy(port: int, process: subprocess.Popen, log: Path, timeout_s: fl
             pass
         time.sleep(1)
     raise AssertionError(f"tread serve not ready in {timeout_s} s: {log.read_text()[-3000:]}")
+
+
+def _server_pid(log: Path) -> int:
+    """The vLLM server's PID, as `tread serve` reports it."""
+    return int(re.search(r"\(PID (\d+)\)", log.read_text()).group(1))
+
+
+def _ends(pid: int, timeout_s: float = 120) -> bool:
+    """Whether process `pid` exits (a zombie counts) within timeout_s."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            if Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] in ("Z", "X"):
+                return True
+        except FileNotFoundError:
+            return True
+        time.sleep(0.5)
+    return False
 
 
 def _kill_group(process: subprocess.Popen) -> None:

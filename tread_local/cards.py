@@ -106,6 +106,27 @@ class ModelCard(BaseModel):
 TINY_CARD = "tiny-qwen2.5-vl"
 
 
+def card_rows(card: ModelCard) -> list[tuple[str, str]]:
+    """A card's settings as (name, value) lines, for `tread model list`."""
+    def pixels(p: PixelBudget) -> str:
+        return f"{p.min_pixels:,}-{p.max_pixels:,} pixels per frame"
+
+    v, s, o = card.video, card.sampling, card.structured_outputs
+    return [
+        ("description", card.description),
+        ("weights", card.weights + (f" @ {card.revision}" if card.revision else "")),
+        ("adapter", card.adapter or "none"),
+        ("backend", f"{card.backend}, tensor parallel {card.tensor_parallel}"),
+        ("dtype", card.dtype),
+        ("context", f"{card.max_model_len:,} tokens"),
+        ("image", pixels(card.image)),
+        ("video", f"{v.fps:g} fps, {v.min_frames}-{v.max_frames} frames, {pixels(v.pixels)}"),
+        ("per prompt", f"images {card.media_per_prompt.images}, videos {card.media_per_prompt.videos}"),
+        ("decoding", f"temperature {s.temperature:g}, top_p {s.top_p:g}, max_tokens {s.max_tokens}, seed {s.seed}"),
+        ("grammar", f"{o.backend}" + (", no whitespace outside strings" if o.disable_any_whitespace else "")),
+    ]
+
+
 class CardError(ValueError):
     pass
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -10,7 +12,7 @@ from rich.console import Console
 from rich.table import Table
 
 from tread_local.backends.base import BackendError, BackendStopped
-from tread_local.cards import CardError, all_cards, load_card
+from tread_local.cards import CardError, all_cards, card_rows, load_card
 from tread_local.config import ConfigError, RunConfig, load_config, parse_override
 from tread_local.episodes import EpisodeError
 from tread_local.labels import LABELS_FILE, STAGES, LabelsError, LabelStore, Stage
@@ -44,7 +46,10 @@ def _config(config: Path | None, dataset: Path | None, output: Path | None, card
         if value is not None:
             overrides[key] = str(value)
     if config is None and "dataset" not in overrides and output is not None and output.name.endswith(".tread"):
-        overrides["dataset"] = str(output.with_name(output.name.removesuffix(".tread")))  # the default <dataset>.tread layout
+        beside = output.with_name(output.name.removesuffix(".tread"))  # the default <dataset>.tread layout
+        if not beside.exists():
+            raise ConfigError(f"{beside}: no dataset there, where --output {output} says its dataset is; give --dataset")
+        overrides["dataset"] = str(beside)
     if config is None and "dataset" not in overrides:
         raise ConfigError("no dataset: give --dataset or a --config that names one")
     return load_config(config, overrides)
@@ -108,26 +113,31 @@ app.command("segment")(_stage_command(("segment",), False, "Stage 2 only: sub-ta
 app.command("diversify")(_stage_command(("diversify",), False, "Stage 3 only: paraphrases (needs stage 2)."))
 
 
-def _labelled(cfg: RunConfig, what: str) -> LabelStore:
-    """The run's labels, compacted (the caller holds the output folder's lock), for commands that
-    work from finished labels."""
+@contextlib.contextmanager
+def _labelled(cfg: RunConfig, what: str) -> Iterator[LabelStore]:
+    """The run's labels, compacted, with the output folder's lock held, for commands that work from
+    finished labels: an output folder without labels is an error before anything is created in it."""
+    from tread_local.sources import run_lock
+
     store = LabelStore(cfg.output_dir / LABELS_FILE)
-    store.compact()
-    if not store.path.exists():
-        raise FileNotFoundError(f"{store.path}: no labels to {what}")
-    return store
+    if not (store.path.exists() or store.journal.exists()):
+        raise FileNotFoundError(f"{store.path}: no labels to {what} (run tread relabel first)")
+    with run_lock(cfg):
+        store.compact()
+        if not store.path.exists():
+            raise FileNotFoundError(f"{store.path}: no labels to {what} (run tread relabel first)")
+        yield store
 
 
 @app.command("export")
 def export_cmd(config: ConfigOpt = None, dataset: DatasetOpt = None, output: OutputOpt = None, set_: SetOpt = None) -> None:
     """Write D_A and D_H from an existing labels.jsonl (no VLM calls)."""
     from tread_local.export.datasets import export_datasets
-    from tread_local.sources import run_lock
 
     try:
         cfg = _config(config, dataset, output, None, set_)
-        with run_lock(cfg):
-            results = export_datasets(cfg, _labelled(cfg, "export").records())
+        with _labelled(cfg, "export") as store:
+            results = export_datasets(cfg, store.records())
         for x in results:
             console.print(f"{x.name}: {x.path} ({x.episodes} episodes, {x.frames} frames, {x.size_ratio:.1%} of source size)")
     except USER_ERRORS as e:
@@ -153,13 +163,12 @@ def mix_cmd(
 ) -> None:
     """Build the training mixture of D with D_A or D_H: weights (mixture.json) and one dataset (no VLM calls)."""
     from tread_local.export.mix import build_mixture
-    from tread_local.sources import run_lock
 
     try:
         cfg = _config(config, dataset, output, None, set_)
-        with run_lock(cfg):
+        with _labelled(cfg, "mix") as store:
             result = build_mixture(
-                cfg, list(_labelled(cfg, "mix").records()), with_, ratio, materialise=materialise, losses=losses, step=step, smoothing=smoothing
+                cfg, list(store.records()), with_, ratio, materialise=materialise, losses=losses, step=step, smoothing=smoothing
             )
     except USER_ERRORS as e:
         raise _fail(e) from None
@@ -291,7 +300,11 @@ def serve_cmd(
     adapter_set = "" if c.adapter is None else f" --set model.adapter={c.adapter_path()}"
     _say(f"serving card {c.name!r} at {server.url} (PID {server.pid}); relabel through it with "
         f"--set backend.name=openai --set backend.options.url={server.url}{adapter_set}")
-    signal.signal(signal.SIGTERM, lambda *_: server.stop())
+    def interrupt(*_: object) -> None:  # SIGTERM (systemd, Kubernetes, kill) stops it as Ctrl-C does
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # once: stopping is under way
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, interrupt)
     try:
         server.process.wait()
     except KeyboardInterrupt:
@@ -345,15 +358,22 @@ def convert_libero_cmd(
 
 @model_app.command("list")
 def model_list() -> None:
-    """Show the model cards in model_cards/."""
-    table = Table("card", "weights", "backend", "dtype", "max len", "video fps", "max frames")
+    """Show the model cards in model_cards/, every setting, one table per card."""
+    from tread_local.config import ModelSection
+
     try:
         cards = all_cards()
     except CardError as e:
         raise _fail(e) from None
+    out = Console()
     for c in cards:
-        table.add_row(c.name, c.weights, c.backend, c.dtype, str(c.max_model_len), str(c.video.fps), str(c.video.max_frames))
-    Console().print(table)
+        default = " (the default card)" if c.name == ModelSection().card else ""
+        table = Table(title=f"{c.name}{default}", title_justify="left", show_header=False)
+        table.add_column(no_wrap=True)
+        table.add_column(overflow="fold")
+        for name, value in card_rows(c):
+            table.add_row(name, value)
+        out.print(table)
 
 
 @model_app.command("build-tiny")
@@ -398,7 +418,7 @@ app.add_typer(hooks_app, name="hooks")
 @hooks_app.command("lerobot")
 def hooks_lerobot_cmd(
     mixture: Annotated[Path, typer.Option("--mixture", "-m", help="A mixture folder written by `tread mix` (materialised).")],
-    policy: Annotated[str, typer.Option(help="pi0fast, pi0 or smolvla.")] = "pi0fast",
+    policy: Annotated[str, typer.Option(help="pi0_fast, pi0 or smolvla (lerobot's --policy.type).")] = "pi0_fast",
     steps: Annotated[int, typer.Option(help="Training steps (the cosine decays over all of them).")] = 30_000,
     batch_size: Annotated[int, typer.Option(help="Batch size.")] = 32,
     lr: Annotated[float, typer.Option(help="Peak learning rate.")] = 2.5e-5,

@@ -109,6 +109,9 @@ class RunConfig(_Section):
     # Processes that prepare requests (decode frames, encode, hash): None: one per CPU core this
     # process may use (a Ray worker: its cpus_per_worker); 0: a thread of this process.
     prepare_workers: int | None = Field(None, ge=0)
+    # The prompt templates, a folder with one of <stage>/system.j2 and user.j2 per stage: a copy of
+    # the project's prompts/ to try other wordings in (a stage whose templates changed is redone).
+    prompts: Path = PROMPTS_DIR
     model: ModelSection = ModelSection()
     backend: BackendSection = BackendSection()
     sampling: SamplingOverrides = SamplingOverrides()
@@ -171,6 +174,20 @@ def path_fields(model: type[BaseModel], prefix: str = "") -> list[str]:
         elif isinstance(field.annotation, type) and issubclass(field.annotation, BaseModel):
             names += path_fields(field.annotation, f"{prefix}{name}.")
     return names
+
+
+def absolute_paths(settings: SettingsT) -> SettingsT:
+    """The settings with every Path field made absolute (against this process's working folder):
+    what processes that run elsewhere (Ray workers) are given."""
+    data = settings.model_dump()
+    for key in path_fields(type(settings)):
+        *parents, leaf = key.split(".")
+        node = data
+        for name in parents:
+            node = node[name]
+        if isinstance(node[leaf], Path):
+            node[leaf] = node[leaf].absolute()
+    return type(settings).model_validate(data)
 
 
 def load_settings(

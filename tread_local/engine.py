@@ -7,12 +7,14 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 from pydantic import ValidationError
 
 from tread_local.backends.base import Backend, SamplingSettings
 from tread_local.backends.options import OPTIONS, BackendName, BackendOptions
 from tread_local.backends.registry import create_backend
+from tread_local.cache import model_identity
 from tread_local.cards import CardError, ModelCard, load_card
 from tread_local.config import ConfigError, RunConfig, validation_lines
 
@@ -26,6 +28,12 @@ class EngineSpec:
 
     def create(self) -> Backend:
         return create_backend(self.backend, self.card, self.options)
+
+    def identity(self) -> dict[str, Any]:
+        """What decides the answers besides the request (request cache keys, stage fingerprints):
+        the model's identity. The dry run's answers are no model's: they are kept apart."""
+        identity = model_identity(self.card)
+        return {**identity, "answered_by": "dryrun"} if self.backend == "dryrun" else identity
 
 
 def engine_spec(config: RunConfig, where: str = "config") -> EngineSpec:

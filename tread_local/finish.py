@@ -125,17 +125,24 @@ def _count(summary: RunSummary, records: Iterator[EpisodeLabels]) -> None:
 def summary_table(summary: RunSummary) -> Table:
     table = Table(title="tread relabel", show_header=False)
     table.add_row("episodes", f"{summary.episodes} ({summary.done} done, {summary.failed} failed)")
+    if summary.total.waiting:
+        table.add_row("not run", f"{summary.total.waiting} episodes lack an earlier stage the requested ones need "
+                                 "(decompose before segment, segment before diversify): run it first, or tread relabel")
     table.add_row("segments", str(summary.segments))
     table.add_row("repairs", ", ".join(f"{k} {v}" for k, v in sorted(summary.repairs.items())) or "none")
     table.add_row("asked again", ", ".join(f"{k} {v}" for k, v in sorted(summary.retried.items())) or "none")
-    table.add_row("engine start", f"{summary.load_seconds:.1f} s")
+    started = [w.load_seconds for w in summary.workers if w.load_seconds > 0]
+    side_by_side = f" (the slowest of {len(started)} engines, started side by side)" if len(started) > 1 else ""
+    table.add_row("engine start", f"{max(started, default=0.0):.1f} s{side_by_side}")
     table.add_row("request cache", f"{summary.cache_hits} answered from cache, {summary.cache_misses} sent")
     total = summary.total
     for name in STAGES:
         c: StageCounts = total.stages[name]
         p, h, o = summary.tokens.get(name, (0, 0, 0))
         cached = f" ({h} cached)" if h else ""
-        table.add_row(name, f"{c.requests} requests ({c.hits} from cache, {c.sent} sent; engine {c.engine_seconds:.1f} s), "
+        redone = f"redone for {c.redone} episodes whose labels had other settings; " if c.redone else ""
+        table.add_row(name, f"{redone}{c.requests} requests ({c.hits} from cache, {c.sent} sent; answering {c.engine_seconds:.1f} s, "
+                            "summed over requests), "
                             f"tokens {p} in{cached} / {o} out (all runs)")
     rows = summary.workers if len(summary.workers) > 1 else []  # one worker: the total says it all
     for w in [*rows, total] if total.episodes else []:

@@ -21,7 +21,7 @@ import os
 import tempfile
 from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import IO, Literal
+from typing import IO, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -47,8 +47,13 @@ class Provenance(_Record):
     adapter: str | None = Field(None, exclude_if=lambda v: v is None)
     backend: str
     prompt_sha256: str  # of the stage's template files (and few-shot set for segment)
-    sampling: SamplingSettings
+    sampling: SamplingSettings  # as asked (a retry's: seed + 1)
     tread_version: str
+    # The run settings the stage read (the camera and the stage's settings, by dotted name), and the
+    # sha256 of everything that decides its answers and rules: these, the prompt, the model's
+    # identity, the run's sampling. A rerun with another fingerprint redoes the stage and those after it.
+    settings: dict[str, Any] = Field(default_factory=dict)
+    fingerprint: str = ""
 
 
 class Usage(_Record):
@@ -64,7 +69,7 @@ class Segment(_Record):
     end_s: float
     start_frame: int  # inclusive
     end_frame: int  # exclusive
-    paraphrases: list[str] = Field(default_factory=list)  # stage 3, all k kept
+    paraphrases: list[str] = Field(default_factory=list)  # stage 3: k, less the duplicates repair dropped
     chosen: str | None = None  # the paraphrase that is D_H's task
 
 
@@ -90,6 +95,23 @@ class EpisodeLabels(_Record):
 
     def fail(self, stage: Stage, error: str) -> None:
         self.status, self.failed_stage, self.error = "failed", stage, error
+
+    def reopen(self, stage: Stage) -> None:
+        """Forget what `stage` and the stages after it wrote (and a failure in them): the episode is
+        pending from `stage` on, as if they had never run."""
+        later = STAGES[STAGES.index(stage):]
+        for name in later:
+            self.provenance.pop(name, None)
+            self.usage.pop(name, None)
+            self.retried.pop(name, None)
+        self.repairs = [r for r in self.repairs if r.stage not in later]
+        if "decompose" in later:
+            self.plan = None
+        if "segment" in later:
+            self.answered_times = self.video = self.segments = None
+        for seg in self.segments or ():
+            seg.paraphrases, seg.chosen = [], None
+        self.status, self.failed_stage, self.error = "pending", None, None
 
 
 class LabelsError(ValueError):

@@ -36,9 +36,9 @@ from rich.progress import (
 
 from tread_local import __version__
 from tread_local.backends.base import Answer, BackendError, SamplingSettings
-from tread_local.cache import CACHE_FILE, RequestCache, model_identity
+from tread_local.cache import CACHE_FILE, RequestCache
 from tread_local.config import RunConfig
-from tread_local.engine import Engine
+from tread_local.engine import Engine, EngineSpec
 from tread_local.episodes import Episode, EpisodeError
 from tread_local.labels import (
     LABELS_FILE,
@@ -51,7 +51,7 @@ from tread_local.labels import (
 )
 from tread_local.prepare import Item, Prepared, Setup, Task, prepare, start
 from tread_local.sources import config_episodes
-from tread_local.stages import make_stages
+from tread_local.stages import make_stages, run_settings
 from tread_local.stages.base import (
     AnswerRejected,
     StageContext,
@@ -66,6 +66,7 @@ class StageCounts:
     hits: int = 0  # of which answered from the request cache
     sent: int = 0  # of which sent to the engine
     engine_seconds: float = 0.0  # engine time of the fresh answers (Answer.seconds)
+    redone: int = 0  # episodes that had finished the stage with other settings (it ran again)
 
 
 @dataclass
@@ -74,6 +75,9 @@ class StagesReport:
 
     worker: str
     episodes: int = 0  # episodes it had work for (some requested stage unfinished)
+    # Episodes a requested stage could not run for: an earlier stage it needs has not (stage 1 before
+    # stage 2, stage 2 before stage 3), and was not requested.
+    waiting: int = 0
     seconds: float = 0.0  # wall time of the streaming, the engine's start excluded
     load_seconds: float = 0.0  # the engine's start, when this call started it
     slots: int = 1  # engine slots the utilisation is over: min(in_flight, the backend's capacity)
@@ -111,6 +115,7 @@ class StagesReport:
     def add(self, other: StagesReport) -> None:
         """Another call's counts added to these (one worker's shards)."""
         self.episodes += other.episodes
+        self.waiting += other.waiting
         self.seconds += other.seconds
         self.load_seconds += other.load_seconds
         self.tokens += other.tokens
@@ -120,13 +125,14 @@ class StagesReport:
         for name, c in other.stages.items():
             mine = self.stages[name]
             mine.requests, mine.hits, mine.sent = mine.requests + c.requests, mine.hits + c.hits, mine.sent + c.sent
+            mine.redone += c.redone
             mine.engine_seconds += c.engine_seconds
 
     def to_dict(self) -> dict[str, object]:
         def per_s(n: float) -> float:
             return n / self.seconds if self.seconds > 0 else 0.0
 
-        return {"worker": self.worker, "episodes": self.episodes, "seconds": self.seconds, "load_seconds": self.load_seconds,
+        return {"worker": self.worker, "episodes": self.episodes, "waiting": self.waiting, "seconds": self.seconds, "load_seconds": self.load_seconds,
                 "episodes_per_s": per_s(self.episodes), "tokens": self.tokens, "tokens_per_s": per_s(self.tokens),
                 "slots": self.slots, "engine_seconds": self.engine_seconds, "engine_window": self.engine_window,
                 "utilisation": self.utilisation,
@@ -136,6 +142,17 @@ class StagesReport:
 def default_prepare_workers() -> int:
     """One preparation process per CPU core this process may run on."""
     return len(os.sched_getaffinity(0))
+
+
+def run_camera(config: RunConfig, episodes: Sequence[Episode]) -> str:
+    """The camera the stages show: the config's, or the dataset's first."""
+    return config.camera or (episodes[0].cameras[0] if episodes else "")
+
+
+def run_fingerprints(config: RunConfig, spec: EngineSpec, episodes: Sequence[Episode], stages: Sequence[Stage]) -> dict[Stage, str]:
+    """The fingerprint of each stage's settings in a run of `config` (StageSettings)."""
+    ctx = StageContext(config, spec.card, run_camera(config, episodes), spec.sampling)
+    return {name: s.fingerprint for name, s in run_settings(ctx, stages, spec.identity()).items()}
 
 
 def _forkserver() -> multiprocessing.context.BaseContext:
@@ -200,10 +217,13 @@ class _Scheduler:
         self.workers = default_prepare_workers() if config.prepare_workers is None else config.prepare_workers
         self.context = _forkserver() if self.workers else None
         self.episodes = config_episodes(config)
-        camera = config.camera or (self.episodes[0].cameras[0] if self.episodes else "")
-        self.setup = Setup(config, stages, camera, self.spec.card, self.spec.sampling, model_identity(self.spec.card),
+        camera = run_camera(config, self.episodes)
+        identity = self.spec.identity()
+        self.setup = Setup(config, stages, camera, self.spec.card, self.spec.sampling, identity,
                            cache.path, self.spec.backend, dict(os.environ), os.getpid())
-        self.runners: dict[Stage, StageRunner] = make_stages(StageContext(config, self.spec.card, camera, self.spec.sampling), stages)
+        ctx = StageContext(config, self.spec.card, camera, self.spec.sampling)
+        self.settings = run_settings(ctx, stages, identity)
+        self.runners: dict[Stage, StageRunner] = make_stages(ctx, stages)
         self.report = StagesReport(worker)
         self.events: queue.SimpleQueue[tuple[str, object, Future]] = queue.SimpleQueue()  # completions, from any thread
         self.pool: Executor | None = None
@@ -269,14 +289,29 @@ class _Scheduler:
             if fresh:
                 record = EpisodeLabels(episode_index=episode.index, instruction=episode.instruction, fps=episode.fps, length=episode.length)
             assert record is not None
+            changed = not fresh and self._reopen_changed(record)
             stage = self._next_stage(record, 0)
             if stage is None:
-                if fresh:
+                if fresh or changed:
                     self.store.append(record)  # in the labels, even with no stage to run yet
+                if record.status == "pending" and not all(record.finished(s) for s in self.stages):
+                    self.report.waiting += 1
                 self.done += 1
                 continue
             self.report.episodes += 1
             yield _Open(episode, record, stage)
+
+    def _reopen_changed(self, record: EpisodeLabels) -> bool:
+        """Reopen the episode at the first requested stage it finished with other settings (another
+        fingerprint): that stage and the ones after it run again, their unchanged requests answered
+        from the request cache. Stages not requested are left as they are."""
+        for name in self.stages:
+            done = record.provenance.get(name)
+            if done is not None and done.fingerprint != self.settings[name].fingerprint:
+                record.reopen(name)
+                self.report.stages[name].redone += 1
+                return True
+        return False
 
     def _next_stage(self, record: EpisodeLabels, first: int) -> int | None:
         """The position of the first requested stage from `first` on that the episode still needs and can run."""
@@ -426,7 +461,7 @@ class _Scheduler:
             cached_tokens=sum(a.cached_tokens for a in answers),
             completion_tokens=sum(a.completion_tokens for a in answers),
         )
-        record.provenance[name] = self._provenance(stage, ep.prepared.sampling)
+        record.provenance[name] = self._provenance(name, ep.prepared.sampling)
         if all(record.finished(s) for s in STAGES):
             record.status = "done"
         self.store.append(record)
@@ -442,14 +477,16 @@ class _Scheduler:
         self.store.append(ep.record)
         self.done += 1
 
-    def _provenance(self, stage: StageRunner, sampling: SamplingSettings) -> Provenance:
-        card = self.spec.card
+    def _provenance(self, stage: Stage, sampling: SamplingSettings) -> Provenance:
+        card, settings = self.spec.card, self.settings[stage]
         return Provenance(
             card=card.name,
             weights=card.weights_path(),
             adapter=None if card.adapter is None else str(card.adapter_path()),
             backend=self.spec.backend,
-            prompt_sha256=stage.prompt_sha256,
+            prompt_sha256=settings.prompt_sha256,
             sampling=sampling,
             tread_version=__version__,
+            settings=settings.settings,
+            fingerprint=settings.fingerprint,
         )

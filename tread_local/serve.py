@@ -1,8 +1,11 @@
 """Start vLLM's OpenAI-compatible server with the settings a model card implies, and wait until
-it answers `/health`. Used by `tread serve` and by the tests (one server per test session)."""
+it answers `/health`. Used by `tread serve` and by the tests (one server per test session). The
+server never outlives the thread that started it (Linux: PR_SET_PDEATHSIG)."""
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import json
 import os
 import signal
@@ -11,13 +14,13 @@ import sys
 import time
 import urllib.error
 import urllib.request
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
 from tread_local.backends.vllm_engine import engine_settings, lora_name
 from tread_local.cards import ModelCard, weights_error
-
 
 MAX_CLIP_FPS = 30  # vLLM's cap; a clip sampled faster (an episode under min_frames/30 s) is thinned by the server
 
@@ -58,14 +61,35 @@ class Server:
         return self.process.pid
 
     def stop(self, timeout_s: float = 30.0) -> None:
-        """Terminate the server (SIGTERM, then SIGKILL) and wait for it."""
+        """Terminate the server's process group (SIGTERM, then SIGKILL) and wait for the server."""
         if self.process.poll() is None:
-            self.process.send_signal(signal.SIGTERM)
+            self._signal(signal.SIGTERM)
             try:
                 self.process.wait(timeout_s)
             except subprocess.TimeoutExpired:
-                self.process.kill()
+                self._signal(signal.SIGKILL)
                 self.process.wait()
+
+    def _signal(self, sig: signal.Signals) -> None:
+        with contextlib.suppress(ProcessLookupError):  # gone already
+            os.killpg(self.process.pid, sig)  # the server leads its own group: its engine processes too
+
+
+PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+def _die_with(parent: int) -> Callable[[], None]:
+    """What the server runs before exec (Linux): a SIGTERM when the thread that started it dies,
+    even by SIGKILL, so that no server outlives `tread serve` or a test session. The function is
+    looked up here, before the fork: the child only calls it."""
+    prctl = ctypes.CDLL(None, use_errno=True).prctl if sys.platform == "linux" else None
+
+    def arrange() -> None:
+        if prctl is not None:
+            prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+        if os.getppid() != parent:  # it died before that took effect
+            os._exit(1)
+    return arrange
 
 
 def start_server(
@@ -83,8 +107,11 @@ def start_server(
         raise ServerError(weights_error(card, FileNotFoundError(weights)))
     env = os.environ | {"HF_HUB_OFFLINE": "1"}  # never download weights
     out: Any = log.open("ab") if isinstance(log, Path) else log
+    # Its own session (so its own process group: a terminal's Ctrl-C reaches this process, which
+    # stops it), ended by the kernel when this thread dies.
     process = subprocess.Popen(
-        server_command(card, host, port, extra_args), env=env, stdout=out, stderr=subprocess.STDOUT if out else None
+        server_command(card, host, port, extra_args), env=env, stdout=out, stderr=subprocess.STDOUT if out else None,
+        start_new_session=True, preexec_fn=_die_with(os.getpid()),  # noqa: PLW1509 (it calls one C function, looked up before the fork)
     )
     server = Server(process, f"http://{host}:{port}/v1")
     deadline = time.monotonic() + ready_timeout_s

@@ -25,6 +25,7 @@ from __future__ import annotations
 import contextlib
 import io
 import os
+import socket
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -34,7 +35,7 @@ from typing import Any
 from rich.console import Console
 
 from tread_local.backends.base import Backend, BackendStopped
-from tread_local.config import ConfigError, RunConfig
+from tread_local.config import ConfigError, RunConfig, absolute_paths
 from tread_local.engine import Engine, EngineSpec, engine_spec
 from tread_local.executors.shards import (
     Shard,
@@ -48,7 +49,7 @@ from tread_local.executors.shards import (
 from tread_local.finish import RunSummary, finish_run
 from tread_local.labels import LABELS_FILE, STAGES, LabelStore, Stage
 from tread_local.lock import output_lock
-from tread_local.runner import StagesReport, run_stages
+from tread_local.runner import StagesReport, run_fingerprints, run_stages
 from tread_local.sources import config_episodes, run_lock
 
 # Environment a worker needs to find the same weights and stay offline, wherever it runs.
@@ -74,7 +75,9 @@ class ShardWorker:
         spec = engine_spec(config)
         self.engine = Engine(spec) if make_backend is None else Engine(spec, make_backend)
 
-    def run_shard(self, shard: Shard, out: str, stages: Sequence[Stage], retry_failed: bool) -> ShardResult:
+    def run_shard(self, shard: Shard, out: str, fingerprints: dict[Stage, str], retry_failed: bool) -> ShardResult:
+        """Run the stages (fingerprints' keys, in order) over the shard; its done marker records the fingerprints."""
+        stages = tuple(fingerprints)
         folder = shard.folder(Path(out))
         # Preparation processes: the actor's share of its node's CPUs, not every core of the node.
         prepare = self.config.prepare_workers
@@ -88,7 +91,7 @@ class ShardWorker:
             report = run_stages(config, stages, engine=self.engine, retry_failed=retry_failed,
                                 console=Console(file=io.StringIO(), width=200), worker=name)  # its progress goes nowhere
             LabelStore(folder / LABELS_FILE).compact()
-        mark_finished(shard, Path(out), stages)
+        mark_finished(shard, Path(out), fingerprints)
         return ShardResult(shard.id, name, os.getpid(), report)
 
     def pid(self) -> int:
@@ -130,9 +133,24 @@ def _init_ray(config: RunConfig) -> tuple[Any, bool]:
         return ray, False
     if config.executor.address is None:
         ray.init(include_dashboard=False, log_to_driver=False, configure_logging=False)
-    else:
-        ray.init(address=config.executor.address, log_to_driver=False, configure_logging=False)
+        return ray, True
+    address = config.executor.address
+    try:
+        _listening(address)  # Ray itself waits minutes for a host:port where nothing answers
+        ray.init(address=address, log_to_driver=False, configure_logging=False)
+    except (OSError, ValueError) as e:  # ConnectionError for "auto" with no cluster, or an address Ray cannot read
+        raise ConfigError(
+            f"field 'executor.address': no Ray cluster at {address!r} ({str(e).splitlines()[0]}); "
+            "start one (`ray start --head`), or leave the field out to run on a cluster started for the run"
+        ) from None
     return ray, True
+
+
+def _listening(address: str, timeout_s: float = 10.0) -> None:
+    """Raises OSError when nothing accepts a connection at a "host:port" or "ray://host:port" address."""
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if host and port.isdigit():
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
 
 
 @dataclass
@@ -228,7 +246,7 @@ class ShardPool:
         return None
 
 
-def _run_shards(config: RunConfig, todo: list[Shard], stages: Sequence[Stage], retry_failed: bool,
+def _run_shards(config: RunConfig, todo: list[Shard], fingerprints: dict[Stage, str], retry_failed: bool,
                 make_backend: BackendFactory | None, console: Console) -> tuple[list[ShardResult], list[LostShard], float]:
     ray, started = _init_ray(config)
     ex = config.executor
@@ -255,7 +273,7 @@ def _run_shards(config: RunConfig, todo: list[Shard], stages: Sequence[Stage], r
     out = str(config.output_dir)
     try:
         t0 = time.perf_counter()
-        pool = ShardPool(ray, actors, lambda actor, shard: actor.run_shard.remote(shard, out, tuple(stages), retry_failed), ex.max_retries)
+        pool = ShardPool(ray, actors, lambda actor, shard: actor.run_shard.remote(shard, out, fingerprints, retry_failed), ex.max_retries)
         results, lost = pool.drain(todo)
         return results, lost, time.perf_counter() - t0
     finally:
@@ -287,14 +305,17 @@ def run(
     """Relabel on Ray (config.executor), then merge and finish the run; returns its summary.
     `make_backend(spec)` builds each worker's engine (default: the registry, like a local run;
     it is pickled to the workers)."""
+    config = absolute_paths(config)  # the workers' working folder is not this one
     out, console = config.output_dir, console or Console(stderr=True)
-    engine_spec(config)  # the config's engine checked before any actor starts
+    spec = engine_spec(config)  # the config's engine checked before any actor starts
     with run_lock(config):  # held to the end, the merge included
         LabelStore(out / LABELS_FILE).compact()  # what a killed local run left in the journal
-        shards = plan_shards([ep.index for ep in config_episodes(config)], config.executor.shard_size)
-        todo = [s for s in shards if not finished(s, out, stages, retry_failed)]
+        episodes = config_episodes(config)
+        fingerprints = run_fingerprints(config, spec, episodes, stages)
+        shards = plan_shards([ep.index for ep in episodes], config.executor.shard_size)
+        todo = [s for s in shards if not finished(s, out, fingerprints, retry_failed)]
         seed_shards(todo, out)
-        results, lost, wall = _run_shards(config, todo, stages, retry_failed, make_backend, console) if todo else ([], [], 0.0)
+        results, lost, wall = _run_shards(config, todo, fingerprints, retry_failed, make_backend, console) if todo else ([], [], 0.0)
         merge_labels(shards, out)
         merge_caches(todo, out)
         shards_run = {"planned": len(shards), "run": [{"shard": r.shard, "worker": r.worker, "pid": r.pid} for r in results],

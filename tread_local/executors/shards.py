@@ -12,7 +12,7 @@ from __future__ import annotations
 import heapq
 import json
 import sqlite3
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -46,22 +46,23 @@ def plan_shards(episodes: Sequence[int], shard_size: int) -> list[Shard]:
     return [Shard(f"{k:05d}-e{s[0]:06d}-e{s[-1]:06d}", s) for k, s in enumerate(slices)]
 
 
-def finished(shard: Shard, out: Path, stages: Sequence[str], retry_failed: bool = False) -> bool:
-    """The shard's done marker exists for these episodes and stages (and, with retry_failed, none
-    of its episodes failed)."""
+def finished(shard: Shard, out: Path, fingerprints: Mapping[str, str], retry_failed: bool = False) -> bool:
+    """The shard's done marker exists for these episodes and stages, run with these settings (the
+    stages' fingerprints, runner.run_fingerprints), and, with retry_failed, none of its episodes failed."""
     try:
         done = json.loads((shard.folder(out) / DONE_FILE).read_text())
     except (OSError, ValueError):
         return False
-    if tuple(done.get("episodes", ())) != shard.episodes or not set(stages) <= set(done.get("stages", ())):
+    ran = done.get("fingerprints", {})
+    if tuple(done.get("episodes", ())) != shard.episodes or any(ran.get(s) != f for s, f in fingerprints.items()):
         return False
     return not (retry_failed and done.get("failed", 0))
 
 
-def mark_finished(shard: Shard, out: Path, stages: Sequence[str]) -> None:
+def mark_finished(shard: Shard, out: Path, fingerprints: Mapping[str, str]) -> None:
     records = read_labels(shard.folder(out) / "labels.jsonl")
     failed = sum(records[i].status == "failed" for i in shard.episodes if i in records)
-    dump_json(shard.folder(out) / DONE_FILE, {"episodes": list(shard.episodes), "stages": list(stages), "failed": failed})
+    dump_json(shard.folder(out) / DONE_FILE, {"episodes": list(shard.episodes), "fingerprints": dict(fingerprints), "failed": failed})
 
 
 def seed_shards(shards: Sequence[Shard], out: Path) -> None:

@@ -38,7 +38,7 @@ class PolicyHook:
 POLICIES: dict[str, PolicyHook] = {
     # lerobot 0.4's pi0_fast (the openpi port) loads "lerobot/pi0fast-base"; "lerobot/pi0fast_base"
     # (underscore) holds the weights of the older, removed `pi0fast` implementation.
-    "pi0fast": PolicyHook("pi0_fast", "lerobot/pi0fast-base"),
+    "pi0_fast": PolicyHook("pi0_fast", "lerobot/pi0fast-base"),
     "pi0": PolicyHook("pi0", "lerobot/pi0_base"),
     "smolvla": PolicyHook("smolvla", "lerobot/smolvla_base"),
 }
@@ -77,7 +77,7 @@ def check_mixture(mixdir: Path) -> dict[str, object]:
 
 
 def lerobot_train_args(
-    mixdir: Path, policy: str = "pi0fast", settings: TrainSettings = TrainSettings(), output_dir: Path | None = None,
+    mixdir: Path, policy: str = "pi0_fast", settings: TrainSettings = TrainSettings(), output_dir: Path | None = None,
     pretrained_path: str | None = None,
 ) -> list[str]:
     """The `lerobot-train` arguments (without the program name) for the mixture at `mixdir`."""
@@ -115,7 +115,7 @@ def train_script(mixdir: Path, args: list[str], policy: str) -> str:
 
 
 def write_train_script(
-    mixdir: str | Path, policy: str = "pi0fast", settings: TrainSettings = TrainSettings(), output_dir: Path | None = None,
+    mixdir: str | Path, policy: str = "pi0_fast", settings: TrainSettings = TrainSettings(), output_dir: Path | None = None,
     pretrained_path: str | None = None,
 ) -> tuple[Path, list[str]]:
     """Write `<mixdir>/train_<policy>.sh` (executable, atomically); returns its path and the arguments."""

@@ -50,7 +50,13 @@ from tread_local.labels import (
 )
 from tread_local.prompts import PromptTemplate, load_prompt
 from tread_local.repair import RepairRejected, repair_paraphrases
-from tread_local.schemas import Caption, json_schema, segmentation_json, time_grid
+from tread_local.schemas import (
+    Caption,
+    json_schema,
+    paraphrases_model,
+    segmentation_json,
+    time_grid,
+)
 from tread_local.sources import open_source
 from tread_local.stages import make_stages
 from tread_local.stages.base import StageContext, StageError, validate
@@ -167,10 +173,14 @@ def _diversify(stage: DiversifyStage, episode: Episode, rec: EpisodeLabels) -> t
     assert rec.segments
     made: list[Example] = []
     skipped: list[tuple[str, str]] = []
-    for i, (seg, request) in enumerate(zip(rec.segments, stage.requests(episode, rec.model_copy(deep=True)), strict=True)):
+    # Each example asks for as many paraphrases as the labels hold: a run keeps k less the ones its
+    # repair dropped (duplicates), and the example's request and answer must agree.
+    counts = [max(len(seg.paraphrases), 1) for seg in rec.segments]
+    requests = stage.segment_requests(episode, rec.model_copy(deep=True), counts)
+    for i, (seg, request, k) in enumerate(zip(rec.segments, requests, counts, strict=True)):
         answer = json.dumps({"paraphrases": seg.paraphrases}, separators=(",", ":"))
         try:  # the stage's own checks, one segment at a time (its apply takes the whole episode)
-            validate(stage.model, Answer(request.id, answer, 0, 0, 0.0), episode, stage.name)
+            validate(paraphrases_model(k), Answer(request.id, answer, 0, 0, 0.0), episode, stage.name)
             repair_paraphrases(seg.label, seg.paraphrases, subtask=i)
         except (StageError, RepairRejected) as e:
             skipped.append((request.id, str(e)))

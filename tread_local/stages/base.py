@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from typing import Any, ClassVar
 
 from pydantic import BaseModel, ValidationError
 
@@ -12,6 +15,7 @@ from tread_local.cards import ModelCard
 from tread_local.config import RunConfig
 from tread_local.episodes import Episode
 from tread_local.labels import EpisodeLabels, Stage
+from tread_local.prompts import load_prompt
 
 
 class StageError(ValueError):
@@ -33,7 +37,9 @@ class StageContext:
 
 class StageRunner(ABC):
     name: Stage
-    prompt_sha256: str
+    # The run settings (dotted RunConfig fields) that the stage's requests or rules read, besides
+    # the prompt, the model card, the sampling and the camera, which every stage depends on.
+    settings_fields: ClassVar[tuple[str, ...]]
     # The fixed opening of every request of the stage (system prompt, few-shot turns): first in
     # the prompt so that engines with prefix caching reuse it; one object, shared by every request.
     prefix: tuple[Message, ...] = ()
@@ -57,6 +63,35 @@ class StageRunner(ABC):
 
     def request_id(self, episode: Episode, i: int = 0) -> str:
         return f"{self.name}/{episode.index}/{i}"
+
+    @classmethod
+    def prompt_sha256(cls, config: RunConfig) -> str:
+        """Of the stage's prompt templates (and whatever else the stage shows the model every time)."""
+        return load_prompt(cls.name, config.prompts).sha256
+
+
+@dataclass(frozen=True)
+class StageSettings:
+    """What decides a stage's labels besides the episode, as its provenance records them: a
+    finished stage whose fingerprint differs from the run's is redone (tread_local/runner.py)."""
+
+    prompt_sha256: str
+    settings: dict[str, Any]  # the camera and the stage's settings_fields, by dotted name
+    fingerprint: str  # sha256 of these, the model's identity and the sampling
+
+
+def stage_settings(stage: type[StageRunner], ctx: StageContext, model_identity: dict[str, Any]) -> StageSettings:
+    config = ctx.config.model_dump(mode="json")
+    settings: dict[str, Any] = {"camera": ctx.camera}
+    for name in stage.settings_fields:
+        node: Any = config
+        for part in name.split("."):
+            node = node[part]
+        settings[name] = node
+    prompt = stage.prompt_sha256(ctx.config)
+    decides = {"prompt": prompt, "settings": settings, "model": model_identity, "sampling": ctx.sampling.model_dump(mode="json")}
+    fingerprint = hashlib.sha256(json.dumps(decides, sort_keys=True).encode()).hexdigest()
+    return StageSettings(prompt, settings, fingerprint)
 
 
 def validate(model: type[BaseModel], answer: Answer, episode: Episode, stage: str, context: dict[str, object] | None = None) -> BaseModel:

@@ -13,11 +13,11 @@ from tread_local.stages.base import AnswerRejected, StageContext, StageRunner, v
 
 class DecomposeStage(StageRunner):
     name = "decompose"
+    settings_fields = ("decompose.max_subtasks", "segment.min_segment_s", "retry.temperature")
 
     def __init__(self, ctx: StageContext) -> None:
         super().__init__(ctx)
-        self.prompt = load_prompt("decompose")
-        self.prompt_sha256 = self.prompt.sha256
+        self.prompt = load_prompt(self.name, ctx.config.prompts)
         self.model = plan_model(ctx.config.decompose.max_subtasks)
         self.schema = json_schema(self.model)
         self.prefix = (Message("system", (self.prompt.render_system(),)),)

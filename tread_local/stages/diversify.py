@@ -15,11 +15,11 @@ from tread_local.stages.base import AnswerRejected, StageContext, StageRunner, v
 
 class DiversifyStage(StageRunner):
     name = "diversify"
+    settings_fields = ("diversify.k", "diversify.choose", "diversify.seed", "retry.temperature")
 
     def __init__(self, ctx: StageContext) -> None:
         super().__init__(ctx)
-        self.prompt = load_prompt("diversify")
-        self.prompt_sha256 = self.prompt.sha256
+        self.prompt = load_prompt(self.name, ctx.config.prompts)
         self.k = ctx.config.diversify.k
         self.model = paraphrases_model(self.k)
         self.schema = json_schema(self.model)
@@ -30,16 +30,22 @@ class DiversifyStage(StageRunner):
 
     def requests(self, episode: Episode, labels: EpisodeLabels) -> list[Request]:
         assert labels.segments is not None
+        return self.segment_requests(episode, labels, [self.k] * len(labels.segments))
+
+    def segment_requests(self, episode: Episode, labels: EpisodeLabels, counts: list[int]) -> list[Request]:
+        """The requests for each segment's paraphrases, asking counts[i] of segment i (the run asks
+        k; a fine-tuning example asks as many as its labels hold)."""
+        assert labels.segments is not None
         firsts = episode.frames(self.ctx.camera, [s.start_frame for s in labels.segments])
         return [
             Request(
                 self.request_id(episode, i),
-                (Message("user", (Image(frame), self.prompt.render_user(label=seg.label, k=self.k))),),
-                self.schema,
+                (Message("user", (Image(frame), self.prompt.render_user(label=seg.label, k=k))),),
+                self.schema if k == self.k else json_schema(paraphrases_model(k)),
                 self.ctx.sampling,
                 self.prefix,
             )
-            for i, (seg, frame) in enumerate(zip(labels.segments, firsts, strict=True))
+            for i, (seg, frame, k) in enumerate(zip(labels.segments, firsts, counts, strict=True))
         ]
 
     def apply(self, episode: Episode, labels: EpisodeLabels, answers: list[Answer]) -> None:

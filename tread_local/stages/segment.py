@@ -9,6 +9,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from tread_local.backends.base import Answer, Message, Request
+from tread_local.config import RunConfig
 from tread_local.episodes import Episode
 from tread_local.kinematics import REFINE_RULE, candidates, refine_starts
 from tread_local.labels import EpisodeLabels, Segment
@@ -73,18 +74,18 @@ def load_few_shot(path: Path) -> tuple[FewShotSet, str]:
 
 class SegmentStage(StageRunner):
     name = "segment"
+    settings_fields = ("segment.time_resolution_s", "segment.min_segment_s", "refine.kinematic", "refine.window_s", "retry.temperature")
 
     def __init__(self, ctx: StageContext) -> None:
         super().__init__(ctx)
-        self.prompt = load_prompt("segment")
-        few_shot, few_shot_sha = load_few_shot(ctx.config.segment.few_shot)
+        self.prompt = load_prompt(self.name, ctx.config.prompts)
+        few_shot, _ = load_few_shot(ctx.config.segment.few_shot)
         if len(few_shot.examples) + 1 > ctx.card.media_per_prompt.videos:
             raise ValueError(
                 f"{ctx.config.segment.few_shot}: {len(few_shot.examples)} examples and the query make "
                 f"{len(few_shot.examples) + 1} videos per prompt, but card {ctx.card.name!r} allows "
                 f"{ctx.card.media_per_prompt.videos} (field 'media_per_prompt.videos' of the card)"
             )
-        self.prompt_sha256 = hashlib.sha256((self.prompt.sha256 + few_shot_sha).encode()).hexdigest()
         # Fixed instructions and worked examples come first, identical for every episode, so
         # engines with prefix caching reuse them; the episode's own video and text come last.
         prefix: tuple[Message, ...] = (Message("system", (self.prompt.render_system(),)),)
@@ -97,6 +98,12 @@ class SegmentStage(StageRunner):
                 turn = self._user_turn(ep, ex.plan, ep.cameras[0])  # cameras[0]: few_shot.camera or the first
                 prefix += (turn, Message("assistant", (segmentation_json(ex.plan, ex.segments),)))
         self.prefix = prefix
+
+    @classmethod
+    def prompt_sha256(cls, config: RunConfig) -> str:
+        """Of the templates and the few-shot file (whose examples every request shows)."""
+        _, few_shot_sha = load_few_shot(config.segment.few_shot)
+        return hashlib.sha256((super().prompt_sha256(config) + few_shot_sha).encode()).hexdigest()
 
     def ready(self, labels: EpisodeLabels) -> bool:
         return labels.finished("decompose")

@@ -1,0 +1,108 @@
+"""A rerun on a finished output folder with other settings: the stages whose settings changed are
+redone (with the stages after them), their unchanged requests answered from the request cache, and
+the labels record the settings that made them."""
+
+from __future__ import annotations
+
+import io
+import json
+import shutil
+
+from conftest import SchemaAnswers
+from rich.console import Console
+from typer.testing import CliRunner
+
+from tread_local.cli import app
+from tread_local.config import load_config
+from tread_local.executors import local
+from tread_local.labels import STAGES, read_labels
+from tread_local.paths import PROMPTS_DIR
+
+
+def _run(engine: SchemaAnswers, **sets):
+    config = load_config(None, sets)
+    return local.run(config, backend=engine, console=Console(file=io.StringIO()))
+
+
+def _sent_since(backend: SchemaAnswers, before: int) -> set[str]:
+    """The stages of the requests sent since `before` requests."""
+    return {r.id.split("/")[0] for r in backend.requests[before:]}
+
+
+def test_a_changed_setting_or_prompt_redoes_its_stage_and_the_later_ones(sample_dataset, tmp_path):
+    out = tmp_path / "out"
+    backend = SchemaAnswers()
+    run = {"dataset": str(sample_dataset), "output": str(out), "episodes": [0, 1]}
+    first = _run(backend, **run)
+    assert first.done == 2 and _sent_since(backend, 0) == set(STAGES)
+    labels = (out / "labels.jsonl").read_bytes()
+    assert all(rec.provenance["diversify"].settings["diversify.k"] == 3 for rec in read_labels(out / "labels.jsonl").values())
+
+    sent = len(backend.requests)
+    same = _run(backend, **run)
+    assert len(backend.requests) == sent and (out / "labels.jsonl").read_bytes() == labels
+    assert all(same.total.stages[s].redone == 0 for s in STAGES)
+
+    # diversify.k: stage 3 alone is asked again, and the labels hold the new paraphrases.
+    fewer = _run(backend, **run, diversify={"k": 2})
+    assert _sent_since(backend, sent) == {"diversify"}
+    assert [fewer.total.stages[s].redone for s in STAGES] == [0, 0, 2]
+    for rec in read_labels(out / "labels.jsonl").values():
+        assert rec.status == "done" and rec.provenance["diversify"].settings["diversify.k"] == 2
+        assert all(len(seg.paraphrases) == 2 and seg.chosen in seg.paraphrases for seg in rec.segments)
+        assert sum(r.stage == "diversify" for r in rec.repairs) == 0
+    assert (out / "labels.jsonl").read_bytes() != labels
+
+    # Back to k=3: every answer is stored, so nothing is sent and the first labels come back.
+    sent = len(backend.requests)
+    _run(backend, **run)
+    assert len(backend.requests) == sent and (out / "labels.jsonl").read_bytes() == labels
+    before = read_labels(out / "labels.jsonl")
+
+    # One prompt edited (stage 2's, in a copy of the templates): stage 1 stays, stages 2 and 3 run again.
+    prompts = tmp_path / "prompts"
+    shutil.copytree(PROMPTS_DIR, prompts)
+    with (prompts / "segment" / "user.j2").open("a") as f:
+        f.write("\nAnswer with care.\n")
+    edited = _run(backend, **run, prompts=str(prompts))
+    assert [edited.total.stages[s].redone for s in STAGES] == [0, 2, 0]  # counted where the settings changed
+    assert "decompose" not in _sent_since(backend, sent) and "segment" in _sent_since(backend, sent)
+    after = read_labels(out / "labels.jsonl")
+    assert all(rec.status == "done" and rec.provenance["segment"].prompt_sha256 != before[i].provenance["segment"].prompt_sha256
+               and rec.provenance["decompose"] == before[i].provenance["decompose"] for i, rec in after.items())
+
+
+def test_a_stage_run_alone_redoes_only_itself_and_leaves_the_others(sample_dataset, tmp_path):
+    """`tread diversify` after decompose's setting changed: the plans stay (decompose was not asked
+    for); a changed stage-3 setting redoes stage 3."""
+    out = tmp_path / "out"
+    backend = SchemaAnswers()
+    run = {"dataset": str(sample_dataset), "output": str(out), "episodes": [0]}
+    _run(backend, **run)
+    sent = len(backend.requests)
+    config = load_config(None, run | {"decompose": {"max_subtasks": 4}, "diversify": {"k": 2}})
+    summary = local.run(config, ("diversify",), backend=backend, console=Console(file=io.StringIO()))
+    assert _sent_since(backend, sent) == {"diversify"} and summary.total.stages["diversify"].redone == 1
+    rec = read_labels(out / "labels.jsonl")[0]
+    assert rec.provenance["decompose"].settings["decompose.max_subtasks"] == 8 and rec.provenance["diversify"].settings["diversify.k"] == 2
+
+
+def test_labels_of_a_dry_run_are_redone_by_a_model(sample_dataset, tmp_path):
+    """The dry run's answers are no model's: a run with a real backend on the same folder asks everything."""
+    out = tmp_path / "out"
+    run = {"dataset": str(sample_dataset), "output": str(out), "episodes": [0]}
+    dry = _run(SchemaAnswers(), **run, backend={"name": "dryrun"})
+    assert dry.done == 1
+    model = SchemaAnswers()  # standing in for the card's transformers engine
+    summary = _run(model, **run, backend={"name": "transformers"})
+    assert summary.cache_hits == 0 and {r.id.split("/")[0] for r in model.requests} == set(STAGES)
+    assert [summary.total.stages[s].redone for s in STAGES] == [1, 0, 0]
+
+
+def test_a_stage_run_before_the_one_it_needs_says_so(sample_dataset, tmp_path):
+    result = CliRunner().invoke(app, ["segment", "--dataset", str(sample_dataset), "--output", str(tmp_path / "out"),
+                                      "--set", "backend.name=dryrun", "--set", "episodes=[0, 1]"], env={"COLUMNS": "200"})
+    assert result.exit_code == 0, result.output
+    assert "2 episodes lack an earlier stage the requested ones need" in result.output
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["throughput"]["total"]["waiting"] == 2 and summary["throughput"]["total"]["episodes"] == 0
