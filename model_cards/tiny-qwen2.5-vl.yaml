@@ -18,6 +18,7 @@ video:
     min_pixels: 3136
     max_pixels: 3136
 backend: transformers
+cpu_kv_cache_gib: 1  # vLLM's CPU build: room for its few short prompts, on a busy machine
 structured_outputs:  # for the vLLM engines; the transformers backend always uses lm-format-enforcer
   backend: xgrammar
   disable_any_whitespace: true

@@ -130,7 +130,6 @@ def main() -> None:
     ap.add_argument("--port", type=int, default=8765)
     args = ap.parse_args()
     console = Console(width=200)
-    os.environ.setdefault("VLLM_CPU_KVCACHE_SPACE", "1")
     card = load_card(CARD)
     build_tiny(Path(card.weights_path()))
     cpu_args = ["--enforce-eager", "--distributed-executor-backend", "uni"] if on_cpu() else []

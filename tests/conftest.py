@@ -59,9 +59,9 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-# vLLM on this CPU: eager mode, the worker in the server process, 1 GiB of KV cache.
+# vLLM on this CPU: eager mode, the worker in the server process; its KV cache is the card's
+# (cpu_kv_cache_gib), as a user's is: no VLLM_* variable is set.
 VLLM_TEST_ARGS = ["--enforce-eager", "--distributed-executor-backend", "uni"]
-os.environ.setdefault("VLLM_CPU_KVCACHE_SPACE", "1")
 
 
 @pytest.fixture(scope="session")

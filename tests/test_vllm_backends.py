@@ -45,7 +45,7 @@ from tread_local.config import load_config
 from tread_local.executors import local
 from tread_local.labels import read_labels
 from tread_local.schemas import plan_model
-from tread_local.serve import server_command
+from tread_local.serve import _failure, _Relay, server_command
 from tread_local.sources.lerobot_v3 import open_lerobot_v3
 from tread_local.stages.base import StageContext
 from tread_local.stages.decompose import DecomposeStage
@@ -93,6 +93,49 @@ def test_server_command_follows_the_card():
     assert budgets["videos_kwargs"]["size"]["longest_edge"] == card.video.pixels.max_pixels
     assert budgets["videos_kwargs"]["do_sample_frames"] is False
     assert "--enable-prompt-tokens-details" in argv
+
+
+ENGINE_DIED = """INFO 12-18 13:00:00 [api_server.py:1] vLLM API server version 0.32.0
+(EngineCore_DP0 pid=7) Traceback (most recent call last):
+(EngineCore_DP0 pid=7)   File "cpu_worker.py", line 84, in __init__
+(EngineCore_DP0 pid=7) ValueError: Available memory on node 0 (20.56/23.54 GiB) on startup is less than desired CPU memory utilization (0.92, 21.66 GiB).
+Traceback (most recent call last):
+RuntimeError: Engine core initialization failed. See root cause above. Failed core proc(s): {}
+"""
+
+
+def test_a_server_that_dies_at_start_is_reported_by_its_root_cause(tmp_path):
+    log = tmp_path / "server.log"
+    log.write_text(ENGINE_DIED)
+    text = _failure("the vLLM server for card 'x' exited with code 1", log, None)
+    assert text.startswith("the vLLM server for card 'x' exited with code 1: ValueError: Available memory on node 0 (20.56/23.54 GiB)")
+    assert f"end of its log ({log})" in text
+    # Without a log file (tread serve): its output is relayed as it comes, and its last lines kept.
+    printer = subprocess.Popen(["cat", str(log)], stdout=subprocess.PIPE)
+    relay = _Relay(printer.stdout)
+    relay.join(30)
+    printer.wait(30)
+    assert list(relay.last) == ENGINE_DIED.splitlines()
+    assert _failure("exited with code 1", None, relay) == (
+        "exited with code 1: ValueError: Available memory on node 0 (20.56/23.54 GiB) on startup "
+        "is less than desired CPU memory utilization (0.92, 21.66 GiB).")
+
+
+def test_vllms_cpu_build_reserves_the_cards_kv_cache_unless_the_run_sizes_it(monkeypatch):
+    """vLLM's CPU build (installed here) would reserve 0.92 x the machine's memory and refuse to start
+    on a busy machine: the card's cpu_kv_cache_gib is asked for instead, unless the run sizes it."""
+    monkeypatch.delenv("VLLM_CPU_KVCACHE_SPACE", raising=False)
+    card = load_card(CARD)
+
+    def kv_flag(extra: list[str]) -> str | None:
+        argv = server_command(card, extra_args=extra)
+        return argv[argv.index("--kv-cache-memory-bytes") + 1] if "--kv-cache-memory-bytes" in argv else None
+
+    assert kv_flag([]) == str(int(card.cpu_kv_cache_gib * 2**30)) == str(2**30)
+    assert kv_flag(["--gpu-memory-utilization", "0.5"]) is None
+    assert kv_flag(["--kv-cache-memory-bytes=123456789"]) is None  # the run's own, given once
+    monkeypatch.setenv("VLLM_CPU_KVCACHE_SPACE", "2")
+    assert kv_flag([]) is None
 
 
 @pytest.mark.parametrize("which", ["server", "engine"])
@@ -500,6 +543,23 @@ def _tread_serve(port: int, log: Path) -> subprocess.Popen:
         [str(Path(sys.executable).parent / "tread"), "serve", "--card", CARD, "--port", str(port), "--", *VLLM_TEST_ARGS],
         stdout=log.open("wb"), stderr=subprocess.STDOUT, env=os.environ | {"COLUMNS": "400"}, start_new_session=True,
     )
+
+
+def test_tread_serve_stopped_while_its_server_starts_leaves_nothing(tiny_model, tmp_path):
+    """SIGTERM as soon as `tread serve` has started vLLM (long before it is ready): exit code 0, and
+    the server process is gone with it."""
+    serve = _tread_serve(free_port(), tmp_path / "serve.log")
+    try:
+        deadline, children = time.monotonic() + 120, []
+        while not children and time.monotonic() < deadline and serve.poll() is None:
+            children = [int(p) for p in Path(f"/proc/{serve.pid}/task/{serve.pid}/children").read_text().split()]
+            time.sleep(0.1)
+        assert children, (tmp_path / "serve.log").read_text()[-3000:]
+        serve.send_signal(signal.SIGTERM)
+        assert serve.wait(120) == 0, (tmp_path / "serve.log").read_text()[-3000:]
+        assert all(_ends(pid) for pid in children)
+    finally:
+        _kill_group(serve)
 
 
 class RestartsServer(OpenAIServerBackend):

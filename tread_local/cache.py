@@ -35,10 +35,10 @@ CACHE_FILE = "cache.sqlite"
 
 
 def model_identity(card: ModelCard) -> dict[str, Any]:
-    """What decides a model's answers: the card's settings (minus its name, description and default
-    backend) and, for local weights, each weight and config file's name, size and mtime."""
+    """What decides a model's answers: the card's settings (minus its name, description, default
+    backend and the engine's sizes) and, for local weights, each weight and config file's name, size and mtime."""
     # `adapter` only when set, so that the keys of runs without one stay as they were.
-    identity: dict[str, Any] = card.model_dump(mode="json", exclude={"name", "description", "backend", "tensor_parallel"} | ({"adapter"} if card.adapter is None else set()))
+    identity: dict[str, Any] = card.model_dump(mode="json", exclude={"name", "description", "backend", "tensor_parallel", "cpu_kv_cache_gib"} | ({"adapter"} if card.adapter is None else set()))
     for field, folder in (("files", Path(card.weights_path())), ("adapter_files", card.adapter_path())):
         if folder is not None and folder.is_dir():
             identity[field] = sorted(

@@ -80,6 +80,10 @@ class ModelCard(BaseModel):
     # GPUs one engine spans (vLLM tensor parallel): the Ray executor's default gpus_per_worker. It
     # does not change answers, so the request cache leaves it out of the model's identity.
     tensor_parallel: int = Field(1, ge=1)
+    # The KV cache vLLM's CPU build reserves for the model (GiB). Left to itself it reserves
+    # 0.92 x the machine's memory and refuses to start when less is free; a run's kv_cache_memory_bytes,
+    # gpu_memory_utilization or VLLM_CPU_KVCACHE_SPACE wins. Unused on a GPU; not in the model's identity.
+    cpu_kv_cache_gib: float = Field(4.0, gt=0.0)
 
     def weights_path(self) -> str:
         """The weights as a local path when they look like one, else the hub id unchanged."""

@@ -290,6 +290,11 @@ def serve_cmd(
 
     from tread_local.serve import ServerError, server_command, start_server
 
+    def interrupt(*_: object) -> None:  # SIGTERM (systemd, Kubernetes, kill) stops it as Ctrl-C does
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # once: stopping is under way
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, interrupt)  # from the start: a server still starting is stopped too
     try:
         c = load_card(card)
         c = c.model_copy(update={k: v for k, v in (("weights", weights), ("adapter", adapter)) if v})
@@ -297,14 +302,11 @@ def serve_cmd(
         server = start_server(c, host, port, ctx.args, ready_timeout_s=ready_timeout)
     except (CardError, ServerError) as e:
         raise _fail(e) from None
+    except KeyboardInterrupt:  # start_server stopped it
+        raise typer.Exit(0) from None
     adapter_set = "" if c.adapter is None else f" --set model.adapter={c.adapter_path()}"
     _say(f"serving card {c.name!r} at {server.url} (PID {server.pid}); relabel through it with "
         f"--set backend.name=openai --set backend.options.url={server.url}{adapter_set}")
-    def interrupt(*_: object) -> None:  # SIGTERM (systemd, Kubernetes, kill) stops it as Ctrl-C does
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # once: stopping is under way
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, interrupt)
     try:
         server.process.wait()
     except KeyboardInterrupt:
@@ -374,6 +376,23 @@ def model_list() -> None:
         for name, value in card_rows(c):
             table.add_row(name, value)
         out.print(table)
+
+
+@app.command("doctor")
+def doctor_cmd() -> None:
+    """What this machine can do: GPUs, the torch and vLLM builds, ffmpeg, TensorFlow, each card's
+    weights and whether they fit the GPUs. Exit code 1 when no relabel run can work here."""
+    from tread_local.doctor import run_checks
+
+    rows = run_checks()
+    table = Table("check", "state", "detail", title="tread doctor", title_justify="left")
+    table.columns[0].no_wrap = True
+    table.columns[2].overflow = "fold"
+    colour = {"ok": "green", "missing": "yellow", "problem": "red", "info": "blue"}
+    for r in rows:
+        table.add_row(r.what, f"[{colour[r.state]}]{r.state}[/]", r.detail)
+    Console().print(table)
+    raise typer.Exit(1 if any(r.blocking for r in rows) else 0)
 
 
 @model_app.command("build-tiny")

@@ -4,13 +4,16 @@ server never outlives the thread that started it (Linux: PR_SET_PDEATHSIG)."""
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import ctypes
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 import urllib.error
 import urllib.request
@@ -19,7 +22,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
-from tread_local.backends.vllm_engine import engine_settings, lora_name
+from tread_local.backends.vllm_engine import (
+    cpu_memory_settings,
+    engine_settings,
+    lora_name,
+)
 from tread_local.cards import ModelCard, weights_error
 
 MAX_CLIP_FPS = 30  # vLLM's cap; a clip sampled faster (an episode under min_frames/30 s) is thinned by the server
@@ -33,7 +40,8 @@ def server_command(card: ModelCard, host: str = "127.0.0.1", port: int = 8000, e
     """The vLLM server's command line: the card's engine settings as flags; it serves the card's
     name and its weights' name (what `vllm serve <weights>` would), and the card's LoRA adapter
     under `lora_name(card)`; it reports cached tokens."""
-    settings = engine_settings(card)
+    given = {a.removeprefix("--").split("=", 1)[0].replace("-", "_") for a in extra_args or () if a.startswith("--")}
+    settings = engine_settings(card) | cpu_memory_settings(card, given)
     argv = [sys.executable, "-m", "vllm.entrypoints.openai.api_server", "--host", host, "--port", str(port)]
     argv += ["--served-model-name", card.name, *([card.weights] if card.weights != card.name else [])]
     for key, value in settings.items():
@@ -97,40 +105,81 @@ def start_server(
     host: str = "127.0.0.1",
     port: int = 8000,
     extra_args: list[str] | None = None,
-    log: IO[bytes] | Path | None = None,
+    log: Path | None = None,
     ready_timeout_s: float = 600.0,
 ) -> Server:
-    """Start the server and return once `/health` answers 200 (or raise ServerError, with the
-    end of its log when `log` is a file). `log`: where its output goes (default: inherited)."""
+    """Start the server and return once `/health` answers 200, or raise ServerError naming the root
+    cause from its output. `log`: a file its output is appended to (default: this process's stdout)."""
     weights = card.weights_path()
     if weights.startswith("/") and not Path(weights).exists():
         raise ServerError(weights_error(card, FileNotFoundError(weights)))
     env = os.environ | {"HF_HUB_OFFLINE": "1"}  # never download weights
-    out: Any = log.open("ab") if isinstance(log, Path) else log
+    out: Any = log.open("ab") if log is not None else subprocess.PIPE
     # Its own session (so its own process group: a terminal's Ctrl-C reaches this process, which
     # stops it), ended by the kernel when this thread dies.
     process = subprocess.Popen(
-        server_command(card, host, port, extra_args), env=env, stdout=out, stderr=subprocess.STDOUT if out else None,
+        server_command(card, host, port, extra_args), env=env, stdout=out, stderr=subprocess.STDOUT,
         start_new_session=True, preexec_fn=_die_with(os.getpid()),  # noqa: PLW1509 (it calls one C function, looked up before the fork)
     )
+    relay = None if log is not None else _Relay(process.stdout)  # type: ignore[arg-type]
     server = Server(process, f"http://{host}:{port}/v1")
-    deadline = time.monotonic() + ready_timeout_s
+    try:
+        _wait_ready(server, card, f"http://{host}:{port}/health", ready_timeout_s, log, relay)
+    except BaseException:  # not ready, or interrupted (Ctrl-C, tread serve's SIGTERM) while it starts
+        server.stop()
+        raise
+    return server
+
+
+def _wait_ready(server: Server, card: ModelCard, health: str, timeout_s: float, log: Path | None, relay: _Relay | None) -> None:
+    deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        if process.poll() is not None:
-            raise ServerError(f"the vLLM server for card {card.name!r} exited with code {process.returncode}{_tail(log)}")
+        if server.process.poll() is not None:
+            if relay is not None:
+                relay.join(5)  # its last lines
+            raise ServerError(_failure(f"the vLLM server for card {card.name!r} exited with code {server.process.returncode}", log, relay))
         try:
-            with urllib.request.urlopen(f"http://{host}:{port}/health", timeout=5) as response:
+            with urllib.request.urlopen(health, timeout=5) as response:
                 if response.status == 200:
-                    return server
+                    return
         except (urllib.error.URLError, OSError):
             pass
         time.sleep(0.5)
-    server.stop()
-    raise ServerError(f"the vLLM server for card {card.name!r} was not ready within {ready_timeout_s:.0f} s{_tail(log)}")
+    raise ServerError(_failure(f"the vLLM server for card {card.name!r} was not ready within {timeout_s:.0f} s", log, relay))
 
 
-def _tail(log: IO[bytes] | Path | None, lines: int = 15) -> str:
-    if not isinstance(log, Path) or not log.exists():
-        return ""
-    text = log.read_text(errors="replace").splitlines()[-lines:]
-    return f"; end of its log ({log}):\n" + "\n".join(text)
+class _Relay(threading.Thread):
+    """Copies the server's output to this process's stdout as it comes, keeping its last lines."""
+
+    def __init__(self, source: IO[bytes]) -> None:
+        super().__init__(name="vllm-server-output", daemon=True)
+        self.source, self.last = source, collections.deque[str](maxlen=200)
+        self.start()
+
+    def run(self) -> None:
+        out = getattr(sys.stdout, "buffer", None)
+        for line in iter(self.source.readline, b""):
+            self.last.append(line.decode(errors="replace").rstrip("\n"))
+            if out is not None:
+                out.write(line)
+                out.flush()
+            else:
+                sys.stdout.write(line.decode(errors="replace"))
+
+
+# An exception's line in a traceback, after any "(EngineCore_DP0 pid=12)" prefix vLLM's processes add.
+_EXCEPTION_LINE = re.compile(r"^\s*(?:\([^)]*\)\s*)?([A-Za-z_][\w.]*(?:Error|Exception): \S.*)$")
+
+
+def _failure(what: str, log: Path | None, relay: _Relay | None) -> str:
+    """`what`, with the first exception in the server's last lines (the root cause: vLLM re-raises
+    it as "Engine core initialization failed", after) and, for a log file, where to read more."""
+    if relay is not None:
+        lines = list(relay.last)
+    else:
+        lines = log.read_text(errors="replace").splitlines()[-200:] if log is not None and log.exists() else []
+    cause = next((m[1].strip() for m in map(_EXCEPTION_LINE.match, lines) if m), None)
+    text = what + (f": {cause}" if cause else "")
+    if log is not None and lines:
+        text += f"; end of its log ({log}):\n" + "\n".join(lines[-15:])
+    return text

@@ -13,12 +13,14 @@ default; scripts that build this backend then need an `if __name__ == "__main__"
 from __future__ import annotations
 
 import hashlib
+import importlib.metadata
 import itertools
 import logging
 import os
 import queue
 import threading
 import time
+from collections.abc import Iterable
 from concurrent.futures import Future
 from typing import Any
 
@@ -68,6 +70,28 @@ def engine_settings(card: ModelCard) -> dict[str, Any]:
         "structured_outputs_config": card.structured_outputs.model_dump(),
         "seed": card.sampling.seed,
     } | lora_settings(card)
+
+
+# What sizes vLLM's KV cache: a run that sets one of these (option, or environment) is left to it.
+MEMORY_SETTINGS = ("kv_cache_memory_bytes", "gpu_memory_utilization")
+
+
+def cpu_memory_settings(card: ModelCard, given: Iterable[str]) -> dict[str, Any]:
+    """With vLLM's CPU build: the card's KV cache (cpu_kv_cache_gib), unless `given` (the engine
+    arguments the run sets) or VLLM_CPU_KVCACHE_SPACE size it. Its own default would reserve 0.92 x
+    the machine's memory and stop when other processes use more than the rest."""
+    if not vllm_cpu_build() or set(given) & set(MEMORY_SETTINGS) or os.environ.get("VLLM_CPU_KVCACHE_SPACE"):
+        return {}
+    return {"kv_cache_memory_bytes": int(card.cpu_kv_cache_gib * 2**30)}
+
+
+def vllm_cpu_build() -> bool:
+    """Whether the vLLM installed here is its CPU build (the `vllm-cpu` distribution)."""
+    try:
+        importlib.metadata.distribution("vllm-cpu")
+    except importlib.metadata.PackageNotFoundError:
+        return False
+    return True
 
 
 LORA_RANKS = (1, 8, 16, 32, 64, 128, 256, 320, 512)  # the values vLLM takes for max_lora_rank
@@ -130,7 +154,7 @@ class VllmBackend(Backend):
         self.card = card
         try:
             self._processor = AutoProcessor.from_pretrained(settings["model"], revision=card.revision, local_files_only=True)
-            self._llm = LLM(**settings, **engine_args)
+            self._llm = LLM(**settings, **engine_args, **cpu_memory_settings(card, engine_args))
         except (OSError, ValueError, RuntimeError) as e:
             raise BackendError(weights_error(card, e)) from e
         self._lora = None if card.adapter is None else self._load_lora(card)
