@@ -12,7 +12,7 @@ from rich.console import Console
 from rich.table import Table
 
 from tread_local.backends.base import BackendError, BackendStopped
-from tread_local.cards import CardError, all_cards, card_rows, load_card
+from tread_local.cards import TINY_CARD, CardError, all_cards, card_rows, load_card
 from tread_local.config import ConfigError, RunConfig, load_config, parse_override
 from tread_local.episodes import EpisodeError
 from tread_local.labels import LABELS_FILE, STAGES, LabelsError, LabelStore, Stage
@@ -120,12 +120,13 @@ def _labelled(cfg: RunConfig, what: str) -> Iterator[LabelStore]:
     from tread_local.sources import run_lock
 
     store = LabelStore(cfg.output_dir / LABELS_FILE)
+    missing = FileNotFoundError(f"{store.path}: no labels to {what} (run tread relabel first)")
     if not (store.path.exists() or store.journal.exists()):
-        raise FileNotFoundError(f"{store.path}: no labels to {what} (run tread relabel first)")
+        raise missing
     with run_lock(cfg):
-        store.compact()
+        store.compact()  # a journal of nothing but a cut-short line leaves no labels
         if not store.path.exists():
-            raise FileNotFoundError(f"{store.path}: no labels to {what} (run tread relabel first)")
+            raise missing
         yield store
 
 
@@ -361,15 +362,13 @@ def convert_libero_cmd(
 @model_app.command("list")
 def model_list() -> None:
     """Show the model cards in model_cards/, every setting, one table per card."""
-    from tread_local.config import ModelSection
-
     try:
         cards = all_cards()
     except CardError as e:
         raise _fail(e) from None
     out = Console()
     for c in cards:
-        default = " (the default card)" if c.name == ModelSection().card else ""
+        default = " (the default card)" if c.name == TINY_CARD else ""
         table = Table(title=f"{c.name}{default}", title_justify="left", show_header=False)
         table.add_column(no_wrap=True)
         table.add_column(overflow="fold")

@@ -10,6 +10,7 @@ from typing import Any, Literal, TypeVar
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from tread_local.cards import TINY_CARD
 from tread_local.paths import PROMPTS_DIR
 
 SettingsT = TypeVar("SettingsT", bound=BaseModel)
@@ -20,7 +21,7 @@ class _Section(BaseModel):
 
 
 class ModelSection(_Section):
-    card: str = "tiny-qwen2.5-vl"  # a name in model_cards/ or a path to a card YAML
+    card: str = TINY_CARD  # a name in model_cards/ or a path to a card YAML
     weights: str | None = None  # overrides the card's weights (local folder or hub id)
     adapter: str | None = None  # overrides the card's LoRA adapter folder (a peft adapter; every backend applies it)
 
@@ -164,6 +165,16 @@ def parse_override(text: str) -> tuple[str, Any]:
     return key.strip(), yaml.safe_load(raw)
 
 
+def dotted_parent(data: Any, key: str) -> tuple[dict[str, Any] | None, str]:
+    """The mapping in nested `data` that holds dotted `key`'s last part, and that part (None where
+    a section on the way is missing or not a mapping)."""
+    *parents, leaf = key.split(".")
+    node = data
+    for name in parents:
+        node = node.get(name) if isinstance(node, dict) else None
+    return (node if isinstance(node, dict) else None), leaf
+
+
 def path_fields(model: type[BaseModel], prefix: str = "") -> list[str]:
     """Dotted names of the model's Path fields, its sections' included: what resolves against the
     folder of the settings file that gives them."""
@@ -181,11 +192,8 @@ def absolute_paths(settings: SettingsT) -> SettingsT:
     what processes that run elsewhere (Ray workers) are given."""
     data = settings.model_dump()
     for key in path_fields(type(settings)):
-        *parents, leaf = key.split(".")
-        node = data
-        for name in parents:
-            node = node[name]
-        if isinstance(node[leaf], Path):
+        node, leaf = dotted_parent(data, key)
+        if node is not None and isinstance(node[leaf], Path):
             node[leaf] = node[leaf].absolute()
     return type(settings).model_validate(data)
 
@@ -210,21 +218,15 @@ def load_settings(
         if not isinstance(data, dict):
             raise ConfigError(f"{path}: a {what} must be a mapping of settings")
         for key in path_fields(model):
-            *parents, leaf = key.split(".")
-            node: Any = data
-            for name in parents:
-                node = node.get(name) if isinstance(node, dict) else None
-            if isinstance(node, dict) and isinstance(node.get(leaf), str) and not Path(node[leaf]).expanduser().is_absolute():
+            node, leaf = dotted_parent(data, key)
+            if node is not None and isinstance(node.get(leaf), str) and not Path(node[leaf]).expanduser().is_absolute():
                 node[leaf] = str(path.parent / node[leaf])
     for key, value in (overrides or {}).items():
         _set_dotted(data, key, value)
     where = str(path) if path else what
     for old, new in renamed.items():
-        *parents, leaf = old.split(".")
-        node: Any = data
-        for name in parents:
-            node = node.get(name) if isinstance(node, dict) else None
-        if isinstance(node, dict) and leaf in node:
+        node, leaf = dotted_parent(data, old)
+        if node is not None and leaf in node:
             raise ConfigError(f"{where}: field '{old}' is now '{new}'; rename it")
     try:
         return model.model_validate(data)

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from tread_local import __version__
-from tread_local.cards import TINY_CARD, ModelCard, all_cards
+from tread_local.cards import TINY_CARD, ModelCard, all_cards, weights_error
 from tread_local.paths import home
 
 State = Literal["ok", "missing", "problem", "info"]
@@ -140,8 +140,7 @@ def memory_needed(card: ModelCard, folder: Path) -> int:
 def _card(card: ModelCard, devices: list[Gpu]) -> Check:
     folder = weights_folder(card)
     if folder is None:
-        hint = "tread model build-tiny" if card.name == TINY_CARD else "a local folder, or a hub id already in the Hugging Face cache"
-        return Check(f"card {card.name}", "missing", f"no weights at {card.weights_path()} ({hint})")
+        return Check(f"card {card.name}", "missing", weights_error(card, FileNotFoundError(card.weights_path())))
     config = json.loads((folder / "config.json").read_text())
     need = memory_needed(card, folder)
     detail = f"{folder}: model_type {config.get('model_type')}, needs about {_size(need)}"

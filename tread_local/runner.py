@@ -50,7 +50,7 @@ from tread_local.labels import (
     Usage,
 )
 from tread_local.prepare import Item, Prepared, Setup, Task, prepare, start
-from tread_local.sources import config_episodes
+from tread_local.sources import config_episodes, run_camera
 from tread_local.stages import make_stages, run_settings
 from tread_local.stages.base import (
     AnswerRejected,
@@ -142,11 +142,6 @@ class StagesReport:
 def default_prepare_workers() -> int:
     """One preparation process per CPU core this process may run on."""
     return len(os.sched_getaffinity(0))
-
-
-def run_camera(config: RunConfig, episodes: Sequence[Episode]) -> str:
-    """The camera the stages show: the config's, or the dataset's first."""
-    return config.camera or (episodes[0].cameras[0] if episodes else "")
 
 
 def run_fingerprints(config: RunConfig, spec: EngineSpec, episodes: Sequence[Episode], stages: Sequence[Stage]) -> dict[Stage, str]:

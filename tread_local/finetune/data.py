@@ -57,7 +57,7 @@ from tread_local.schemas import (
     segmentation_json,
     time_grid,
 )
-from tread_local.sources import open_source
+from tread_local.sources import open_source, run_camera
 from tread_local.stages import make_stages
 from tread_local.stages.base import StageContext, StageError, validate
 from tread_local.stages.decompose import DecomposeStage
@@ -114,7 +114,7 @@ def labels_examples(labels_path: Path, run: RunConfig, card: ModelCard, stages: 
         raise FinetuneDataError(f"source dataset of {labels_path}: {e}") from None
     if not by_index:
         raise FinetuneDataError(f"{run.dataset}: the source dataset of {labels_path} has no episodes")
-    camera = run.camera or next(iter(by_index.values())).cameras[0]
+    camera = run_camera(run, by_index.values())
     ctx = StageContext(run, card, camera, run_sampling(card, run))
     try:
         runners = make_stages(ctx, stages)

@@ -33,6 +33,7 @@ from tread_local.eval.run import evaluate_run
 from tread_local.eval.tables import LABELS, num, summary_lines
 from tread_local.formats.lerobot_v3 import staged_dir
 from tread_local.labels import EpisodeLabels
+from tread_local.repair import seconds_to_frame
 from tread_local.report import plots
 from tread_local.report.media import (
     DEFAULT_MEDIA,
@@ -40,8 +41,8 @@ from tread_local.report.media import (
     SegmentMedia,
     episode_media,
 )
-from tread_local.repair import seconds_to_frame
 from tread_local.sample_data import GROUND_TRUTH_FILE
+from tread_local.sources import run_camera
 
 REPORT_MARK = "report.json"
 TEMPLATES = Path(__file__).parent / "templates"
@@ -212,7 +213,7 @@ def report_run(cfg: RunConfig, report_dir: Path | None = None, ground_truth: Pat
     truth = _truth(cfg.dataset, ground_truth)
     run = evaluate_run(cfg, truth, paraphrases=paraphrases)
     records, episodes, record = run.records, run.episodes, run.record
-    camera = cfg.camera or next(iter(episodes.values())).cameras[0]
+    camera = run_camera(cfg, episodes.values())
     out = Path(report_dir) if report_dir is not None else cfg.output_dir / "report"
     return build_report(records, episodes, record, out, camera=camera, truth=truth, encode=run.encode, media=media,
                         title=f"tread report: {cfg.output_dir.name}")

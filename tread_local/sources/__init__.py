@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Literal
@@ -62,6 +62,11 @@ def config_episodes(config: RunConfig) -> list[Episode]:
             raise EpisodeError(f"{config.dataset}: episodes {missing} not in the dataset (field 'episodes')")
         episodes = [by_index[i] for i in config.episodes]
     return episodes
+
+
+def run_camera(config: RunConfig, episodes: Iterable[Episode]) -> str:
+    """The camera the stages show: the config's, or the dataset's first ("" for no episodes)."""
+    return config.camera or next((ep.cameras[0] for ep in episodes), "")
 
 
 @contextmanager

@@ -12,7 +12,7 @@ from pydantic import BaseModel, ValidationError
 
 from tread_local.backends.base import Answer, Message, Request, SamplingSettings
 from tread_local.cards import ModelCard
-from tread_local.config import RunConfig
+from tread_local.config import RunConfig, dotted_parent
 from tread_local.episodes import Episode
 from tread_local.labels import EpisodeLabels, Stage
 from tread_local.prompts import load_prompt
@@ -84,10 +84,9 @@ def stage_settings(stage: type[StageRunner], ctx: StageContext, model_identity: 
     config = ctx.config.model_dump(mode="json")
     settings: dict[str, Any] = {"camera": ctx.camera}
     for name in stage.settings_fields:
-        node: Any = config
-        for part in name.split("."):
-            node = node[part]
-        settings[name] = node
+        node, leaf = dotted_parent(config, name)
+        assert node is not None, f"{stage.name}: no setting {name!r}"
+        settings[name] = node[leaf]
     prompt = stage.prompt_sha256(ctx.config)
     decides = {"prompt": prompt, "settings": settings, "model": model_identity, "sampling": ctx.sampling.model_dump(mode="json")}
     fingerprint = hashlib.sha256(json.dumps(decides, sort_keys=True).encode()).hexdigest()
