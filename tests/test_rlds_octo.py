@@ -42,8 +42,10 @@ from tread_local.export.rlds import (
     language_keys,
     plan_episodes,
     prepare_rlds,
+    split_validation,
     step_instructions,
 )
+from tread_local.export.settings import OctoSettings
 from tread_local.formats.lerobot_v3 import LeRobotV3Dataset
 from tread_local.labels import read_labels, write_labels
 
@@ -73,7 +75,9 @@ READER = textwrap.dedent(
     for tag, path in job["builders"].items():
         b = tfds.builder_from_directory(path)
         eps = []
-        for e, ep in enumerate(tfds.as_numpy(b.as_dataset(split="train"))):
+        splits = [split for split in ("train", "val") if split in b.info.splits]
+        episodes = [(split, ep) for split in splits for ep in tfds.as_numpy(b.as_dataset(split=split))]
+        for e, (split, ep) in enumerate(episodes):
             steps = list(ep["steps"])
             for key in ("image", "wrist_image", "state"):
                 if key in steps[0]["observation"]:
@@ -81,13 +85,13 @@ READER = textwrap.dedent(
             arrays[f"{tag}/{e}/action"] = np.stack([s["action"] for s in steps])
             lang = sorted(k for k in steps[0] if k.startswith("language_instruction"))
             eps.append({
+                "split": split,
                 "meta": {k: int(v) for k, v in ep["episode_metadata"].items()},
                 "lang": {k: sorted({s[k].decode() for s in steps}) for k in lang},
                 "flags": {k: [bool(s[k]) for s in steps] for k in ("is_first", "is_last", "is_terminal")},
                 "reward": [float(s["reward"]) for s in steps], "discount": [float(s["discount"]) for s in steps],
             })
-        out[tag] = {"episodes": eps, "splits": {k: v.num_examples for k, v in b.info.splits.items()},
-                    "val_steps": sum(len(list(ep["steps"])) for ep in tfds.as_numpy(b.as_dataset(split="val")))}
+        out[tag] = {"episodes": eps, "splits": {k: v.num_examples for k, v in b.info.splits.items()}}
 
     seen_keys = []
     def sample_match_keys_uniform(d, key_template):  # Octo's formula: upper end exclusive
@@ -211,12 +215,18 @@ def _ds_of(cfg, domain: str) -> LeRobotV3Dataset:
 @pytest.mark.parametrize("domain", ["D", "D_A", "D_H"])
 def test_every_frame_state_action_and_instruction_equal_the_source(run, hook, domain):
     cfg, records = run
-    _, _, _, back, arrays, _ = hook
+    _, _, report, back, arrays, _ = hook
     dataset, source = _ds_of(cfg, domain), LeRobotV3Dataset(cfg.dataset)
-    episodes = plan_episodes(dataset, domain, records)
+    planned = plan_episodes(dataset, domain, records)
+    # the hook's D and D_H hold the report's source episodes out as val; D_A, exported alone, has train only
+    val = set(report["val_source_episodes"]) if domain != "D_A" else set()
+    episodes = [e for e in planned if e.source_episode not in val] + [e for e in planned if e.source_episode in val]
     got = back[domain]["episodes"]
     assert len(got) == len(dataset.episodes) == len(episodes)
-    assert back[domain]["splits"] == {"train": len(episodes), "val": 1}
+    n_val = sum(e.source_episode in val for e in planned)
+    assert [ep["split"] for ep in got] == ["train"] * (len(planned) - n_val) + ["val"] * n_val
+    assert back[domain]["splits"] == {"train": len(planned) - n_val} | ({"val": n_val} if val else {})
+    assert (0 < n_val < len(planned)) == (domain != "D_A")
     primary, wrist = dataset.video_keys
     for e, (plan, ep) in enumerate(zip(episodes, got, strict=True)):
         n = plan.end_frame - plan.start_frame
@@ -248,7 +258,6 @@ def test_every_frame_state_action_and_instruction_equal_the_source(run, hook, do
         assert ep["flags"]["is_first"] == [True] + [False] * (n - 1)
         assert ep["flags"]["is_last"] == ep["flags"]["is_terminal"] == [False] * (n - 1) + [True]
         assert ep["reward"] == [0.0] * (n - 1) + [1.0] and ep["discount"] == [1.0] * n
-    assert back[domain]["val_steps"] == episodes[-1].end_frame - episodes[-1].start_frame  # a copy of the last episode
 
 
 def test_paraphrase_keys_hold_every_paraphrase(run, hook):
@@ -283,20 +292,33 @@ def test_d_h_holds_the_chosen_paraphrase_by_default_as_the_papers(run, hook):
 
 def test_octo_sampler_reaches_every_paraphrase_and_never_the_copy(run, hook):
     """Octo's formula over the keys as tf.data hands them over: sorted, the copy last, so it is never drawn and
-    every real paraphrase is."""
+    every real paraphrase of the training episodes is."""
     _, records = run
-    _, _, _, back, _, _ = hook
+    _, _, report, back, _, _ = hook
     s = back["sampling"]
     assert s["builder"] == "ReadOnlyBuilder"  # tfds.builder(name, data_dir) found the export without its code
     assert s["keys"] == sorted(s["keys"]) and s["keys"][-1] == UNSAMPLED_KEY
     k = len(s["keys"]) - 1
     idx = {i for _, i in s["draws"]}
     assert idx == set(range(k))  # 0..k-1 drawn, never k (the copy)
-    by_episode = {r.episode_index: r for r in records}
-    reachable = {
-        t for r in by_episode.values() for seg in r.segments for t in [seg.chosen, *seg.paraphrases] if t != seg.label
-    }
+    trained = [r for r in records if r.episode_index not in report["val_source_episodes"]]
+    reachable = {t for r in trained for seg in r.segments for t in [seg.chosen, *seg.paraphrases] if t != seg.label}
     assert {t for t, _ in s["draws"]} == reachable
+
+
+def test_val_split_holds_whole_source_episodes_out_with_a_seeded_draw():
+    assert split_validation(range(4), 0.05, 0) == split_validation(
+        [3, 2, 1, 0, 0], 0.05, 0
+    )  # order, repeats: no matter
+    assert len(split_validation(range(4), 0.05, 0)) == 1  # at least one
+    assert len(split_validation(range(100), 0.05, 0)) == 5
+    assert len(split_validation(range(3), 0.9, 0)) == 2  # at most n - 1: train keeps one
+    draws = {split_validation(range(100), 0.05, seed) for seed in range(5)}
+    assert len(draws) > 1 and all(v <= set(range(100)) for v in draws)
+    with pytest.raises(RldsError, match="at least 2 source episodes"):
+        split_validation([7], 0.05, 0)
+    with pytest.raises(OctoHookError, match="Octo settings: field 'val_fraction'"):
+        OctoSettings(val_fraction=0)
 
 
 def test_step_values_follow_the_keys():
@@ -365,15 +387,16 @@ def test_config_has_the_papers_settings_and_the_mixture(run, hook):
     assert config["update_config"]["model"]["observation_tokenizers"]["proprio"]["kwargs"]["obs_keys"] == ["proprio"]
     # The ratio Octo realises: make_interleaved_dataset's normalised weights (balance_weights=False), with the
     # training frames read back (num_transitions of the train split)
-    train_frames = [sum(len(ep["reward"]) for ep in back[d]["episodes"]) for d in ("D", "D_H")]
-    assert train_frames == [d["frames"] for d in mixture["datasets"]]
+    # training frames read back: the mixture's less the held-out val episodes, which leave the shares as they are
+    frames = {d: [len(ep["reward"]) for ep in back[d]["episodes"] if ep["split"] == "train"] for d in ("D", "D_H")}
+    val_frames = {d: [len(ep["reward"]) for ep in back[d]["episodes"] if ep["split"] == "val"] for d in ("D", "D_H")}
+    assert [sum(frames[d]) + sum(val_frames[d]) for d in ("D", "D_H")] == [d["frames"] for d in mixture["datasets"]]
+    assert all(val_frames.values())
+    train_frames = [sum(frames[d]) for d in ("D", "D_H")]
     shares = effective_shares(inter["sample_weights"], train_frames)
     assert shares == pytest.approx([mixture["weights"]["D"], mixture["weights"]["D_H"]])
     assert shares == pytest.approx([1 / 3, 2 / 3])
-    # per frame: weight / frames is mixture.json's frame_weight; balancing would count the frames twice
-    per_frame = [s / n for s, n in zip(shares, train_frames, strict=True)]
-    assert per_frame == pytest.approx([d["frame_weight"] for d in mixture["datasets"]])
-    if train_frames[0] != train_frames[1]:
+    if train_frames[0] != train_frames[1]:  # balancing would count the frames twice
         assert effective_shares(inter["sample_weights"], train_frames, balance_weights=True) != pytest.approx(shares)
 
 

@@ -712,6 +712,9 @@ def hooks_octo_cmd(
     lr: LrOpt = OCTO_DEFAULTS.lr,
     warmup_steps: WarmupStepsOpt = OCTO_DEFAULTS.warmup_steps,
     pretrained: Annotated[str, typer.Option(help="Octo base weights.")] = OCTO_DEFAULTS.pretrained,
+    val_fraction: Annotated[
+        float, typer.Option(help="Share of the source episodes held out, with their sub-episodes, as the val split.")
+    ] = OCTO_DEFAULTS.val_fraction,
     t5_tokenizer: Annotated[
         Path | None, typer.Option(help="t5-base spiece.model, tokenizer.json or folder, for exact token counts.")
     ] = None,
@@ -728,7 +731,14 @@ def hooks_octo_cmd(
     """Write <mixture>/rlds/ (D and D_A/D_H as RLDS), octo_finetune_config.py and octo_report.json; print how to run Octo."""  # noqa: E501 - typer help text: a line break would show in --help
     from tread_local.export.octo import OCTO_MAX_TOKENS, run_instructions, write_octo_hook
 
-    settings = OctoSettings(steps=steps, batch_size=batch_size, lr=lr, warmup_steps=warmup_steps, pretrained=pretrained)
+    settings = OctoSettings(
+        steps=steps,
+        batch_size=batch_size,
+        lr=lr,
+        warmup_steps=warmup_steps,
+        pretrained=pretrained,
+        val_fraction=val_fraction,
+    )
     result = write_octo_hook(
         mixture, settings, tokenizer=t5_tokenizer, image_format=image_format, all_paraphrases=all_paraphrases
     )
@@ -744,7 +754,8 @@ def hooks_octo_cmd(
     print(run_instructions(result.mixdir))
     for d in report.datasets:
         _say(
-            f"RLDS {d.domain}: {d.builder_dir} ({d.episodes} episodes, {d.steps} steps, {d.bytes} "
+            f"RLDS {d.domain}: {d.builder_dir} ({d.episodes} episodes, {d.steps} train steps, {d.val_episodes} "
+            f"episodes and {d.val_steps} steps held out as val, {d.bytes} "
             f"bytes, weight {d.weight:.4f}; language keys {', '.join(d.language_keys)})"
         )
     _say(

@@ -3,7 +3,9 @@
 Writes, next to the mixture (``MIXDIR`` holds mixture.json from ``tread mix``):
 
 * ``MIXDIR/rlds/tread_d/1.0.0`` and ``MIXDIR/rlds/tread_d_a/1.0.0`` (or ``tread_d_h``): the RLDS exports
-  of D and the mixture's variant (tread_local/export/rlds.py), replaced as a whole, atomically;
+  of D and the mixture's variant (tread_local/export/rlds.py), replaced as a whole, atomically. Their
+  ``val`` splits are held out: ``val_fraction`` (5%) of the source episodes both datasets hold, drawn
+  with ``val_seed``, each with all its sub-episodes, so nothing validated on was trained on in either;
 * ``MIXDIR/octo_finetune_config.py``: an Octo config file in the style of octo's
   ``scripts/configs/finetune_config.py`` whose ``interleaved_dataset_kwargs`` go to
   ``make_interleaved_dataset(dataset_kwargs_list, sample_weights=mixture.json's weights,
@@ -49,6 +51,7 @@ from tread_local.export.rlds import (
     build_rlds,
     language_keys,
     prepare_rlds,
+    split_validation,
 )
 from tread_local.export.settings import OctoHookError, OctoSettings
 from tread_local.labels import EpisodeLabels, read_labels
@@ -146,6 +149,7 @@ class OctoDataset(_Model):
     episodes: int
     steps: int
     val_steps: int
+    val_episodes: int
     language_keys: list[str]
     padded: int
     bytes: int
@@ -166,6 +170,7 @@ class OctoReport(_Model):
     balance_weights: Literal[False] = False
     # D_H's instructions: "chosen", one per segment (the paper's D_H), or "all" the paraphrases (Octo draws one)
     paraphrases: Literal["chosen", "all"]
+    val_source_episodes: list[int]  # held out: their episodes and sub-episodes make every dataset's val split
     export_seconds: float
     token_limit: int = OCTO_MAX_TOKENS
     token_counter: str  # TokenCounter.method
@@ -267,11 +272,18 @@ def write_octo_hook(
             )
         too_long += _too_long(counter, name, episodes, language_keys(len(episodes[0].instructions)))
 
+    # Held out from the source episodes every dataset has, so each keeps a train and a val split.
+    shared = set.intersection(*({e.source_episode for e in job.episodes} for job in jobs.values()))
+    try:
+        val = split_validation(shared, settings.val_fraction, settings.val_seed)
+    except RldsError as e:
+        raise OctoHookError(f"{mixdir / MIXTURE_FILE}: {e}") from None
+
     t0 = time.monotonic()
     target = mixdir / RLDS_DIR
     with staged_dir(target) as stage:  # the whole rlds/ folder is replaced, or kept as it was
         try:
-            built = build_rlds(list(jobs.values()), stage)
+            built = build_rlds(list(jobs.values()), stage, val)
         except RldsError as e:
             raise OctoHookError(str(e)) from None
     seconds = time.monotonic() - t0
@@ -290,6 +302,7 @@ def write_octo_hook(
         datasets=[OctoDataset(domain=k, **results[k].to_dict(), weight=mixture.weights[k]) for k in mixture.domains],
         sample_weights=weights,
         paraphrases="all" if all_paraphrases else "chosen",
+        val_source_episodes=sorted(val),
         export_seconds=round(seconds, 2),
         token_counter=counter.method,
         instructions_over_limit=too_long,

@@ -30,10 +30,12 @@ upper end is exclusive, so the **last** matching key is never picked. The extra 
 distinct paraphrases than the dataset's most fills its keys by cycling its own (so some weigh more);
 ``RldsResult.padded`` counts them.
 
-Splits. ``train`` holds every episode. ``val`` holds a copy of the last episode: without a ``val``
-split Octo trains on ``train[:95%]`` only, which would drop episodes and shift the mixture's ratio.
-Octo's dataset statistics (``split="all"``) therefore count that copy too (``num_transitions`` =
-frames + the last episode's); the mixture's weights do not use them (``balance_weights=False``).
+Splits. ``val`` holds the episodes whose source episode is in ``val`` (the Octo hook draws them once for
+all of a mixture's datasets, so no source episode trains in one dataset and validates in another),
+``train`` the others. With ``val`` empty only ``train`` is written, and Octo makes its own
+``train[:95%]`` / ``train[95%:]`` split, holding the last 5% of every sub-episode list out, whatever its
+source. Octo's dataset statistics (``split="all"``) count every frame once; the mixture's weights do not
+use them (``balance_weights=False``), so the held-out episodes do not shift the ratio.
 
 TensorFlow runs in a child process (``python -m tread_local.export.rlds``): TensorFlow and triton
 (vLLM's) both carry LLVM, and importing TensorFlow before triton in one process aborts it. Everything
@@ -46,6 +48,7 @@ from __future__ import annotations
 
 import json
 import os
+import random
 import shutil
 import subprocess
 import sys
@@ -86,8 +89,9 @@ class RldsResult:
     name: str  # the TFDS name (Octo's dataset_kwargs["name"])
     data_dir: Path  # Octo's dataset_kwargs["data_dir"]; the builder folder is data_dir/name/VERSION
     episodes: int
-    steps: int  # train split = the LeRobot dataset's frames
+    steps: int  # train split: the frames of the episodes not held out
     val_steps: int
+    val_episodes: int
     language_keys: tuple[str, ...]
     padded: int  # D_H segments whose keys were filled by cycling their paraphrases
     bytes: int
@@ -110,6 +114,18 @@ def language_keys(k: int) -> list[str]:
 def step_instructions(instructions: Sequence[str]) -> list[str]:
     """The values of `language_keys(len(instructions))` for one episode."""
     return list(instructions) + ([instructions[0]] if len(instructions) > 1 else [])
+
+
+def split_validation(source_episodes: Collection[int], fraction: float, seed: int) -> frozenset[int]:
+    """The source episodes held out for ``val``: round(fraction * n) of the n given, at least one and at most
+    n - 1, drawn with a generator seeded by `seed` (the same draw in every process); RldsError for n < 2."""
+    pool = sorted(set(source_episodes))
+    if len(pool) < 2:
+        raise RldsError(
+            f"a held-out val split needs at least 2 source episodes in every dataset of the mixture, not {len(pool)}"
+        )
+    k = min(max(1, round(fraction * len(pool))), len(pool) - 1)
+    return frozenset(random.Random(f"val\0{seed}").sample(pool, k))
 
 
 def plan_episodes(
@@ -244,16 +260,25 @@ def prepare_rlds(
     return RldsJob(name, spec, tuple(episodes))
 
 
-def build_rlds(jobs: Sequence[RldsJob], data_dir: str | Path) -> list[RldsResult]:
+def build_rlds(jobs: Sequence[RldsJob], data_dir: str | Path, val: Collection[int] = ()) -> list[RldsResult]:
     """Write each job as `data_dir/<name>/VERSION`, all in one child process; each replaces its old folder
-    only once every job is built, so a failure leaves `data_dir` as it was."""
+    only once every job is built, so a failure leaves `data_dir` as it was. `val`: the source episodes
+    whose episodes make every job's ``val`` split (none: ``train`` only)."""
     data_dir = Path(data_dir).absolute()
     if len({j.name for j in jobs}) != len(jobs):
         raise RldsError(f"{data_dir}: two exports with the same name ({', '.join(j.name for j in jobs)})")
+    val = sorted(set(val))
+    held_out = [sum(e.source_episode in val for e in j.episodes) for j in jobs]
+    for job, n in zip(jobs, held_out, strict=True):
+        if val and n in (0, len(job.episodes)):
+            raise RldsError(
+                f"{job.spec['root']}: the val split (source episodes {val[:5]}) would hold "
+                f"{'none' if n == 0 else 'all'} of its {len(job.episodes)} episodes"
+            )
     data_dir.mkdir(parents=True, exist_ok=True)
     results = []
     with tempfile.TemporaryDirectory(prefix=".rlds.tmp-", dir=data_dir) as stage:
-        reports = _run_child([{**j.spec, "data_dir": stage} for j in jobs])
+        reports = _run_child([{**j.spec, "data_dir": stage, "val": val} for j in jobs])
         old = Path(tempfile.mkdtemp(prefix=".rlds.old-", dir=data_dir))
         try:
             for job in jobs:
@@ -263,7 +288,7 @@ def build_rlds(jobs: Sequence[RldsJob], data_dir: str | Path) -> list[RldsResult
                 os.replace(Path(stage) / job.name, target)
         finally:
             shutil.rmtree(old, ignore_errors=True)
-    for job, report in zip(jobs, reports, strict=True):
+    for job, report, n_val in zip(jobs, reports, held_out, strict=True):
         target = data_dir / job.name
         size = sum(p.stat().st_size for p in target.rglob("*") if p.is_file())
         padded = sum(1 for e in job.episodes if len(set(e.instructions)) < len(e.instructions))
@@ -274,6 +299,7 @@ def build_rlds(jobs: Sequence[RldsJob], data_dir: str | Path) -> list[RldsResult
                 len(job.episodes),
                 report["steps"],
                 report["val_steps"],
+                n_val,
                 tuple(job.spec["keys"]),
                 padded,
                 size,
@@ -292,7 +318,7 @@ def export_rlds(
     **options,
 ) -> RldsResult:
     """Write `dataset_root` (a LeRobot v3.0 D, D_A or D_H) as the RLDS dataset `data_dir/name/VERSION`
-    (atomically); `options` as `prepare_rlds`."""
+    (atomically), a ``train`` split only; `options` as `prepare_rlds`."""
     return build_rlds([prepare_rlds(dataset_root, name, variant, records, **options)], data_dir)[0]
 
 
@@ -341,7 +367,7 @@ def _build(job: dict) -> dict:
     t0 = time.monotonic()
     dataset = LeRobotV3Dataset(job["root"])
     episodes = [RldsEpisode(**{**e, "instructions": tuple(e["instructions"])}) for e in job["episodes"]]
-    primary, wrist, keys = job["primary"], job["wrist"], job["keys"]
+    primary, wrist, keys, val = job["primary"], job["wrist"], job["keys"], set(job["val"])
     f = tfds.features
 
     def image(camera: str) -> object:
@@ -408,7 +434,10 @@ def _build(job: dict) -> dict:
         name=job["name"],
         version=VERSION,
         features=features,
-        split_datasets={"train": examples("train", episodes), "val": examples("val", episodes[-1:])},
+        split_datasets={
+            "train": examples("train", [e for e in episodes if e.source_episode not in val]),
+            **({"val": examples("val", [e for e in episodes if e.source_episode in val])} if val else {}),
+        },
         data_dir=job["data_dir"],
         disable_shuffling=True,
         description=f"tread-local RLDS export of {job['variant']} ({job['root']}); language keys {', '.join(keys)}",

@@ -65,3 +65,6 @@ class OctoSettings(_Settings):
     pretrained: str = "hf://rail-berkeley/octo-small-1.5"  # Octo-Small 1.5
     action_horizon: int = 4  # octo's finetune_config
     window_size: int = 1
+    # the share of the mixture's source episodes held out, with all their sub-episodes, as every dataset's val split
+    val_fraction: float = Field(0.05, gt=0, lt=1)
+    val_seed: int = 0  # seeds that draw
