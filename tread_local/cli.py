@@ -16,7 +16,7 @@ from tread_local.backends.base import BackendStopped
 from tread_local.cards import TINY_CARD, ModelCard, all_cards, card_rows, load_card
 from tread_local.config import ConfigError, RunConfig, load_config, parse_override
 from tread_local.errors import MissingInput, TreadError
-from tread_local.export.settings import OctoSettings, TrainSettings
+from tread_local.export.settings import REMIX_SMOOTHING, REMIX_STEP_SIZE, OctoSettings, TrainSettings
 from tread_local.labels import LABELS_FILE, STAGES, LabelStore, Stage
 
 P = ParamSpec("P")
@@ -196,10 +196,10 @@ def mix_cmd(
             "weights from them (not Re-Mix, which trains and updates at every step: tread remix)."
         ),
     ] = None,
-    step: Annotated[float, typer.Option(help="Step size of the --losses update.")] = 0.2,
+    step: Annotated[float, typer.Option(help="Step size of the --losses update.")] = REMIX_STEP_SIZE,
     smoothing: Annotated[
         float, typer.Option(help="Smoothing of the --losses update toward the ratio's weights.")
-    ] = 0.05,
+    ] = REMIX_SMOOTHING,
 ) -> None:
     """Build the training mixture of D with D_A or D_H: weights (mixture.json) and one dataset (no VLM calls)."""
     from tread_local.export.mix import build_mixture

@@ -56,13 +56,12 @@ from tread_local.atomic import dump_json
 from tread_local.config import RunConfig
 from tread_local.errors import TreadError, first_problem
 from tread_local.export.datasets import VARIANTS, sub_episodes
+from tread_local.export.settings import REMIX_SMOOTHING, REMIX_STEP_SIZE
 from tread_local.formats.lerobot_v3 import LeRobotV3Dataset, SubEpisode, write_subepisodes
 from tread_local.labels import EpisodeLabels
 from tread_local.sources import config_episodes, source_kind
 
 MIXTURE_FILE = "mixture.json"
-DEFAULT_STEP = 0.2  # jhejna/remix's domain-weight step size (eta)
-DEFAULT_SMOOTHING = 0.05  # and its smoothing toward the initial weights
 
 
 class MixError(TreadError, ValueError):
@@ -95,8 +94,8 @@ class MixRatio(_Model):
 class MixSpec(_Model):
     variant: Literal["D_A", "D_H"]
     ratio: MixRatio
-    step: float = Field(DEFAULT_STEP, gt=0)
-    smoothing: float = Field(DEFAULT_SMOOTHING, ge=0, le=1)
+    step: float = Field(REMIX_STEP_SIZE, gt=0)
+    smoothing: float = Field(REMIX_SMOOTHING, ge=0, le=1)
 
 
 _RATIO_FIELDS = {"d": "ratio.D (before the colon)", "augmented": "ratio.D_X (after the colon)"}
@@ -116,7 +115,7 @@ def parse_ratio(text: str) -> MixRatio:
 
 
 def mix_spec(
-    variant: str, ratio: str | MixRatio, step: float = DEFAULT_STEP, smoothing: float = DEFAULT_SMOOTHING
+    variant: str, ratio: str | MixRatio, step: float = REMIX_STEP_SIZE, smoothing: float = REMIX_SMOOTHING
 ) -> MixSpec:
     try:
         return MixSpec(
@@ -175,8 +174,8 @@ def remix_weights(
     initial: Mapping[str, float],
     reference_losses: Mapping[str, float],
     proxy_losses: Mapping[str, float],
-    step: float = DEFAULT_STEP,
-    smoothing: float = DEFAULT_SMOOTHING,
+    step: float = REMIX_STEP_SIZE,
+    smoothing: float = REMIX_SMOOTHING,
 ) -> dict[str, float]:
     """One DoReMi-style domain-weight update from mean losses (`initial` normalised here); not Re-Mix's per-step
     training (tread_local/remix); see the module doc."""
@@ -428,8 +427,8 @@ def build_mixture(
     *,
     materialise: bool = True,
     losses: Path | None = None,
-    step: float = DEFAULT_STEP,
-    smoothing: float = DEFAULT_SMOOTHING,
+    step: float = REMIX_STEP_SIZE,
+    smoothing: float = REMIX_SMOOTHING,
     out: Path | None = None,
 ) -> MixResult:
     """Write `<out>/mix_<variant>_<ratio>[_remix]/` (mixture.json, and the dataset if `materialise`).

@@ -14,6 +14,11 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from tread_local.errors import TreadError, first_problem
 
+# The domain-weight update of Re-Mix (`tread remix`) and of `tread mix --losses`: jhejna/remix's
+# configs/doremi/oxe_rn.py (domain_weight_step_size, and the smoothing toward the initial weights).
+REMIX_STEP_SIZE = 0.2
+REMIX_SMOOTHING = 0.05
+
 
 class HookError(TreadError, ValueError):
     """Bad hook input (not a materialised mixture, unknown policy, bad settings); one line."""

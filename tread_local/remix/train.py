@@ -42,6 +42,7 @@ from tread_local.export.mix import (
     replan,
     write_materialised,
 )
+from tread_local.export.settings import REMIX_SMOOTHING, REMIX_STEP_SIZE
 from tread_local.remix.data import DataSettings, Encoder, MixtureData, load_mixture_data
 from tread_local.remix.policy import BCPolicy, PolicySettings
 from tread_local.remix.update import normalised, proxy_objective, running_mean, update_weights
@@ -72,8 +73,8 @@ class TrainSettings(_Section):
 
 
 class RemixSettings(_Section):
-    step_size: float = Field(0.2, gt=0)  # configs/doremi/oxe_rn.py domain_weight_step_size
-    smoothing: float = Field(0.05, ge=0, le=1)  # and its smoothing
+    step_size: float = Field(REMIX_STEP_SIZE, gt=0)
+    smoothing: float = Field(REMIX_SMOOTHING, ge=0, le=1)
 
 
 class OutputSettings(_Section):
