@@ -7,7 +7,8 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from tread_local.config import RunConfig
-from tread_local.export.convert import ensure_converted
+from tread_local.export.convert import Conversion, ensure_converted
+from tread_local.export.lerobot_view import ensure_lerobot_view
 from tread_local.formats.lerobot_v3 import SubEpisode, write_subepisodes
 from tread_local.labels import EpisodeLabels, Segment
 from tread_local.sources import source_kind
@@ -66,20 +67,21 @@ def export_datasets(config: RunConfig, records: Iterable[EpisodeLabels], out: Pa
     """Write D_A and D_H for the finished episodes (records in episode order) into the run's output
     folder (atomically each).
 
-    Their episodes point into a LeRobot v3.0 dataset's mp4 files, so LIBERO HDF5 input is first
-    converted once to `<out>/D` (kept while complete and current) and D_A/D_H point into that.
+    Their episodes point into a LeRobot v3.0 dataset's mp4 files: a v3.0 source's own, else those of `<out>/D`
+    (`ensure_d`), into which D_A/D_H then point.
     """
     out = out or config.output_dir
     plans = {variant: items for variant, items in variant_plans(records).items() if items}
     if not plans:
         return []
     source, results = config.dataset, []
-    if source_kind(config.dataset) == "libero_hdf5":
-        copy = ensure_converted(config.dataset, out / "D")
-        source_bytes = sum(f.stat().st_size for f in libero_files(config.dataset))
-        copy_bytes = sum(p.stat().st_size for p in copy.root.rglob("*") if p.is_file())
+    copy = ensure_d(config, out / "D")
+    if copy is not None:
+        files = _source_files(config.dataset)
+        source_bytes = sum(f.stat().st_size for f in files)
+        copy_bytes = _own_bytes(copy.root, files)
         results.append(ExportResult("D", copy.root, len(copy.source_episodes), copy.frames, copy_bytes, source_bytes))
-        plans = {  # the copy skips demos that cannot be read, so its episode numbers may differ
+        plans = {  # the copy leaves out episodes that cannot be in it, so its episode numbers may differ
             variant: [replace(item, source_episode=copy.index_of(item.source_episode)) for item in items]
             for variant, items in plans.items()
         }
@@ -92,3 +94,28 @@ def export_datasets(config: RunConfig, records: Iterable[EpisodeLabels], out: Pa
             )
         )
     return results
+
+
+def ensure_d(config: RunConfig, out: Path) -> Conversion | None:
+    """D as a LeRobot v3.0 dataset at `out` where the source is not one (kept while complete and current): LIBERO
+    HDF5 converted once (video encoded), LeRobot v2.1 / v2.0 as a v3.0 view linking its mp4 files
+    (export.lerobot_view); None for a v3.0 source, which is D itself."""
+    kind = source_kind(config.dataset)
+    if kind == "libero_hdf5":
+        return ensure_converted(config.dataset, out)
+    if kind == "lerobot_v21":
+        return ensure_lerobot_view(config.dataset, out, video_mode=config.export.video_mode)
+    return None
+
+
+def _source_files(dataset: Path) -> list[Path]:
+    if source_kind(dataset) == "libero_hdf5":
+        return list(libero_files(dataset))
+    return [p for p in Path(dataset).rglob("*") if p.is_file()]
+
+
+def _own_bytes(root: Path, source_files: Iterable[Path]) -> int:
+    """Disk the files under `root` take beyond `source_files`: a hard link to one of them, or a symlink, counts 0."""
+    shared = {(st.st_dev, st.st_ino) for st in (f.stat() for f in source_files)}
+    stats = [p.lstat() for p in root.rglob("*") if p.is_file() and not p.is_symlink()]
+    return sum(st.st_size for st in stats if (st.st_dev, st.st_ino) not in shared)

@@ -55,11 +55,11 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationIn
 from tread_local.atomic import dump_json
 from tread_local.config import RunConfig
 from tread_local.errors import TreadError, first_problem
-from tread_local.export.datasets import VARIANTS, sub_episodes
+from tread_local.export.datasets import VARIANTS, ensure_d, sub_episodes
 from tread_local.export.settings import REMIX_SMOOTHING, REMIX_STEP_SIZE
 from tread_local.formats.lerobot_v3 import LeRobotV3Dataset, SubEpisode, write_subepisodes
 from tread_local.labels import EpisodeLabels
-from tread_local.sources import config_episodes, source_kind
+from tread_local.sources import config_episodes
 
 MIXTURE_FILE = "mixture.json"
 
@@ -411,10 +411,8 @@ class MixResult:
 
 
 def _source(config: RunConfig, out: Path):  # -> (LeRobot v3.0 root of D, source episode -> its index there)
-    if source_kind(config.dataset) == "libero_hdf5":  # as export_datasets: D_A/D_H point into <out>/D
-        from tread_local.export.convert import ensure_converted
-
-        copy = ensure_converted(config.dataset, out / "D")
+    copy = ensure_d(config, out / "D")  # as export_datasets: D_A/D_H point into <out>/D, unless the source is v3.0
+    if copy is not None:
         return copy.root, copy.index_of
     return Path(config.dataset), lambda i: i
 
@@ -542,7 +540,8 @@ def replan(mixture: Mixture, weights: Mapping[str, float]) -> tuple[Path, Mixtur
 
 
 def _indices(episodes: Sequence[int], index_of) -> list[int]:  # index_of: Conversion.index_of or identity
-    """The D episodes of `episodes` (source numbering); a LIBERO demo the copy skipped is not in D."""
+    """The D episodes of `episodes` (source numbering); an episode the copy left out (LIBERO HDF5,
+    LeRobot v2.x) is not in D."""
     found = []
     for i in episodes:
         try:

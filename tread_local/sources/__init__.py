@@ -11,18 +11,24 @@ from typing import Literal
 
 from tread_local.config import RunConfig, SelectSection
 from tread_local.episodes import Episode, EpisodeError
-from tread_local.formats.lerobot_v3 import INFO_PATH, DatasetError
+from tread_local.formats.lerobot_v3 import CODEBASE_VERSION, INFO_PATH, DatasetError
+from tread_local.formats.lerobot_v3.reader import read_json_object
+from tread_local.formats.lerobot_v21 import READ_VERSIONS
 from tread_local.lock import output_lock
 
-SourceKind = Literal["lerobot_v3", "libero_hdf5"]
+SourceKind = Literal["lerobot_v3", "lerobot_v21", "libero_hdf5"]
+V1_INFO_PATH = "meta_data/info.json"  # LeRobot v1.x's
 
 
 def source_kind(path: str | Path) -> SourceKind:
-    """Which reader a dataset path needs: a folder with meta/info.json is LeRobot v3.0; a .hdf5/.h5
-    file, or a folder of them, is LIBERO HDF5. Anything else raises DatasetError."""
+    """Which reader a dataset path needs: a folder with meta/info.json is LeRobot v3.0 or v2.1 / v2.0 (its
+    codebase_version says which); a .hdf5/.h5 file, or a folder of them, is LIBERO HDF5. Anything else
+    raises DatasetError."""
     path = Path(path)
     if path.is_dir() and (path / INFO_PATH).is_file():
-        return "lerobot_v3"
+        return _lerobot_kind(path / INFO_PATH)
+    if path.is_dir() and (path / V1_INFO_PATH).is_file():
+        _lerobot_kind(path / V1_INFO_PATH)  # raises: no version before v2.0 is read
     from tread_local.sources.libero_hdf5 import (  # h5py only where it is needed
         SUFFIXES,
         is_hdf5_path,
@@ -42,13 +48,33 @@ def source_kind(path: str | Path) -> SourceKind:
     raise DatasetError(f"{path}: dataset folder or file does not exist")
 
 
+def _lerobot_kind(info_path: Path) -> SourceKind:
+    """lerobot_v3 or lerobot_v21 by the info.json's codebase_version; DatasetError naming any other version and
+    the way out."""
+    version = read_json_object(info_path).get("codebase_version")
+    if version == CODEBASE_VERSION:
+        return "lerobot_v3"
+    if version in READ_VERSIONS:
+        return "lerobot_v21"
+    raise DatasetError(
+        f"{info_path}: field 'codebase_version' is {version!r}; tread reads LeRobot {CODEBASE_VERSION}, "
+        f"{', '.join(reversed(READ_VERSIONS))} datasets (a v1.x one: convert it with lerobot 0.3.3's "
+        "python -m lerobot.datasets.v2.convert_dataset_v1_to_v2, then pass the v2.0 folder)"
+    )
+
+
 def open_source(path: str | Path, camera: str | None = None) -> list[Episode]:
-    """The episodes of a LeRobot v3.0 dataset or of LIBERO HDF5 demos (LIBERO's defaults: its
+    """The episodes of a LeRobot v3.0, v2.1 or v2.0 dataset or of LIBERO HDF5 demos (LIBERO's defaults: its
     control rate, images rotated upright), in index order; `camera` first in Episode.cameras."""
-    if source_kind(path) == "lerobot_v3":
+    kind = source_kind(path)
+    if kind == "lerobot_v3":
         from tread_local.sources.lerobot_v3 import open_lerobot_v3
 
         return open_lerobot_v3(path, camera)
+    if kind == "lerobot_v21":
+        from tread_local.sources.lerobot_v21 import open_lerobot_v21
+
+        return open_lerobot_v21(path, camera)
     from tread_local.sources.libero_hdf5 import open_libero_hdf5
 
     return open_libero_hdf5(path, camera)

@@ -10,13 +10,17 @@ from tread_local.formats.lerobot_v3 import DatasetError, LeRobotV3Dataset
 
 
 def open_lerobot_v3(root: str | Path, camera: str | None = None) -> list[Episode]:
-    """One Episode per dataset episode, in meta/episodes order.
+    """One Episode per dataset episode, in meta/episodes order (see dataset_episodes)."""
+    return dataset_episodes(LeRobotV3Dataset(root), camera)
+
+
+def dataset_episodes(dataset: LeRobotV3Dataset, camera: str | None = None) -> list[Episode]:
+    """One Episode per episode of an opened dataset, in its episodes' order.
 
     `camera` is the configured camera key (default: the first video feature). It comes first in
     every Episode.cameras, followed by the dataset's other video keys. The instruction is the
     episode's first task, or "" when it has none. Frames and arrays are read only when an Episode asks for them.
     """
-    dataset = LeRobotV3Dataset(root)
     if not dataset.video_keys:
         raise DatasetError(f"{dataset.root}: no video features, so no camera to read")
     chosen = dataset.video_keys[0] if camera is None else camera

@@ -70,21 +70,31 @@ class LeRobotV3Dataset:
         self.root = Path(root)
         if not self.root.is_dir():
             raise DatasetError(f"{self.root}: dataset folder does not exist")
-        self.info = _load_info(self.root)
+        self.info = self._read_info()
         self.fps: float = self.info["fps"]  # an int in every lerobot dataset
         self.features: dict[str, dict[str, Any]] = self.info["features"]
         self.video_keys: tuple[str, ...] = tuple(k for k, ft in self.features.items() if ft["dtype"] == "video")
         self.numeric_keys: tuple[str, ...] = tuple(
             k for k, ft in self.features.items() if _is_numeric(ft) and k not in BOOKKEEPING_FEATURES
         )
-        self.tasks: tuple[str, ...] = _load_tasks(self.root / TASKS_PATH)
-        self.episodes = _load_episodes(self.root, self.video_keys)
+        self.tasks: tuple[str, ...] = self._read_tasks()
+        self.episodes = self._read_episodes()
         self._row_of = {meta.index: row for row, meta in enumerate(self.episodes)}
         # Episodes are usually visited in order and share data (and meta/episodes) files and row groups: keep the
         # last few indexed / read.
         self._data_file = functools.lru_cache(maxsize=4)(_index_data_file)
         self._row_group = functools.lru_cache(maxsize=2)(_read_row_group)
         self._lock = threading.Lock()  # one ParquetFile per data file, shared by whoever reads episodes
+
+    # The metadata, read once at construction; formats.lerobot_v21's reader reads its own files instead.
+    def _read_info(self) -> dict[str, Any]:
+        return _load_info(self.root)
+
+    def _read_tasks(self) -> tuple[str, ...]:
+        return _load_tasks(self.root / TASKS_PATH)
+
+    def _read_episodes(self) -> list[EpisodeMeta]:
+        return _load_episodes(self.root, self.video_keys)
 
     def episode(self, index: int) -> EpisodeMeta:
         row = self._row_of.get(index)
@@ -103,7 +113,8 @@ class LeRobotV3Dataset:
             )
 
     def video_relpath(self, index: int, camera: str) -> str:
-        """The path, relative to the root, of the mp4 holding episode `index` of `camera`."""
+        """The path, relative to the root, of the mp4 holding episode `index` of `camera` (for a v2.x dataset's
+        v3.0 view, formats.lerobot_v21: the path the file has in the view, where derived datasets link it)."""
         self.check_camera(camera)
         ref = self.episode(index).videos[camera]
         return self.info["video_path"].format(video_key=camera, chunk_index=ref.chunk_index, file_index=ref.file_index)
@@ -291,17 +302,29 @@ def _load_info(root: Path) -> dict[str, Any]:
     path = root / INFO_PATH
     if not path.is_file():
         raise DatasetError(f"{root}: not a LeRobot v3.0 dataset (no {INFO_PATH})")
-    try:
-        info = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise DatasetError(f"{path}: not valid JSON: {exc}") from exc
-    if not isinstance(info, dict):
-        raise DatasetError(f"{path}: not a JSON object")
+    info = read_json_object(path)
     version = info.get("codebase_version")
     if version != CODEBASE_VERSION:
         raise DatasetError(
             f"{path}: field 'codebase_version' is {version!r}; only LeRobot {CODEBASE_VERSION} datasets are supported"
         )
+    check_info(path, info)
+    return info
+
+
+def read_json_object(path: Path) -> dict[str, Any]:
+    """The JSON object in `path`; DatasetError naming the file where it is not one."""
+    try:
+        value = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DatasetError(f"{path}: not valid JSON: {exc}") from exc
+    if not isinstance(value, dict):
+        raise DatasetError(f"{path}: not a JSON object")
+    return value
+
+
+def check_info(path: Path, info: Mapping[str, Any]) -> None:
+    """The fields of an info.json (v3.0's or v2.x's) that the readers rely on: fps, features, the path patterns."""
     for name, kind in (("fps", (int, float)), ("features", dict), ("data_path", str)):
         if not isinstance(info.get(name), kind) or isinstance(info.get(name), bool):
             raise DatasetError(f"{path}: field {name!r} missing or of the wrong type ({info.get(name)!r})")
@@ -313,7 +336,6 @@ def _load_info(root: Path) -> dict[str, Any]:
     has_video = any(ft["dtype"] == "video" for ft in info["features"].values())
     if has_video and not isinstance(info.get("video_path"), str):
         raise DatasetError(f"{path}: field 'video_path' missing although there are video features")
-    return info
 
 
 def _load_tasks(path: Path) -> tuple[str, ...]:

@@ -454,7 +454,7 @@ class SubEpisode:
 
 
 def write_subepisodes(
-    source_root: Path,
+    source_root: Path | LeRobotV3Dataset,
     out_root: Path,
     items: Sequence[SubEpisode],
     *,
@@ -465,11 +465,13 @@ def write_subepisodes(
     Rows are the source's rows of [start, end) with timestamp/frame_index/episode_index/index/
     task_index renumbered; each video episode points into the source's mp4 (linked under the same
     relative path) at from_timestamp = source from_timestamp + start / fps. "hardlink" falls back to
-    copying where the filesystem cannot link; "symlink" writes relative links.
+    copying where the filesystem cannot link; "symlink" writes relative links. `source_root` may be an opened
+    dataset: a formats.lerobot_v21 one (a v2.x dataset seen as v3.0) gets its per-episode mp4 files linked
+    under the v3.0 paths its view gives them.
     """
     if video_mode not in ("hardlink", "symlink", "copy"):
         raise DatasetError(f"{out_root}: video_mode must be 'hardlink', 'symlink' or 'copy', not {video_mode!r}")
-    source = LeRobotV3Dataset(source_root)
+    source = source_root if isinstance(source_root, LeRobotV3Dataset) else LeRobotV3Dataset(source_root)
     out_root = Path(out_root).parent.resolve() / Path(out_root).name
     src, out = source.root.resolve(), out_root
     if out == src or out.is_relative_to(src) or src.is_relative_to(out):

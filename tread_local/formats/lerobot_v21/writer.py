@@ -1,24 +1,7 @@
 """A LeRobot v2.1 copy of a LeRobot v3.0 dataset, for readers pinned to v2.1 (openpi).
 
-Layout (as lerobot 0.3.3, the last release of the v2.1 codebase, reads it: ``datasets/utils.py`` and
-``LeRobotDatasetMetadata`` / ``LeRobotDataset`` in ``datasets/lerobot_dataset.py``; the commit openpi
-pins, 0cf8648, has the same paths, ``load_hf_dataset``, ``get_episode_data_index`` and ``__getitem__``
-under ``lerobot/common/datasets/``)::
-
-    meta/info.json             codebase_version "v2.1", fps, features, data_path / video_path patterns,
-                               total_episodes / frames / tasks / videos / chunks, chunks_size, splits
-    meta/episodes.jsonl        one line per episode: episode_index, tasks (list of strings), length
-    meta/tasks.jsonl           one line per task: task_index, task
-    meta/episodes_stats.jsonl  one line per episode: episode_index, stats {feature: min/max/mean/std/count}
-    meta/stats.json            dataset-level stats (lerobot 0.3.3 recomputes them from episodes_stats)
-    data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet
-    videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4
-
-``episode_chunk`` = episode_index // 1000. The reader concatenates data/ in file order and takes
-episode e's rows to be rows [sum of lengths before e, + length e), so ``index`` runs 0..N-1 in that
-order. Frame i of an episode is queried at its row's ``timestamp`` (= i / fps, restarting at 0 in
-every episode) in the episode's own mp4, within ``tolerance_s`` (1e-4 s): every mp4 written here
-starts at pts 0 with time base 1 / fps. Task = ``tasks[task_index]``.
+The layout (``layout``) is the one lerobot 0.3.3 reads; every mp4 written here starts at pts 0 with time
+base 1 / fps, so frame i is found at its row's ``timestamp`` i / fps.
 
 Video. Every episode's frames are decoded from the v3.0 source (``LeRobotV3Dataset.decode_frames``,
 PyAV, RGB) and encoded into one mp4 per episode and camera. Two settings:
@@ -65,16 +48,17 @@ from tread_local.episodes import EpisodeError
 from tread_local.formats.lerobot_v3 import CHUNK_SIZE, DatasetError, LeRobotV3Dataset
 from tread_local.formats.lerobot_v3.layout import _parent_made, _write_json
 from tread_local.formats.lerobot_v3.writer import _place_file
-
-CODEBASE_VERSION = "v2.1"
-INFO_PATH = "meta/info.json"
-EPISODES_PATH = "meta/episodes.jsonl"
-TASKS_PATH = "meta/tasks.jsonl"
-EPISODES_STATS_PATH = "meta/episodes_stats.jsonl"
-STATS_PATH = "meta/stats.json"
-DATA_PATH = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
-VIDEO_PATH = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
-STAT_NAMES = ("min", "max", "mean", "std", "count")  # what lerobot 0.3.3's aggregate_stats reads
+from tread_local.formats.lerobot_v21.layout import (
+    CODEBASE_VERSION,
+    DATA_PATH,
+    EPISODES_PATH,
+    EPISODES_STATS_PATH,
+    INFO_PATH,
+    STAT_NAMES,
+    STATS_PATH,
+    TASKS_PATH,
+    VIDEO_PATH,
+)
 
 VideoMode = Literal["h264", "lossless"]
 

@@ -1,0 +1,46 @@
+"""Write a LeRobot v2.1 dataset with a real v2.1 lerobot release (0.3.3, its default encoder: libsvtav1,
+yuv420p, CRF 30, a keyframe every 2 frames) from the episodes in an .npz; run in a subprocess by
+tests/conftest.py (lerobot_v21_dataset).
+
+    PYTHONPATH=<lerobot 0.3.3 + datasets 3.6 dir> python lerobot_v21_writer.py IN.npz ROOT
+
+IN.npz holds ``info`` (JSON: fps, cameras, the numeric keys with their shapes, each episode's task) and
+per episode e ``e<e>/<key>`` arrays: uint8 (T, H, W, 3) frames per camera, float32 (T, S) numbers.
+"""
+
+import json
+import sys
+
+import numpy as np
+
+
+def main(npz: str, root: str) -> None:
+    import lerobot
+    from lerobot.datasets.lerobot_dataset import CODEBASE_VERSION, LeRobotDataset
+
+    assert CODEBASE_VERSION == "v2.1", (lerobot.__file__, CODEBASE_VERSION)  # not the venv's 0.4.4
+    z = np.load(npz)
+    info = json.loads(str(z["info"]))
+    features = {
+        cam: {"dtype": "video", "shape": tuple(z[f"e0/{cam}"].shape[1:]), "names": ["height", "width", "channel"]}
+        for cam in info["cameras"]
+    }
+    for key in info["numeric"]:
+        width = z[f"e0/{key}"].shape[1]
+        features[key] = {
+            "dtype": "float32",
+            "shape": (width,),
+            "names": [f"{key.rsplit('.', 1)[-1]}_{i}" for i in range(width)],
+        }
+    dataset = LeRobotDataset.create(
+        "local/v21", fps=info["fps"], root=root, features=features, use_videos=True, image_writer_threads=0
+    )
+    for e, task in enumerate(info["tasks"]):
+        keys = [*info["cameras"], *info["numeric"]]
+        for t in range(len(z[f"e{e}/{keys[0]}"])):
+            dataset.add_frame({key: z[f"e{e}/{key}"][t] for key in keys}, task=task)
+        dataset.save_episode()
+
+
+if __name__ == "__main__":
+    main(sys.argv[1], sys.argv[2])
