@@ -4,7 +4,8 @@ tests/conftest.py (lerobot_v21_dataset).
 
     PYTHONPATH=<lerobot 0.3.3 + datasets 3.6 dir> python lerobot_v21_writer.py IN.npz ROOT
 
-IN.npz holds ``info`` (JSON: fps, cameras, the numeric keys with their shapes, each episode's task) and
+IN.npz holds ``info`` (JSON: fps, cameras and their dtype, "video" (mp4 files) or "image" (PNG in the
+parquet, as openpi's LIBERO copy), the numeric keys, each episode's task) and
 per episode e ``e<e>/<key>`` arrays: uint8 (T, H, W, 3) frames per camera, float32 (T, S) numbers.
 """
 
@@ -22,7 +23,7 @@ def main(npz: str, root: str) -> None:
     z = np.load(npz)
     info = json.loads(str(z["info"]))
     features = {
-        cam: {"dtype": "video", "shape": tuple(z[f"e0/{cam}"].shape[1:]), "names": ["height", "width", "channel"]}
+        cam: {"dtype": info["camera_dtype"], "shape": z[f"e0/{cam}"].shape[1:], "names": ["height", "width", "channel"]}
         for cam in info["cameras"]
     }
     for key in info["numeric"]:
@@ -33,7 +34,12 @@ def main(npz: str, root: str) -> None:
             "names": [f"{key.rsplit('.', 1)[-1]}_{i}" for i in range(width)],
         }
     dataset = LeRobotDataset.create(
-        "local/v21", fps=info["fps"], root=root, features=features, use_videos=True, image_writer_threads=0
+        "local/v21",
+        fps=info["fps"],
+        root=root,
+        features=features,
+        use_videos=info["camera_dtype"] == "video",
+        image_writer_threads=0,
     )
     for e, task in enumerate(info["tasks"]):
         keys = [*info["cameras"], *info["numeric"]]

@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from conftest import SchemaAnswers
@@ -27,7 +28,7 @@ from tread_local.config import load_config
 from tread_local.episodes import EpisodeError
 from tread_local.executors import local
 from tread_local.export.convert import SOURCE_MAP_PATH
-from tread_local.export.lerobot_view import ensure_lerobot_view
+from tread_local.export.lerobot_v2 import ensure_v3_dataset
 from tread_local.formats.lerobot_v3 import DatasetError, LeRobotV3Dataset
 from tread_local.formats.lerobot_v21 import LeRobotV21Dataset
 from tread_local.labels import read_labels
@@ -47,6 +48,7 @@ TASKS = (
     "pick up the ketchup",
     "put the cream cheese in the bowl",
 )
+IMAGE_KEYS = ("image", "wrist_image")
 LENGTHS = (18, 20, 18, 19, 18, 18, 22)  # >= 3 minimum segments (6 frames): the schema answers plan 3 sub-tasks
 
 
@@ -62,19 +64,21 @@ def expected_codes(camera: int, e: int, frames: range) -> list[int]:
     return [frame_code(camera, e, i) for i in frames]
 
 
-@pytest.fixture(scope="session")
-def v21_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """7 episodes, 2 cameras of 64x64 coded frames, state (8) and action (7), written by lerobot 0.3.3 at
-    <home>/local/v21 (the $HF_LEROBOT_HOME layout in which lerobot 0.3.3 reads it back, as openpi does)."""
+def write_with_lerobot_033(
+    tmp: Path, cameras: tuple[str, ...], camera_dtype: str, numeric: tuple[str, str], lengths, fps: int
+) -> Path:
+    """Episodes of coded frames (camera c of episode e shows frame_code(c, e, t)) and episode_arrays, written by
+    lerobot 0.3.3 at <tmp>/home/local/v21 (the $HF_LEROBOT_HOME layout in which lerobot 0.3.3 reads it back)."""
     if not (V21_DIR / "lerobot-0.3.3.dist-info").is_dir():
         pytest.fail(f"{V21_DIR}: no lerobot 0.3.3 (run scripts/setup.sh)")
-    tmp = tmp_path_factory.mktemp("v21")
     arrays: dict[str, np.ndarray] = {}
-    for e, n in enumerate(LENGTHS):
-        for c, cam in enumerate(CAMERAS):
+    for e, n in enumerate(lengths):
+        for c, cam in enumerate(cameras):
             arrays[f"e{e}/{cam}"] = coded_frames(frame_code(c, e, np.arange(n)))
-        arrays |= {f"e{e}/{key}": values.astype(np.float32) for key, values in episode_arrays(e, n).items()}
-    info = {"fps": FPS, "cameras": CAMERAS, "numeric": ["observation.state", "action"], "tasks": TASKS}
+        for key, values in zip(numeric, episode_arrays(e, n).values(), strict=True):
+            arrays[f"e{e}/{key}"] = values.astype(np.float32)
+    info = {"fps": fps, "cameras": cameras, "camera_dtype": camera_dtype, "numeric": numeric}
+    info["tasks"] = TASKS[: len(lengths)]
     np.savez(tmp / "episodes.npz", info=np.array(json.dumps(info)), **arrays)
     root = tmp / "home" / REPO_ID
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(V21_DIR), *filter(None, [os.environ.get("PYTHONPATH")])])}
@@ -90,6 +94,21 @@ def v21_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert json.loads((root / "meta/info.json").read_text())["codebase_version"] == "v2.1"
     return root
+
+
+@pytest.fixture(scope="session")
+def v21_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """7 episodes, 2 cameras of 64x64 coded frames (mp4: lerobot 0.3.3's AV1), state (8) and action (7)."""
+    tmp = tmp_path_factory.mktemp("v21")
+    return write_with_lerobot_033(tmp, CAMERAS, "video", ("observation.state", "action"), LENGTHS, FPS)
+
+
+@pytest.fixture(scope="session")
+def v21_image_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """As openpi's LIBERO copy stores it: cameras `image` and `wrist_image` as PNG in the parquet, `state` and
+    `actions`, 10 fps; 3 episodes."""
+    tmp = tmp_path_factory.mktemp("v21img")
+    return write_with_lerobot_033(tmp, IMAGE_KEYS, "image", ("state", "actions"), LENGTHS[:3], 10)
 
 
 def broken_copy(v21_dataset: Path, dest: Path) -> Path:
@@ -151,7 +170,7 @@ def test_a_v20_dataset_reads_too_without_episode_stats(v21_dataset: Path, tmp_pa
     assert dataset.version == "v2.0" and dataset.episode_stats(0) == {}
     ep = open_source(root)[4]
     assert read_codes(ep.frames(CAMERAS[0], [0, 12])) == expected_codes(0, 4, range(0, 13, 12))
-    d = ensure_lerobot_view(root, tmp_path / "D")
+    d = ensure_v3_dataset(root, tmp_path / "D")
     view = LeRobotV3Dataset(d.root)
     assert [m.length for m in view.episodes] == list(LENGTHS)
     assert read_codes(view.decode_frames(4, CAMERAS[1], [3])) == [frame_code(1, 4, 3)]
@@ -278,14 +297,23 @@ def test_lerobot_044_reads_d_a_and_d_h_as_lerobot_033_reads_the_source(
         assert position == len(dataset)
 
 
-def test_export_keeps_a_current_d_and_rebuilds_it_when_the_source_changes(relabelled, tmp_path: Path) -> None:
+def test_export_keeps_a_current_d_and_rebuilds_it_when_the_source_changes(
+    relabelled, v21_dataset: Path, tmp_path: Path
+) -> None:
     _, out = relabelled
-    again = Path(shutil.copytree(out, tmp_path / "out", ignore=shutil.ignore_patterns("D_*"), symlinks=True))
-    source = json.loads((again / "D" / SOURCE_MAP_PATH).read_text())["source"]
-    d_info = os.stat(again / "D" / "meta/info.json").st_ino
-    result = cli.invoke(app, ["export", "--dataset", source, "--output", str(again)])
-    assert result.exit_code == 0, result.output
-    assert os.stat(again / "D" / "meta/info.json").st_ino == d_info  # kept
+    source = Path(shutil.copytree(v21_dataset, tmp_path / "source"))
+    again = Path(shutil.copytree(out, tmp_path / "out", ignore=shutil.ignore_patterns("D*")))
+
+    def export() -> int:
+        result = cli.invoke(app, ["export", "--dataset", str(source), "--output", str(again)])
+        assert result.exit_code == 0, result.output
+        return os.stat(again / "D" / "meta/info.json").st_ino
+
+    first = export()
+    assert export() == first  # complete and current: kept
+    mp4 = video_file(source, CAMERAS[0], 2)
+    os.utime(mp4, ns=(mp4.stat().st_atime_ns, mp4.stat().st_mtime_ns + 10**9))
+    assert export() != first  # a source file changed: written again
     assert len(LeRobotV3Dataset(again / "D_A").episodes) == len(LeRobotV3Dataset(out / "D_A").episodes)
 
 
@@ -378,3 +406,70 @@ def test_bad_episodes_fail_alone_and_d_leaves_them_out(bad_run) -> None:
         "path": str((out / "D").absolute()),
         "episodes": 2,
     }
+
+
+# ------------------------------------------------------------------------------------ image features
+
+
+def test_image_features_are_read_from_the_parquet(v21_image_dataset: Path) -> None:
+    episodes = open_source(v21_image_dataset)
+    assert [(ep.index, ep.length, ep.fps, ep.cameras) for ep in episodes] == [
+        (e, n, 10, IMAGE_KEYS) for e, n in enumerate(LENGTHS[:3])
+    ]
+    for ep in episodes:
+        for c, cam in enumerate(IMAGE_KEYS):
+            picked = [3, 0, ep.length - 1, 3]
+            np.testing.assert_array_equal(
+                ep.frames(cam, picked), coded_frames(frame_code(c, ep.index, np.array(picked)))
+            )
+        want = episode_arrays(ep.index, ep.length)
+        np.testing.assert_array_equal(ep.arrays()["actions"], want["action"].astype(np.float32))
+    with pytest.raises(
+        DatasetError, match=r"unknown camera key 'top' \(field 'features'; cameras: image, wrist_image\)"
+    ):
+        open_source(v21_image_dataset, "top")
+
+
+def test_image_features_are_converted_once_into_d(v21_image_dataset: Path, tmp_path: Path) -> None:
+    """No v3.0 episode can point into PNG rows, so D is encoded once (as LIBERO HDF5 is); D_A points into it and
+    lerobot 0.4.4 reads the source's numbers and frames (lossy video: the codes, and a small mean error)."""
+    out = tmp_path / "out"
+    config = load_config(None, {"dataset": str(v21_image_dataset), "output": str(out)})
+    summary = local.run(config, backend=SchemaAnswers())
+    assert summary.failed == 0
+    record = json.loads((out / "D" / SOURCE_MAP_PATH).read_text())
+    assert record["options"] == {"video": "encoded"} and len(record["episodes"]) == 3
+    assert ensure_v3_dataset(v21_image_dataset, out / "D").reused
+    labels = read_labels(out / "labels.jsonl")
+    plan = [(r.episode_index, s.start_frame, s.end_frame, s.label) for r in labels.values() for s in r.segments]
+    dataset = _load_lerobot(out / "D_A")
+    assert dataset.num_episodes == len(plan)
+    position, worst = 0, 0.0
+    for e, start, end, task in plan:
+        items = [dataset[position + i] for i in range(end - start)]
+        position += end - start
+        assert {item["task"] for item in items} == {task}
+        want = episode_arrays(e, LENGTHS[e])
+        for key, source in (("state", "observation.state"), ("actions", "action")):
+            np.testing.assert_array_equal(np.stack([it[key].numpy() for it in items]), want[source][start:end])
+        for c, cam in enumerate(IMAGE_KEYS):
+            frames = np.stack([_uint8(item, cam) for item in items])
+            assert read_codes(frames) == expected_codes(c, e, range(start, end))
+            exact = coded_frames(frame_code(c, e, np.arange(start, end)))
+            worst = max(worst, float(np.abs(frames.astype(int) - exact).mean()))
+    assert worst < 8  # h264 CRF 30, per-pixel mean error
+
+
+def test_an_image_that_does_not_decode_fails_its_episode(v21_image_dataset: Path, tmp_path: Path) -> None:
+    root = broken_copy(v21_image_dataset, tmp_path / "img")
+    path = data_file(root, 1)
+    table = pq.read_table(path)
+    cells = table["wrist_image"].to_pylist()
+    cells[4] = {"bytes": cells[4]["bytes"][:40], "path": cells[4]["path"]}  # a truncated PNG
+    column = pa.array(cells, table.schema.field("wrist_image").type)
+    pq.write_table(table.set_column(table.column_names.index("wrist_image"), "wrist_image", column), path)
+    episodes = open_source(root)
+    with pytest.raises(EpisodeError) as info:
+        episodes[1].frames("wrist_image", [3, 4])
+    assert str(info.value).startswith(f"{path}: episode 1: field 'wrist_image': frame 4: cannot decode the image: ")
+    assert episodes[1].frames("image", [4]).shape == (1, 64, 64, 3) and episodes[2].check(6)

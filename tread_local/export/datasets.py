@@ -8,7 +8,7 @@ from pathlib import Path
 
 from tread_local.config import RunConfig
 from tread_local.export.convert import Conversion, ensure_converted
-from tread_local.export.lerobot_view import ensure_lerobot_view
+from tread_local.export.lerobot_v2 import ensure_v3_dataset
 from tread_local.formats.lerobot_v3 import SubEpisode, write_subepisodes
 from tread_local.labels import EpisodeLabels, Segment
 from tread_local.sources import source_kind
@@ -99,12 +99,12 @@ def export_datasets(config: RunConfig, records: Iterable[EpisodeLabels], out: Pa
 def ensure_d(config: RunConfig, out: Path) -> Conversion | None:
     """D as a LeRobot v3.0 dataset at `out` where the source is not one (kept while complete and current): LIBERO
     HDF5 converted once (video encoded), LeRobot v2.1 / v2.0 as a v3.0 view linking its mp4 files
-    (export.lerobot_view); None for a v3.0 source, which is D itself."""
+    (export.lerobot_v2; converted where a camera is an image feature); None for a v3.0 source, which is D itself."""
     kind = source_kind(config.dataset)
     if kind == "libero_hdf5":
         return ensure_converted(config.dataset, out)
     if kind == "lerobot_v21":
-        return ensure_lerobot_view(config.dataset, out, video_mode=config.export.video_mode)
+        return ensure_v3_dataset(config.dataset, out, video_mode=config.export.video_mode)
     return None
 
 

@@ -17,15 +17,15 @@ def open_lerobot_v3(root: str | Path, camera: str | None = None) -> list[Episode
 def dataset_episodes(dataset: LeRobotV3Dataset, camera: str | None = None) -> list[Episode]:
     """One Episode per episode of an opened dataset, in its episodes' order.
 
-    `camera` is the configured camera key (default: the first video feature). It comes first in
+    `camera` is the configured camera key (default: the first camera feature, camera_keys). It comes first in
     every Episode.cameras, followed by the dataset's other video keys. The instruction is the
     episode's first task, or "" when it has none. Frames and arrays are read only when an Episode asks for them.
     """
-    if not dataset.video_keys:
+    if not dataset.camera_keys:
         raise DatasetError(f"{dataset.root}: no video features, so no camera to read")
-    chosen = dataset.video_keys[0] if camera is None else camera
+    chosen = dataset.camera_keys[0] if camera is None else camera
     dataset.check_camera(chosen)
-    cameras = (chosen, *(k for k in dataset.video_keys if k != chosen))
+    cameras = (chosen, *(k for k in dataset.camera_keys if k != chosen))
     episodes = []
     for meta in dataset.episodes:
         # An episode without a task is kept (instruction ""), so that only that episode fails.

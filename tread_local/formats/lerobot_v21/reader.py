@@ -11,6 +11,10 @@ episodes into it: a v3.0 dataset derived from a v2.x one shares the source's mp4
 re-encodes them. Everything else the v3.0 reader does (rows, frames, arrays, stats batches) reads the
 v2.x files through the same code, one data file per episode.
 
+Cameras stored as ``image`` features (PNG or JPEG bytes in each row, as openpi's LIBERO copy keeps them) are
+read from the episode's rows (``image_keys``; ``camera_keys`` holds both kinds); no v3.0 episode can point
+into them, so a dataset derived from such a source has to encode them (export.lerobot_v2).
+
 ``info`` is the info.json of that v3.0 view (the v2.x one less ``total_chunks`` / ``total_videos``,
 with v3.0's version and path patterns: what a derived dataset copies); ``source_info`` the file's own.
 Per-episode stats are v2.1's ``meta/episodes_stats.jsonl`` lines, read when asked for; v2.0 has none
@@ -18,19 +22,21 @@ Per-episode stats are v2.1's ``meta/episodes_stats.jsonl`` lines, read when aske
 
 Bad input fails its episode with an EpisodeError naming the file, the episode and the field: a data
 parquet missing, unreadable or holding other rows than ``length`` says, timestamps that are not
-frame_index / fps, an mp4 missing. A broken metadata file (info.json, episodes.jsonl, tasks.jsonl) is a
-DatasetError naming the file, its line and the field.
+frame_index / fps, an mp4 missing, an image that does not decode. A broken metadata file (info.json,
+episodes.jsonl, tasks.jsonl) is a DatasetError naming the file, its line and the field.
 """
 
 from __future__ import annotations
 
 import functools
+import io
 import json
-from collections.abc import Collection, Iterator
+from collections.abc import Collection, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import PIL.Image
 import pyarrow as pa
 from pydantic import BaseModel, ConfigDict, Field, StrictInt, StrictStr, ValidationError
 
@@ -105,6 +111,39 @@ class LeRobotV21Dataset(LeRobotV3Dataset):
     @property
     def version(self) -> str:
         return self.source_info["codebase_version"]
+
+    @functools.cached_property
+    def image_keys(self) -> tuple[str, ...]:
+        """Cameras stored as images in the data parquet (PNG bytes per row), not as mp4 files."""
+        return tuple(k for k, ft in self.features.items() if ft["dtype"] == "image")
+
+    @property
+    def camera_keys(self) -> tuple[str, ...]:
+        return self.video_keys + self.image_keys
+
+    def check_camera(self, camera: str) -> None:
+        if camera not in self.camera_keys:
+            raise DatasetError(
+                f"{self.root / INFO_PATH}: unknown camera key {camera!r} (field 'features'; "
+                f"cameras: {', '.join(self.camera_keys) or 'none'})"
+            )
+
+    def decode_frames(self, index: int, camera: str, indices: Sequence[int]) -> np.ndarray:
+        """RGB frames (N, H, W, 3) uint8 of one episode and camera, in the order of `indices`: an mp4's as the
+        v3.0 reader decodes them, an image feature's from its PNG (or JPEG) bytes in the episode's rows."""
+        if camera not in self.image_keys:
+            return super().decode_frames(index, camera, indices)
+        meta = self.episode(index)
+        path = self.data_path(meta)
+        bad = [i for i in indices if not 0 <= i < meta.length]
+        if bad:
+            raise EpisodeError(
+                f"{path}: episode {index}: frame indices {bad[:5]} outside 0..{meta.length - 1} (field 'length')"
+            )
+        column = self.episode_table(index)[camera]
+        shape = tuple(self.features[camera]["shape"])
+        return np.stack([_image(column[i].as_py(), shape, f"{path}: episode {index}: field {camera!r}: frame {i}")
+                         for i in indices])  # fmt: skip
 
     def _read_tasks(self) -> tuple[str, ...]:
         path = self.root / TASKS_PATH
@@ -230,6 +269,21 @@ def _stats_index(raw: str, where: str) -> int:
     if not isinstance(value, int) or isinstance(value, bool):
         raise DatasetError(f"{where}: field 'episode_index': {value!r} is not an int")
     return value
+
+
+def _image(value: Any, shape: tuple[int, ...], where: str) -> np.ndarray:
+    """One image cell ({"bytes": PNG / JPEG, "path": ...}, as datasets' Image feature stores it) as RGB uint8."""
+    data = value.get("bytes") if isinstance(value, dict) else value
+    if not isinstance(data, bytes):
+        raise EpisodeError(f"{where}: no image bytes in the parquet ({type(value).__name__})")
+    try:
+        with PIL.Image.open(io.BytesIO(data)) as image:
+            frame = np.asarray(image.convert("RGB"))
+    except (OSError, ValueError) as exc:  # PIL.UnidentifiedImageError is an OSError
+        raise EpisodeError(f"{where}: cannot decode the image: {exc}") from None
+    if frame.shape != shape:
+        raise EpisodeError(f"{where}: image of shape {list(frame.shape)}, but meta/info.json says {list(shape)}")
+    return frame
 
 
 def _jsonl(path: Path, model: type[_Line]) -> Iterator[tuple[str, Any]]:

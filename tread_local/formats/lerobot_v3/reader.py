@@ -105,6 +105,11 @@ class LeRobotV3Dataset:
             )
         return self.episodes[row]
 
+    @property
+    def camera_keys(self) -> tuple[str, ...]:
+        """The features frames can be read from: the video ones (a v2.x dataset adds its image ones)."""
+        return self.video_keys
+
     def check_camera(self, camera: str) -> None:
         if camera not in self.video_keys:
             raise DatasetError(
