@@ -111,7 +111,7 @@ def v21_image_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return write_with_lerobot_033(tmp, IMAGE_KEYS, "image", ("state", "actions"), LENGTHS[:3], 10)
 
 
-def broken_copy(v21_dataset: Path, dest: Path) -> Path:
+def copy_of(v21_dataset: Path, dest: Path) -> Path:
     return Path(shutil.copytree(v21_dataset, dest))
 
 
@@ -160,7 +160,7 @@ def test_reads_what_lerobot_033_wrote(v21_dataset: Path) -> None:
 
 def test_a_v20_dataset_reads_too_without_episode_stats(v21_dataset: Path, tmp_path: Path) -> None:
     """v2.0: the same files, but dataset-level meta/stats.json instead of meta/episodes_stats.jsonl."""
-    root = broken_copy(v21_dataset, tmp_path / "v20")
+    root = copy_of(v21_dataset, tmp_path / "v20")
     info = json.loads((root / "meta/info.json").read_text())
     (root / "meta/info.json").write_text(json.dumps(info | {"codebase_version": "v2.0"}))
     (root / "meta/episodes_stats.jsonl").unlink()
@@ -192,7 +192,7 @@ def test_other_versions_stop_with_one_line(v21_dataset: Path, tmp_path: Path, ve
 
 
 def test_timestamps_that_are_not_frame_index_over_fps_fail_their_episode(v21_dataset: Path, tmp_path: Path) -> None:
-    root = broken_copy(v21_dataset, tmp_path / "ts")
+    root = copy_of(v21_dataset, tmp_path / "ts")
     path = data_file(root, 2)
     table = pq.read_table(path)
     shifted = table["timestamp"].to_numpy().copy()
@@ -209,7 +209,7 @@ def test_timestamps_that_are_not_frame_index_over_fps_fail_their_episode(v21_dat
 
 
 def test_broken_metadata_is_one_line_naming_file_line_and_field(v21_dataset: Path, tmp_path: Path) -> None:
-    root = broken_copy(v21_dataset, tmp_path / "meta")
+    root = copy_of(v21_dataset, tmp_path / "meta")
     episodes = root / "meta/episodes.jsonl"
     edit_jsonl(episodes, 3, length="long")
     line = one_line_error(cli.invoke(app, ["relabel", "--dataset", str(root), "--output", str(tmp_path / "o")]))
@@ -325,7 +325,7 @@ def bad_run(v21_dataset: Path, tmp_path_factory: pytest.TempPathFactory):
     """A copy whose episodes 1-5 are broken, one way each; 0 and 6 are fine. One run (answers from the JSON
     schemas), then `tread mix`."""
     tmp = tmp_path_factory.mktemp("v21bad")
-    root = broken_copy(v21_dataset, tmp / "bad")
+    root = copy_of(v21_dataset, tmp / "bad")
     data_file(root, 1).unlink()  # 1: data parquet missing
     truncated = data_file(root, 2).read_bytes()
     data_file(root, 2).write_bytes(truncated[: len(truncated) // 2])  # 2: data parquet truncated
@@ -461,7 +461,7 @@ def test_image_features_are_converted_once_into_d(v21_image_dataset: Path, tmp_p
 
 
 def test_an_image_that_does_not_decode_fails_its_episode(v21_image_dataset: Path, tmp_path: Path) -> None:
-    root = broken_copy(v21_image_dataset, tmp_path / "img")
+    root = copy_of(v21_image_dataset, tmp_path / "img")
     path = data_file(root, 1)
     table = pq.read_table(path)
     cells = table["wrist_image"].to_pylist()
@@ -473,3 +473,16 @@ def test_an_image_that_does_not_decode_fails_its_episode(v21_image_dataset: Path
         episodes[1].frames("wrist_image", [3, 4])
     assert str(info.value).startswith(f"{path}: episode 1: field 'wrist_image': frame 4: cannot decode the image: ")
     assert episodes[1].frames("image", [4]).shape == (1, 64, 64, 3) and episodes[2].check(6)
+
+
+def test_a_d_without_any_episode_is_one_line(v21_dataset: Path, tmp_path: Path) -> None:
+    root = copy_of(v21_dataset, tmp_path / "notasks")
+    for e in range(len(LENGTHS)):
+        edit_jsonl(root / "meta/episodes.jsonl", e, tasks=[])
+    with pytest.raises(DatasetError) as info:
+        ensure_v3_dataset(root, tmp_path / "D")
+    assert str(info.value) == (
+        f"{root}: no episode can be in D (7 left out; first: {root / 'meta/episodes.jsonl'}: episode 0: "
+        "field 'tasks': no task, so it cannot be in D)"
+    )
+    assert not (tmp_path / "D").exists()

@@ -43,6 +43,7 @@ from tread_local.formats.lerobot_v21 import LeRobotV21Dataset
 
 FORMAT = "lerobot_v21"
 VideoMode = Literal["hardlink", "symlink", "copy"]
+Skipped = list[tuple[int, str]]  # (source episode, why it is not in D)
 
 
 def ensure_v3_dataset(source: str | Path, out: str | Path, *, video_mode: VideoMode = "hardlink") -> Conversion:
@@ -83,8 +84,9 @@ def ensure_v3_dataset(source: str | Path, out: str | Path, *, video_mode: VideoM
     return Conversion(out, tuple(written), tuple(skipped), frames, reused=False)
 
 
-def _write_linked(dataset: LeRobotV21Dataset, out: Path, video_mode: VideoMode) -> tuple[list[int], list]:
-    items, skipped = [], []
+def _write_linked(dataset: LeRobotV21Dataset, out: Path, video_mode: VideoMode) -> tuple[list[int], Skipped]:
+    items: list[SubEpisode] = []
+    skipped: Skipped = []
     for meta in dataset.episodes:
         try:
             items.append(_whole_episode(dataset, meta))
@@ -96,8 +98,9 @@ def _write_linked(dataset: LeRobotV21Dataset, out: Path, video_mode: VideoMode) 
     return [item.source_episode for item in items], skipped
 
 
-def _write_encoded(dataset: LeRobotV21Dataset, out: Path) -> tuple[list[int], list]:
-    written, skipped = [], []
+def _write_encoded(dataset: LeRobotV21Dataset, out: Path) -> tuple[list[int], Skipped]:
+    written: list[int] = []
+    skipped: Skipped = []
 
     def episodes() -> Iterator[NewEpisode]:
         for meta in dataset.episodes:
@@ -116,7 +119,7 @@ def _write_encoded(dataset: LeRobotV21Dataset, out: Path) -> tuple[list[int], li
     try:
         write_dataset(out, fps=dataset.fps, episodes=episodes(), robot_type=dataset.info.get("robot_type") or "unknown")
     except DatasetError:
-        if not written:
+        if skipped and not written:  # every episode was left out ("no episodes to write")
             raise _nothing_in_d(dataset, skipped) from None
         raise
     return written, skipped
@@ -134,7 +137,7 @@ def _whole_episode(dataset: LeRobotV21Dataset, meta: EpisodeMeta) -> SubEpisode:
     return SubEpisode(meta.index, 0, meta.length, meta.tasks[0])
 
 
-def _nothing_in_d(dataset: LeRobotV21Dataset, skipped: list[tuple[int, str]]) -> DatasetError:
+def _nothing_in_d(dataset: LeRobotV21Dataset, skipped: Skipped) -> DatasetError:
     first = f"; first: {skipped[0][1]}" if skipped else ""
     return DatasetError(f"{dataset.root}: no episode can be in D ({len(skipped)} left out{first})")
 
