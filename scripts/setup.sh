@@ -60,18 +60,21 @@ cpu) ;;
 esac
 
 PYTHON=${PYTHON:-python3.11}
-stamp="$VENV/.setup-$(cat requirements.txt requirements-nodeps.txt requirements-rlds.txt requirements-octo.txt pyproject.toml scripts/setup.sh | sha256sum | cut -c1-16)"
+stamp="$VENV/.setup-$(cat requirements.txt requirements-nodeps.txt requirements-rlds.txt requirements-octo.txt requirements-physics.txt pyproject.toml scripts/setup.sh | sha256sum | cut -c1-16)"
 [ -f "$stamp" ] && exit 0
 [ -f "$VENV/.tread-kind" ] || need_space 9  # the venv comes to 7.4 GB, Debian's ffmpeg and chromium to about 0.6 GB
 
 # Debian's ffmpeg: torchcodec (the video backend of the real lerobot, used by the compatibility
 # tests) loads against it. Debian's chromium: tests/test_report.py opens `tread report`'s pages in it,
-# headless (about 50 s to install).
-if ! command -v ffmpeg >/dev/null 2>&1 || ! command -v chromium >/dev/null 2>&1; then
+# headless (about 50 s to install). Debian's EGL and Mesa (llvmpipe): the physics sample data renders MuJoCo
+# offscreen through them on a CPU.
+EGL_PACKAGES="libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri"
+if ! command -v ffmpeg >/dev/null 2>&1 || ! command -v chromium >/dev/null 2>&1 ||
+  ! dpkg -s $EGL_PACKAGES >/dev/null 2>&1; then
   if [ "$(id -u)" = 0 ]; then
-    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq ffmpeg chromium >/dev/null
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq ffmpeg chromium $EGL_PACKAGES >/dev/null
   else
-    echo "setup: ffmpeg or chromium is missing; install them (e.g. sudo apt-get install ffmpeg chromium) and rerun" >&2
+    echo "setup: ffmpeg, chromium or EGL is missing; install them (e.g. sudo apt-get install ffmpeg chromium $EGL_PACKAGES) and rerun" >&2
     exit 1
   fi
 fi
@@ -106,6 +109,18 @@ if [ ! -f "$octo_stamp" ]; then
     { grep -v "is ignored: it is neither a file nor a directory" || true; }
   TF_CPP_MIN_LOG_LEVEL=2 "$OCTO_READER/bin/python" -c "import tensorflow, tensorflow_datasets"
   touch "$octo_stamp"
+fi
+
+# robosuite 1.5.2 and MuJoCo 3.3.7 in a venv of their own (robosuite's numpy pin clashes with the main set), the
+# physics sample data's simulator (tread_local/physics_data; 1.3 GB, under a minute); checked by rendering a frame.
+PHYSICS_SIM="$VENV/robosuite"
+physics_stamp="$PHYSICS_SIM/.installed-$(sha256sum requirements-physics.txt | cut -c1-16)"
+if [ ! -f "$physics_stamp" ]; then
+  rm -rf "$PHYSICS_SIM" && "$PYTHON" -m venv "$PHYSICS_SIM"
+  "$PHYSICS_SIM/bin/python" -m pip --disable-pip-version-check -q install -r requirements-physics.txt 2>&1 |
+    { grep -v "is ignored: it is neither a file nor a directory" || true; }
+  MUJOCO_GL=egl PYOPENGL_PLATFORM=egl "$PHYSICS_SIM/bin/python" -c "import mujoco; m = mujoco.MjModel.from_xml_string('<mujoco/>'); mujoco.Renderer(m, 8, 8).render()"
+  touch "$physics_stamp"
 fi
 
 # PyPI's torchvision is a CUDA build whose C++ ops cannot load beside the CPU torch; this hook

@@ -1,5 +1,5 @@
-"""tread eval: segmentation metrics on hand-made cases, the kinematic segmenter and refinement on
-synthetic traces, paraphrase metrics with the real all-MiniLM-L6-v2, and the command on a run of
+"""tread eval: segmentation metrics on hand-made cases (the kinematic segmenter and refinement: test_kinematics.py),
+paraphrase metrics with the real all-MiniLM-L6-v2, and the command on a run of
 the sample data answered by an oracle that shifts every true boundary by 0.2 s."""
 
 from __future__ import annotations
@@ -7,7 +7,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -29,7 +28,6 @@ from tread_local.eval.paraphrase import (
     score_segment,
 )
 from tread_local.executors import local
-from tread_local.kinematics import candidates, kinematic_boundaries, snap_boundaries
 from tread_local.labels import read_labels
 
 # --- metrics: hand-made cases -----------------------------------------------------------------
@@ -68,48 +66,6 @@ def test_ordered_matching_keeps_order_and_breaks_ties_early():
     assert ordered_matching([10, 20, 30], [11, 29], lambda a, b: abs(a - b)) == [(0, 0), (2, 1)]
     assert ordered_matching([5], [1, 2, 9], lambda a, b: abs(a - b)) == [(0, 1)]  # |5-2| = 3 < |5-9| = 4
     assert uniform_ranges(10, 3) == [(0, 3), (3, 7), (7, 10)]
-
-
-# --- kinematics: a synthetic gripper trace -----------------------------------------------------
-
-
-def _trace(with_action: bool = True) -> dict[str, np.ndarray]:
-    """50 frames: still 0-19 (gripper closes at 12), a 10-frame minimum-jerk move 20-29 of 0.2 m
-    along x, still 30-49 (gripper opens at 35)."""
-    tau = np.arange(10) / 10
-    x = np.concatenate([np.zeros(20), 0.2 * tau**3 * (10 - 15 * tau + 6 * tau**2), np.full(20, 0.2)])
-    state = np.zeros((50, 8), np.float32)
-    state[:, 0] = x
-    arrays = {"observation.state": state}
-    if with_action:
-        action = np.zeros((50, 7), np.float32)
-        action[:, 6] = -1.0
-        action[12:35, 6] = 1.0
-        arrays["action"] = action
-    return arrays
-
-
-def test_kinematic_candidates_on_a_gripper_trace():
-    found = candidates(_trace(), fps=10, length=50)
-    # the close at 12 happens during the first rest: the candidate is where the arm moves on (20);
-    # the open at 35 is in the rest that lasts to the end: the change frame itself
-    assert [(c.frame, c.kind) for c in found] == [(20, "gripper"), (35, "gripper")]
-    assert [(c.frame, c.kind) for c in candidates(_trace(with_action=False), fps=10, length=50)] == [(20, "onset")]
-
-
-def test_kinematic_segmenter_picks_events_then_splits():
-    found = candidates(_trace(), fps=10, length=50)
-    assert kinematic_boundaries(found, length=50, parts=3, min_frames=3) == [20, 35]
-    assert kinematic_boundaries(found, length=50, parts=2, min_frames=3) == [20]
-    assert kinematic_boundaries(found, length=50, parts=4, min_frames=3) == [10, 20, 35]  # 0-20 was the longest
-
-
-def test_snapping_within_the_window_and_minimum_length():
-    found = candidates(_trace(), fps=10, length=50)
-    assert [f for f, _ in snap_boundaries([17, 40], found, length=50, window=5, min_frames=3)] == [20, 35]
-    assert [f for f, _ in snap_boundaries([14, 44], found, length=50, window=5, min_frames=3)] == [14, 44]  # too far
-    # 20 would leave 1 frame before the unmoved 21, and 21 cannot move onto 20
-    assert [f for f, _ in snap_boundaries([18, 21], found, length=50, window=5, min_frames=3)] == [18, 21]
 
 
 # --- paraphrases: the real model --------------------------------------------------------------
@@ -203,7 +159,11 @@ def test_eval_command_on_the_sample_data(sample_dataset, shifted_run, encode, tm
     vlm = record["methods"]["vlm"]
     assert vlm["boundary_error_frames"] == pytest.approx(SHIFT_S * 10)  # 10 fps: every boundary 2 frames late
     assert vlm["f1"]["0.25"] == 1.0 and vlm["f1"]["0.5"] == 1.0
-    # the measurement of part 2: snapping to gripper events / speed minima brings them closer
+    # refinement moves late boundaries to the gripper events they belong to, and makes none worse
+    per_method = record["refinement"]["per_method"]
+    assert set(per_method) == {m for m in record["methods"] if m != "vlm_refined"}
+    assert per_method["vlm"]["worse"] == 0 and per_method["vlm"]["better"] == per_method["vlm"]["moved"] > 0
+    assert "kinem. own n" in out and "refinement made worse" in out
     assert record["methods"]["vlm_refined"]["boundary_error_frames"] < vlm["boundary_error_frames"]
     assert record["refinement"]["moved"] > 0
     assert record["repairs"]["segment"] == {"answers": 4, "repaired": 0, "retried": 0, "share": 0.0}

@@ -340,15 +340,31 @@ def report_cmd(
 
 
 @app.command("sample-data")
+@_user_errors
 def sample_data_cmd(
     root: Annotated[Path, typer.Argument(help="Folder to write the LeRobot v3.0 sample dataset into.")],
     episodes: Annotated[int, typer.Option(help="Number of episodes.")] = 8,
-    seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
+    seed: Annotated[int | None, typer.Option(help="Random seed (procedural data; default 0).")] = None,
+    physics: Annotated[
+        str | None,
+        typer.Option(
+            help="Simulate robosuite demos of this split instead (dev, val, heldout: its tasks and seed; "
+            "needs scripts/setup.sh's .venv/robosuite)."
+        ),
+    ] = None,
+    image_size: Annotated[int, typer.Option(help="Physics data: camera image size, pixels.")] = 128,
 ) -> None:
-    """Generate the procedural sample dataset (with ground-truth segments)."""
-    from tread_local.sample_data import generate_sample_dataset
+    """Generate a sample dataset with ground-truth segments: procedural, or physics-simulated (--physics)."""
+    if physics is None:
+        from tread_local.sample_data import generate_sample_dataset
 
-    generate_sample_dataset(root, episodes=episodes, seed=seed)
+        generate_sample_dataset(root, episodes=episodes, seed=seed or 0)
+    else:
+        from tread_local.physics_data import PhysicsError, generate_physics_dataset
+
+        if seed is not None:
+            raise PhysicsError(f"--seed {seed}: physics splits fix their seeds; choose one with --physics")
+        generate_physics_dataset(root, split=physics, episodes=episodes, image_size=image_size)
     _say(f"sample dataset: {root}")
 
 

@@ -13,6 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from tread_local.cards import TINY_CARD
 from tread_local.errors import TreadError, field_name
+from tread_local.kinematics.signals import StateLayout
 from tread_local.paths import PROMPTS_DIR
 
 SettingsT = TypeVar("SettingsT", bound=BaseModel)
@@ -56,14 +57,18 @@ class SegmentSection(_Section):
 
 
 class RefineSection(_Section):
-    """Kinematic boundary refinement (tread_local/kinematics.py): after stage 2's repair, each
-    boundary is snapped to the nearest gripper event or end-effector speed minimum within
-    window_s, recorded as a `kinematic_snap` repair in labels.jsonl (so exports use it and reruns
-    stay byte-identical). Applies to episodes segmented while it is set; `tread eval` always
-    reports the effect of refining with window_s, whatever this says."""
+    """Kinematic boundary refinement (tread_local/kinematics/refine.py): after stage 2's repair, a
+    boundary moves only to strong evidence within window_s: a gripper command flip, or where the arm
+    sets off after holding still through one (each event taking at most the nearest boundary);
+    recorded as a `kinematic_snap` repair in labels.jsonl (so exports use it and reruns stay
+    byte-identical). Applies to episodes segmented while it is set; `tread eval` always reports the
+    effect of refining with window_s, whatever this says. `state` names which columns of
+    observation.state and action are what (LIBERO's layout by default); the kinematic baselines of
+    `tread eval` read it too."""
 
     kinematic: bool = False
     window_s: float = Field(0.5, gt=0.0, le=5.0)  # seconds either side of a boundary searched for an event
+    state: StateLayout = StateLayout()
 
 
 class DiversifySection(_Section):

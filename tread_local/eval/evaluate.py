@@ -6,7 +6,10 @@ of each such episode), all scored with eval/metrics.py:
 - vlm: the labels' segments as stored (after stage-2 repair, and refinement if the run had it);
 - vlm_refined: those with kinematic refinement applied now (window refine.window_s);
 - uniform@pred / kinematic@pred: as many parts as the VLM's segments;
-- uniform@true / kinematic@true: as many parts as the ground truth (an oracle count).
+- uniform@true / kinematic@true: as many parts as the ground truth (an oracle count);
+- kinematic@own: as many parts as the kinematic segmenter's penalised change-point detection finds.
+Refinement's effect is measured on every method but vlm_refined: each segmentation refined, and each of its
+boundaries paired with a true one (ordered matching) counted as moved closer or farther (refinement.per_method).
 Overall numbers pool the episodes: boundary error is the mean over every paired boundary (each
 boundary weighs the same), F1 is computed from the summed matches (micro), IoU is the mean of the
 episodes' mean IoU. Plan count accuracy compares the stage-1 plan (after merging repeats) with the
@@ -17,7 +20,7 @@ done episode's paraphrases, ground truth or not.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -26,42 +29,76 @@ from tread_local.eval.ground_truth import Truth
 from tread_local.eval.metrics import (
     TOLERANCES_S,
     BoundaryMatch,
+    RefineEffect,
     boundary_error,
     boundary_match,
     mean_iou,
+    refinement_effect,
 )
 from tread_local.eval.paraphrase import NEAR_DUPLICATE_COSINE, Encoder, score_segment
-from tread_local.kinematics import (
+from tread_local.kinematics import (  # REFINE_RULE: a refinement, not a repair of a bad answer (not in repair shares)
+    LIBERO_LAYOUT,
     REFINE_RULE,
-    candidates,
-)  # a refinement, not a repair of a bad answer: not counted in repair shares
+    StateLayout,
+    events,
+    signals,
+)
 from tread_local.labels import STAGES, EpisodeLabels
 from tread_local.repair import min_frames as min_frames_of
 
-METHODS = ("vlm", "vlm_refined", "uniform@pred", "uniform@true", "kinematic@pred", "kinematic@true")
+METHODS = (
+    "vlm",
+    "vlm_refined",
+    "uniform@pred",
+    "uniform@true",
+    "kinematic@pred",
+    "kinematic@true",
+    "kinematic@own",
+)
+REFINED = tuple(m for m in METHODS if m != "vlm_refined")  # the methods refinement's effect is measured on
 
 
-def _episode_methods(
-    rec: EpisodeLabels, truth: list[tuple[int, int]], arrays: dict[str, np.ndarray], *, window_s: float, min_frames: int
-) -> tuple[dict[str, list[tuple[int, int]]], int]:
-    assert rec.segments
-    vlm = [(s.start_frame, s.end_frame) for s in rec.segments]
-    found = candidates(arrays, rec.fps, rec.length)  # once: the refinement and both kinematic baselines use them
-    refined, moved = baselines.refined(
-        vlm, found, fps=rec.fps, length=rec.length, window_s=window_s, min_frames=min_frames
-    )
-    kin = {"length": rec.length, "min_frames": min_frames}
-    return {
+@dataclass(frozen=True)
+class EpisodeMethods:
+    ranges: dict[str, list[tuple[int, int]]]  # method -> its segmentation
+    moved: int  # VLM boundaries refinement moved
+    effects: dict[str, RefineEffect]  # method in REFINED -> what refining it did
+
+
+def episode_methods(
+    arrays: dict[str, np.ndarray],
+    vlm: list[tuple[int, int]],
+    truth: list[tuple[int, int]],
+    *,
+    fps: float,
+    layout: StateLayout,
+    where: str,
+    window_s: float,
+    min_frames: int,
+) -> EpisodeMethods:
+    """Every method's segmentation of one episode (`vlm`: the labels' segments) and refinement's effect on each."""
+    length = truth[-1][1]
+    sig = signals(arrays, fps, layout, where)  # once: the refinement and the kinematic baselines read them
+    found = events(sig, length)
+
+    def refine(ranges: list[tuple[int, int]]) -> tuple[list[tuple[int, int]], int]:
+        return baselines.refined(ranges, found, fps=fps, length=length, window_s=window_s, min_frames=min_frames)
+
+    kin = {"length": length, "min_frames": min_frames}
+    ranges = {
         "vlm": vlm,
-        "vlm_refined": refined,
-        "uniform@pred": baselines.uniform(rec.length, len(vlm)),
-        "uniform@true": baselines.uniform(rec.length, len(truth)),
-        "kinematic@pred": baselines.kinematic(found, parts=len(vlm), **kin),
-        "kinematic@true": baselines.kinematic(found, parts=len(truth), **kin),
-    }, moved
+        "vlm_refined": refine(vlm)[0],
+        "uniform@pred": baselines.uniform(length, len(vlm)),
+        "uniform@true": baselines.uniform(length, len(truth)),
+        "kinematic@pred": baselines.kinematic(sig, parts=len(vlm), **kin),
+        "kinematic@true": baselines.kinematic(sig, parts=len(truth), **kin),
+        "kinematic@own": baselines.kinematic(sig, parts=None, **kin),
+    }
+    effects = {m: refinement_effect(ranges[m], refine(ranges[m])[0], truth) for m in REFINED}
+    return EpisodeMethods(ranges, refine(vlm)[1], effects)
 
 
-def _scores(pred: list[tuple[int, int]], truth: list[tuple[int, int]], fps: float) -> dict:
+def score_ranges(pred: list[tuple[int, int]], truth: list[tuple[int, int]], fps: float) -> dict:
     err = boundary_error(pred, truth, fps)
     matches = {f"{tau:g}": boundary_match(pred, truth, fps, tau) for tau in TOLERANCES_S}
     return {
@@ -76,7 +113,8 @@ def _scores(pred: list[tuple[int, int]], truth: list[tuple[int, int]], fps: floa
     }
 
 
-def _pool(per_episode: list[dict]) -> dict:
+def pool_scores(per_episode: list[dict]) -> dict:
+    """score_ranges records of many episodes pooled (the module's docstring says how)."""
     pairs = sum(e["boundary_pairs"] for e in per_episode)
     frames = sum(e["boundary_error_frames"] * e["boundary_pairs"] for e in per_episode if e["boundary_pairs"])
     seconds = sum(e["boundary_error_s"] * e["boundary_pairs"] for e in per_episode if e["boundary_pairs"])
@@ -155,20 +193,29 @@ def evaluate(
     min_segment_s: float,
     window_s: float,
     encode: Encoder | None,
+    layout: StateLayout = LIBERO_LAYOUT,
 ) -> dict:
-    """The eval record; `encode` None skips the paraphrase metrics."""
+    """The eval record; `encode` None skips the paraphrase metrics; `layout`: the state's columns (refine.state)."""
     done = [r for i, r in sorted(records.items()) if r.status == "done" and r.segments]
     evaluated = [r for r in done if r.episode_index in truth.episodes]
     paraphrases = {r.episode_index: _paraphrases(r, encode) for r in done} if encode else {}
     per_episode = []
     moved = boundaries = 0
+    effects = dict.fromkeys(REFINED, RefineEffect(0, 0, 0, 0))
     for rec in evaluated:
         gt = truth.episodes[rec.episode_index]
-        shortest = min_frames_of(min_segment_s, rec.fps)
-        methods, n_moved = _episode_methods(
-            rec, gt.ranges, arrays_of(rec.episode_index), window_s=window_s, min_frames=shortest
+        methods = episode_methods(
+            arrays_of(rec.episode_index),
+            [(s.start_frame, s.end_frame) for s in rec.segments or []],
+            gt.ranges,
+            fps=rec.fps,
+            layout=layout,
+            where=f"{truth.path}: episode {rec.episode_index}",
+            window_s=window_s,
+            min_frames=min_frames_of(min_segment_s, rec.fps),
         )
-        moved, boundaries = moved + n_moved, boundaries + len(rec.segments) - 1
+        moved, boundaries = moved + methods.moved, boundaries + len(rec.segments) - 1
+        effects = {m: effects[m] + methods.effects[m] for m in REFINED}
         per_episode.append(
             {
                 "episode_index": rec.episode_index,
@@ -177,13 +224,13 @@ def evaluate(
                 "true_parts": len(gt.segments),
                 "plan_parts": len(rec.plan or []),
                 "true_ranges": [list(r) for r in gt.ranges],
-                "methods": {name: _scores(ranges, gt.ranges, rec.fps) for name, ranges in methods.items()},
+                "methods": {name: score_ranges(ranges, gt.ranges, rec.fps) for name, ranges in methods.ranges.items()},
                 "repairs": repair_counts([rec]),
                 "paraphrases": paraphrases.get(rec.episode_index),
             }
         )
     count_ok = [e["plan_parts"] == e["true_parts"] for e in per_episode]
-    pooled = {m: _pool([e["methods"][m] for e in per_episode]) for m in METHODS}
+    pooled = {m: pool_scores([e["methods"][m] for e in per_episode]) for m in METHODS}
     vlm, refined = pooled["vlm"], pooled["vlm_refined"]
     before, after = vlm["boundary_error_frames"], refined["boundary_error_frames"]
     return {
@@ -212,6 +259,7 @@ def evaluate(
                 "refined": after,
                 "change": after - before if before is not None and after is not None else None,
             },
+            "per_method": {m: {**asdict(e), "worse_share": e.worse_share} for m, e in effects.items()},
         },
         "plan": {
             "episodes": len(per_episode),

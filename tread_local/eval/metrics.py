@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import astuple, dataclass
 
 Ranges = Sequence[tuple[int, int]]
 TOLERANCES_S = (0.25, 0.5, 1.0)
@@ -119,3 +119,32 @@ def uniform_ranges(length: int, parts: int) -> list[tuple[int, int]]:
 def ranges_from_boundaries(bounds: Sequence[int], length: int) -> list[tuple[int, int]]:
     edges = [0, *sorted(bounds), length]
     return list(itertools.pairwise(edges))
+
+
+@dataclass(frozen=True)
+class RefineEffect:
+    """What refining a segmentation did to its boundaries, each judged against the true boundary it is paired
+    with (ordered matching of the unrefined boundaries); unpaired boundaries are not judged."""
+
+    paired: int
+    moved: int  # of the paired
+    better: int  # moved closer to its true boundary
+    worse: int  # moved farther from it
+
+    def __add__(self, other: RefineEffect) -> RefineEffect:
+        return RefineEffect(*(a + b for a, b in zip(astuple(self), astuple(other), strict=True)))
+
+    @property
+    def worse_share(self) -> float | None:
+        """Of the paired boundaries, the share refinement made worse."""
+        return self.worse / self.paired if self.paired else None
+
+
+def refinement_effect(before: Ranges, after: Ranges, true: Ranges) -> RefineEffect:
+    """`after` is `before` refined (the same number of segments)."""
+    b, a, t = inner_boundaries(before), inner_boundaries(after), inner_boundaries(true)
+    if len(a) != len(b):
+        raise ValueError(f"refinement changed the number of boundaries: {len(b)} -> {len(a)}")
+    pairs = ordered_matching(b, t, lambda x, y: abs(x - y))
+    moved = [(abs(a[i] - t[j]), abs(b[i] - t[j])) for i, j in pairs if a[i] != b[i]]
+    return RefineEffect(len(pairs), len(moved), sum(n < o for n, o in moved), sum(n > o for n, o in moved))

@@ -51,6 +51,7 @@ def evaluate_run(cfg: RunConfig, truth: Truth | None, *, paraphrases: bool) -> E
         lambda i: episodes[i].arrays(),
         min_segment_s=cfg.segment.min_segment_s,
         window_s=cfg.refine.window_s,
+        layout=cfg.refine.state,
         encode=encode,
     )
     record = {"labels": str(labels_path), "dataset": str(cfg.dataset), **record}

@@ -6,13 +6,14 @@ from rich.table import Table
 
 from tread_local.eval.metrics import TOLERANCES_S
 
-LABELS = {  # "n=VLM": as many parts as the VLM's segments; "n=true": as the ground truth's
+LABELS = {  # "n=VLM": as many parts as the VLM's segments; "n=true": as the ground truth's; "own n": its own
     "vlm": "VLM",
     "vlm_refined": "VLM+refine",
     "uniform@pred": "uniform n=VLM",
     "uniform@true": "uniform n=true",
     "kinematic@pred": "kinem. n=VLM",
     "kinematic@true": "kinem. n=true",
+    "kinematic@own": "kinem. own n",
 }
 
 
@@ -60,6 +61,11 @@ def summary_lines(record: dict) -> list[str]:
                 if r["labels_already_refined"]
                 else ""
             )
+        ),
+        "refinement made worse (of the boundaries paired with a true one): "
+        + ", ".join(
+            f"{LABELS.get(m, m)} {e['worse']}/{e['paired']}" + (f" ({e['worse_share']:.1%})" if e["paired"] else "")
+            for m, e in r["per_method"].items()
         ),
         (
             f"stage-1 plan count accuracy {num(plan['count_accuracy'], '.3f')} over {plan['episodes']} episodes "

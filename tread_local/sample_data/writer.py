@@ -8,11 +8,11 @@ import uuid
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TextIO
+from typing import Protocol, TextIO
 
 import numpy as np
 
-from tread_local.eval.ground_truth import GROUND_TRUTH_FILE, GroundTruthEpisode, GroundTruthError
+from tread_local.eval.ground_truth import GROUND_TRUTH_FILE, GroundTruthEpisode, GroundTruthError, GroundTruthSegment
 from tread_local.formats.lerobot_v3 import NewEpisode, write_dataset
 from tread_local.formats.lerobot_v3.writer import first_and_all
 from tread_local.sample_data.motion import Trajectory, plan_trajectory
@@ -20,6 +20,21 @@ from tread_local.sample_data.render import AGENT_CAMERA, WRIST_CAMERA, render
 from tread_local.sample_data.scene import TASKS, Scene, build_scene
 
 ROBOT_TYPE = "tread_sample_gripper"
+
+
+class WritableEpisode(Protocol):
+    """What write_sample_dataset writes of an episode (SampleEpisode, physics_data.PhysicsEpisode)."""
+
+    @property
+    def fps(self) -> int: ...
+    @property
+    def instruction(self) -> str: ...
+    @property
+    def segments(self) -> tuple[GroundTruthSegment, ...]: ...
+    @property
+    def frames(self) -> dict[str, np.ndarray]: ...  # camera key -> uint8 (T, H, W, 3)
+    @property
+    def arrays(self) -> dict[str, np.ndarray]: ...  # "observation.state", "action"
 
 
 @dataclass(frozen=True)
@@ -32,6 +47,18 @@ class SampleEpisode:
     @property
     def instruction(self) -> str:
         return self.scene.instruction
+
+    @property
+    def fps(self) -> int:
+        return self.trajectory.fps
+
+    @property
+    def segments(self) -> tuple[GroundTruthSegment, ...]:
+        return self.trajectory.segments
+
+    @property
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {"observation.state": self.trajectory.state, "action": self.trajectory.action}
 
     @property
     def duration(self) -> float:
@@ -70,7 +97,7 @@ def sample_episodes(
     return list(iter_sample_episodes(episodes=episodes, seed=seed, fps=fps, cameras=cameras))
 
 
-def write_sample_dataset(root: Path, episodes: Iterable[SampleEpisode]) -> Path:
+def write_sample_dataset(root: Path, episodes: Iterable[WritableEpisode], *, robot_type: str = ROBOT_TYPE) -> Path:
     """Write episodes as a LeRobot v3.0 dataset at root plus root/ground_truth.jsonl; returns root.
 
     Episodes are written one at a time as `episodes` yields them (a generator's are released once
@@ -80,31 +107,25 @@ def write_sample_dataset(root: Path, episodes: Iterable[SampleEpisode]) -> Path:
     first, stream = first_and_all(episodes)
     if first is None:
         raise GroundTruthError(f"{root}: no episodes to write")
-    fps = first.trajectory.fps
+    fps = first.fps
     del first  # `stream` yields it again and then lets it go
     root.parent.mkdir(parents=True, exist_ok=True)
     truth_file = root.parent / f".{root.name}.{GROUND_TRUTH_FILE}.tmp-{uuid.uuid4().hex[:12]}"
 
     def new_episodes(lines: TextIO) -> Iterator[NewEpisode]:
         for i, episode in enumerate(stream):
-            if episode.trajectory.fps != fps:
+            if episode.fps != fps:
                 raise ValueError(
-                    f"{root}: episode {i}: field 'fps': {episode.trajectory.fps}, but episode 0 has {fps}; "
+                    f"{root}: episode {i}: field 'fps': {episode.fps}, but episode 0 has {fps}; "
                     "episodes must share one fps to be written together"
                 )
-            truth = GroundTruthEpisode(
-                episode_index=i, instruction=episode.instruction, segments=episode.trajectory.segments
-            )
+            truth = GroundTruthEpisode(episode_index=i, instruction=episode.instruction, segments=episode.segments)
             lines.write(truth.model_dump_json() + "\n")
-            yield NewEpisode(
-                task=episode.instruction,
-                frames=episode.frames,
-                arrays={"observation.state": episode.trajectory.state, "action": episode.trajectory.action},
-            )
+            yield NewEpisode(task=episode.instruction, frames=episode.frames, arrays=episode.arrays)
 
     try:
         with truth_file.open("w") as lines:
-            write_dataset(root, fps=fps, robot_type=ROBOT_TYPE, episodes=new_episodes(lines))
+            write_dataset(root, fps=fps, robot_type=robot_type, episodes=new_episodes(lines))
         os.replace(truth_file, root / GROUND_TRUTH_FILE)
     finally:
         truth_file.unlink(missing_ok=True)

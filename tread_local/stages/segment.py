@@ -9,10 +9,10 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from tread_local.backends.base import Answer, Message, Request
-from tread_local.config import ConfigError, RunConfig
+from tread_local.config import ConfigError, RefineSection, RunConfig
 from tread_local.episodes import Episode
 from tread_local.errors import MissingInput, first_problem
-from tread_local.kinematics import REFINE_RULE, candidates, refine_starts
+from tread_local.kinematics import REFINE_RULE, events, refine_starts, signals
 from tread_local.labels import EpisodeLabels, Segment
 from tread_local.prompts import load_prompt
 from tread_local.repair import (
@@ -79,6 +79,7 @@ class SegmentStage(StageRunner):
         "segment.min_segment_s",
         "refine.kinematic",
         "refine.window_s",
+        "refine.state",
         "retry.temperature",
     )
 
@@ -138,7 +139,7 @@ class SegmentStage(StageRunner):
         except RepairRejected as e:
             raise AnswerRejected(f"{episode.source}: episode {episode.index}: segments rejected: {e}") from None
         if self.ctx.config.refine.kinematic:
-            ranges, snapped = kinematic_refinement(ranges, episode, self.ctx.config.refine.window_s, shortest)
+            ranges, snapped = kinematic_refinement(ranges, episode, self.ctx.config.refine, shortest)
             repairs = repairs + snapped
         labels.answered_times = times
         labels.video = sample_indices(episode.length, episode.fps, self.ctx.card.video)[1]  # what `requests` showed
@@ -156,16 +157,17 @@ class SegmentStage(StageRunner):
 
 
 def kinematic_refinement(
-    ranges: list[FrameRange], episode: Episode, window_s: float, shortest: int
+    ranges: list[FrameRange], episode: Episode, refine: RefineSection, shortest: int
 ) -> tuple[list[FrameRange], list[Repair]]:
-    """refine.kinematic: the repaired ranges with their boundaries snapped to the episode's gripper
-    events / speed minima within window_s (tread_local/kinematics.py), each move a recorded repair."""
+    """refine.kinematic: the repaired ranges with their boundaries moved to the episode's gripper events
+    within refine.window_s (tread_local/kinematics/refine.py), each move a recorded repair."""
+    sig = signals(episode.arrays(), episode.fps, refine.state, f"{episode.source}: episode {episode.index}")
     starts, snaps = refine_starts(
         [r.start for r in ranges],
-        candidates(episode.arrays(), episode.fps, episode.length),
+        events(sig, episode.length),
         fps=episode.fps,
         length=episode.length,
-        window_s=window_s,
+        window_s=refine.window_s,
         min_frames=shortest,
     )
     ends = [*starts[1:], episode.length]
