@@ -91,7 +91,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=24, help="physics episodes")
     parser.add_argument("--procedural", type=int, default=40, help="procedural sample episodes (seed 123, 10 fps)")
     args = parser.parse_args()
-    console = Console()
+    console = Console(width=120)
     physics = [
         (ep.arrays, [(s.start_frame, s.end_frame) for s in ep.segments], ep.fps)
         for ep in simulate(split_specs(args.split, args.episodes), cameras=())

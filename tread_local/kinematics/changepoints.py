@@ -33,8 +33,9 @@ def _segment_costs(features: np.ndarray) -> np.ndarray:
     s2 = np.concatenate([[0.0], np.cumsum((features**2).sum(axis=1))])
     a, b = np.arange(t + 1)[:, None], np.arange(t + 1)[None, :]
     n = np.maximum(b - a, 1)
-    diff = s1[None, :, :] - s1[:, None, :]
-    cost = (s2[None, :] - s2[:, None]) - (diff**2).sum(axis=2) / n
+    norms = (s1**2).sum(axis=1)
+    between = norms[None, :] + norms[:, None] - 2 * (s1 @ s1.T)  # |s1[b] - s1[a]|^2, in (T+1)^2 memory
+    cost = (s2[None, :] - s2[:, None]) - between / n
     return np.where(b > a, np.maximum(cost, 0.0), np.inf)
 
 
