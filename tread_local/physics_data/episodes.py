@@ -95,7 +95,7 @@ def split_specs(split: str, episodes: int) -> list[tuple[str, int]]:
 def simulate(
     specs: Sequence[tuple[str, int]], *, cameras: Sequence[str] = tuple(CAMERAS), image_size: int = IMAGE_SIZE
 ) -> Iterator[PhysicsEpisode]:
-    """Episode i of `specs` (task, seed) simulated from the rng [seed, i] in the side venv's child process
+    """Episode i of `specs` (task, seed) simulated from the rng [seed, i, attempt] in the side venv's child process
     (MUJOCO_GL=egl unless set); yielded one at a time as read back. `cameras` are robosuite's names (CAMERAS);
     `cameras=()` renders nothing (arrays and ground truth only, several times faster). Deterministic per
     (task, seed, i)."""
@@ -117,9 +117,8 @@ def simulate(
                 }
             )
         )
-        env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "PYOPENGL_PLATFORM": "egl"}
-        if env["MUJOCO_GL"] != "egl":
-            env["PYOPENGL_PLATFORM"] = env["MUJOCO_GL"]
+        gl = os.environ.get("MUJOCO_GL", "egl")  # osmesa works too where Debian's libosmesa6 is installed
+        env = {**os.environ, "MUJOCO_GL": gl, "PYOPENGL_PLATFORM": gl}
         done = subprocess.run(
             [str(python), str(SIMULATE), str(request), tmp], env=env, capture_output=True, text=True, check=False
         )
