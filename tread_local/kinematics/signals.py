@@ -51,14 +51,9 @@ class Signals:
     """Per-frame signals of one episode (T frames); None where the arrays have no such signal."""
 
     fps: float
-    position: np.ndarray | None  # (T, 3) metres
-    velocity: np.ndarray | None  # (T, 3) metres/second
+    velocity: np.ndarray | None  # (T, 3) end-effector metres/second
     command: np.ndarray | None  # (T,) the gripper command's sign: +1 close, -1 open
     opening: np.ndarray | None  # (T,) the fingers' total opening (sum of |joint|), in the state's units
-
-    @property
-    def length(self) -> int:
-        return next((len(x) for x in (self.position, self.command) if x is not None), 0)
 
 
 def _columns(array: np.ndarray, cols: tuple[int, int], field: str, where: str) -> np.ndarray:
@@ -75,12 +70,12 @@ def signals(arrays: dict[str, np.ndarray], fps: float, layout: StateLayout, wher
     """The episode's signals by `layout`. An episode without `observation.state` (or `action`) has no position
     (or command) signal; one whose state or action is narrower than the layout names is an error."""
     state, action = arrays.get(STATE_KEY), arrays.get(ACTION_KEY)
-    position = velocity = command = opening = None
+    velocity = command = opening = None
     if state is not None and len(state):
         position = _columns(state, layout.position, STATE_KEY, where)
-        step = np.diff(position, axis=0, append=position[-1:]) if len(position) > 1 else np.zeros_like(position)
+        step = np.diff(position, axis=0, append=position[-1:])  # frame t's motion to t+1
         if len(step) > 1:
-            step[-1] = step[-2]
+            step[-1] = step[-2]  # the last frame repeats the one before
         velocity = step * fps
         if layout.gripper_state is not None:
             opening = np.abs(_columns(state, layout.gripper_state, STATE_KEY, where)).sum(axis=1)
@@ -93,7 +88,7 @@ def signals(arrays: dict[str, np.ndarray], fps: float, layout: StateLayout, wher
                 f"{col} (set refine.state for this robot)"
             )
         command = np.where(action[:, col] > 0, 1.0, -1.0)
-    return Signals(fps, position, velocity, command, opening)
+    return Signals(fps, velocity, command, opening)
 
 
 def gripper_changes(sig: Signals) -> list[int]:
