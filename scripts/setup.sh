@@ -62,7 +62,7 @@ esac
 PYTHON=${PYTHON:-python3.11}
 stamp="$VENV/.setup-$(cat requirements.txt requirements-nodeps.txt requirements-rlds.txt requirements-octo.txt requirements-physics.txt pyproject.toml scripts/setup.sh | sha256sum | cut -c1-16)"
 [ -f "$stamp" ] && exit 0
-[ -f "$VENV/.tread-kind" ] || need_space 9  # the venv comes to 7.4 GB, Debian's ffmpeg and chromium to about 0.6 GB
+[ -f "$VENV/.tread-kind" ] || need_space 11  # the venvs come to 8.7 GB, Debian's ffmpeg, chromium and EGL to about 0.6 GB
 
 # Debian's ffmpeg: torchcodec (the video backend of the real lerobot, used by the compatibility
 # tests) loads against it. Debian's chromium: tests/test_report.py opens `tread report`'s pages in it,
@@ -99,29 +99,22 @@ V21_READER="$VENV/lerobot-v21"
 [ -f "$V21_READER/lerobot-0.3.3.dist-info/METADATA" ] && [ -f "$V21_READER/datasets-3.6.0.dist-info/METADATA" ] ||
   pip install --no-deps --upgrade --target "$V21_READER" lerobot==0.3.3 datasets==3.6.0
 
-# Octo's TensorFlow 2.15 and tensorflow-datasets 4.9.2, in a venv of their own (octo's numpy and protobuf pins
-# clash with the main set), for tests/test_rlds_octo.py to read the RLDS export as Octo does (1.3 GB, ~1 min).
-OCTO_READER="$VENV/octo-tf215"
-octo_stamp="$OCTO_READER/.installed-$(sha256sum requirements-octo.txt | cut -c1-16)"
-if [ ! -f "$octo_stamp" ]; then
-  rm -rf "$OCTO_READER" && "$PYTHON" -m venv "$OCTO_READER"
-  "$OCTO_READER/bin/python" -m pip --disable-pip-version-check -q install -r requirements-octo.txt 2>&1 |
+side_venv() {  # DIR REQUIREMENTS CHECK: a venv of its own from an exact requirements file, rebuilt when that changes
+  local stamp="$1/.installed-$(sha256sum "$2" | cut -c1-16)"
+  [ -f "$stamp" ] && return 0
+  rm -rf "$1" && "$PYTHON" -m venv "$1"
+  "$1/bin/python" -m pip --disable-pip-version-check -q install -r "$2" 2>&1 |
     { grep -v "is ignored: it is neither a file nor a directory" || true; }
-  TF_CPP_MIN_LOG_LEVEL=2 "$OCTO_READER/bin/python" -c "import tensorflow, tensorflow_datasets"
-  touch "$octo_stamp"
-fi
-
-# robosuite 1.5.2 and MuJoCo 3.3.7 in a venv of their own (robosuite's numpy pin clashes with the main set), the
-# physics sample data's simulator (tread_local/physics_data; 1.3 GB, under a minute); checked by rendering a frame.
-PHYSICS_SIM="$VENV/robosuite"
-physics_stamp="$PHYSICS_SIM/.installed-$(sha256sum requirements-physics.txt | cut -c1-16)"
-if [ ! -f "$physics_stamp" ]; then
-  rm -rf "$PHYSICS_SIM" && "$PYTHON" -m venv "$PHYSICS_SIM"
-  "$PHYSICS_SIM/bin/python" -m pip --disable-pip-version-check -q install -r requirements-physics.txt 2>&1 |
-    { grep -v "is ignored: it is neither a file nor a directory" || true; }
-  MUJOCO_GL=egl PYOPENGL_PLATFORM=egl "$PHYSICS_SIM/bin/python" -c "import mujoco; m = mujoco.MjModel.from_xml_string('<mujoco/>'); mujoco.Renderer(m, 8, 8).render()"
-  touch "$physics_stamp"
-fi
+  TF_CPP_MIN_LOG_LEVEL=2 MUJOCO_GL=egl PYOPENGL_PLATFORM=egl "$1/bin/python" -c "$3"
+  touch "$stamp"
+}
+# Octo's TensorFlow 2.15 and tensorflow-datasets 4.9.2 (octo's numpy and protobuf pins clash with the main set), for
+# tests/test_rlds_octo.py to read the RLDS export as Octo does (1.3 GB, ~1 min).
+side_venv "$VENV/octo-tf215" requirements-octo.txt "import tensorflow, tensorflow_datasets"
+# robosuite 1.5.2 and MuJoCo 3.3.7 (robosuite's numpy pin clashes with the main set), the physics sample data's
+# simulator (tread_local/physics_data; 1.3 GB, under a minute); checked by rendering a frame through EGL.
+side_venv "$VENV/robosuite" requirements-physics.txt \
+  "import mujoco; m = mujoco.MjModel.from_xml_string('<mujoco/>'); mujoco.Renderer(m, 8, 8).render()"
 
 # PyPI's torchvision is a CUDA build whose C++ ops cannot load beside the CPU torch; this hook
 # registers their schemas before torchvision is first imported (see tread_local/_torchvision_fix.py).
