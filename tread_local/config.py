@@ -105,6 +105,20 @@ class SelectSection(_Section):
         return patterns
 
 
+class RldsSection(_Section):
+    """RLDS (TFDS builder folder) input: which step features the LeRobot v3.0 copy at `<output>/D` holds
+    (sources/rlds.py). Paths are "/"-separated inside a step, as Open X-Embodiment names them; the
+    language may also be an episode-level key, `episode_metadata/<name>`."""
+
+    split: str = "train"  # the TFDS split relabelled
+    # RGB image features; None: every uint8 3-channel Image under observation/ (features.json's order)
+    images: list[str] | None = None
+    language: str = "language_instruction"  # a step's (its first step's value is the episode's task)
+    state: str = "observation/state"
+    action: str = "action"
+    fps: int = Field(10, ge=1)  # RLDS stores no control rate (LIBERO's RLDS copy: 20, Bridge: 5)
+
+
 class ExportSection(_Section):
     video_mode: Literal["hardlink", "symlink", "copy"] = "hardlink"
 
@@ -130,7 +144,9 @@ class ExecutorSection(_Section):
 
 
 class RunConfig(_Section):
-    dataset: Path  # the source dataset: a LeRobot v3.0 folder, or LIBERO HDF5 file(s) (a file or a folder)
+    # the source dataset: a LeRobot v3.0 folder, LIBERO HDF5 file(s) (a file or a folder), or an RLDS
+    # (TFDS) builder folder (dataset_info.json, features.json, tfrecord shards)
+    dataset: Path
     output: Path | None = None  # default: "<dataset>.tread" beside the dataset
     camera: str | None = None  # video key shown to the VLM; default: the dataset's first camera
     episodes: list[int] | None = None  # episode indices to relabel; default: all
@@ -152,6 +168,7 @@ class RunConfig(_Section):
     refine: RefineSection = RefineSection()
     diversify: DiversifySection = DiversifySection()
     retry: RetrySection = RetrySection()
+    rlds: RldsSection = RldsSection()  # RLDS input only
     export: ExportSection = ExportSection()
     executor: ExecutorSection = ExecutorSection()
 

@@ -34,6 +34,7 @@ class Episode:
     cameras: tuple[str, ...]  # camera keys, e.g. ("observation.images.image", ...)
     read_frames: FrameReader = field(repr=False, compare=False)
     read_arrays: ArrayReader = field(repr=False, compare=False)
+    unreadable: str = ""  # why the source cannot give it (an RLDS copy's skipped episode): the first stage fails it
 
     @property
     def key(self) -> str:

@@ -13,7 +13,7 @@ from tread_local.eval.evaluate import evaluate
 from tread_local.eval.ground_truth import Truth, load_truth
 from tread_local.eval.paraphrase import Encoder, minilm_encoder
 from tread_local.labels import EpisodeLabels, LabelsError, read_labels
-from tread_local.sources import open_source
+from tread_local.sources import source_episodes
 
 EVAL_FILE = "eval.json"
 
@@ -35,7 +35,7 @@ def evaluate_run(cfg: RunConfig, truth: Truth | None, *, paraphrases: bool) -> E
     records = read_labels(labels_path)
     if not records:
         raise LabelsError(f"{labels_path}: no labels to evaluate")
-    episodes = {ep.index: ep for ep in open_source(cfg.dataset, cfg.camera)}
+    episodes = {ep.index: ep for ep in source_episodes(cfg)}
     if truth is not None:
         truth.check_against({i: ep.length for i, ep in episodes.items()}, cfg.dataset)
     for rec in records.values():

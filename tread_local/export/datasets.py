@@ -13,6 +13,7 @@ from tread_local.formats.lerobot_v3 import SubEpisode, write_subepisodes
 from tread_local.labels import EpisodeLabels, Segment
 from tread_local.sources import source_kind
 from tread_local.sources.libero_hdf5 import libero_files
+from tread_local.sources.rlds import ensure_rlds_copy
 
 # name -> which text of a segment becomes the sub-episode's task
 VARIANTS: dict[str, Callable[[Segment], str | None]] = {
@@ -99,12 +100,15 @@ def export_datasets(config: RunConfig, records: Iterable[EpisodeLabels], out: Pa
 def ensure_d(config: RunConfig, out: Path) -> Conversion | None:
     """D as a LeRobot v3.0 dataset at `out` where the source is not one (kept while complete and current): LIBERO
     HDF5 converted once (video encoded), LeRobot v2.1 / v2.0 as a v3.0 view linking its mp4 files
-    (export.lerobot_v2; converted where a camera is an image feature); None for a v3.0 source, which is D itself."""
+    (export.lerobot_v2; converted where a camera is an image feature), RLDS converted once in a TensorFlow child
+    process (sources.rlds; a run makes it before its first stage); None for a v3.0 source, which is D itself."""
     kind = source_kind(config.dataset)
     if kind == "libero_hdf5":
         return ensure_converted(config.dataset, out)
     if kind == "lerobot_v21":
         return ensure_v3_dataset(config.dataset, out, video_mode=config.export.video_mode)
+    if kind == "rlds":
+        return ensure_rlds_copy(config.dataset, out, config.rlds)
     return None
 
 

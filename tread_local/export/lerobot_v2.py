@@ -22,17 +22,13 @@ is unchanged.
 from __future__ import annotations
 
 import hashlib
-import json
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Literal
 
-from tread_local.atomic import write_atomic
 from tread_local.episodes import EpisodeError
 from tread_local.errors import DatasetError
-from tread_local.export.convert import SOURCE_MAP_PATH, Conversion, _check_output, _read_json
 from tread_local.formats.lerobot_v3 import (
-    INFO_PATH,
     EpisodeMeta,
     NewEpisode,
     SubEpisode,
@@ -40,6 +36,7 @@ from tread_local.formats.lerobot_v3 import (
     write_subepisodes,
 )
 from tread_local.formats.lerobot_v21 import LeRobotV21Dataset
+from tread_local.sources.copy import SOURCE_MAP_PATH, Conversion, check_output, reused_copy, write_record
 
 FORMAT = "lerobot_v21"
 VideoMode = Literal["hardlink", "symlink", "copy"]
@@ -53,18 +50,12 @@ def ensure_v3_dataset(source: str | Path, out: str | Path, *, video_mode: VideoM
     video = "encoded" if dataset.image_keys else "linked"
     options = {"video": video} | ({"video_mode": video_mode} if video == "linked" else {})
     files = _files_digest(dataset.root)
-    record, info = _read_json(out / SOURCE_MAP_PATH), _read_json(out / INFO_PATH)
-    if (
-        record.get("format") == FORMAT
-        and record.get("source") == str(dataset.root.resolve())
-        and record.get("options") == options
-        and record.get("files") == files
-        and info.get("total_episodes") == len(record.get("episodes", []))
-    ):
-        written = tuple(e["source_episode"] for e in record["episodes"])
-        skipped = tuple((e["source_episode"], e["error"]) for e in record.get("skipped", []))
-        return Conversion(out, written, skipped, int(info.get("total_frames", 0)), reused=True)
-    _check_output(dataset.root, out)
+    kept = reused_copy(
+        out, {"format": FORMAT, "source": str(dataset.root.resolve()), "options": options, "files": files}
+    )
+    if kept is not None:
+        return kept
+    check_output(dataset.root, out)
     (out / SOURCE_MAP_PATH).unlink(missing_ok=True)  # an old D stays marked unfinished until the new one is done
     if video == "linked":
         written, skipped = _write_linked(dataset, out, video_mode)
@@ -79,7 +70,7 @@ def ensure_v3_dataset(source: str | Path, out: str | Path, *, video_mode: VideoM
         "episodes": [{"source_episode": i} for i in written],
         "skipped": [{"source_episode": i, "error": why} for i, why in skipped],
     }
-    write_atomic(out / SOURCE_MAP_PATH, json.dumps(record, indent=2, ensure_ascii=False) + "\n")
+    write_record(out, record)
     frames = sum(dataset.episode(i).length for i in written)
     return Conversion(out, tuple(written), tuple(skipped), frames, reused=False)
 

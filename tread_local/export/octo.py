@@ -45,11 +45,9 @@ from tread_local.atomic import dump_json, staged_dir, write_atomic
 from tread_local.export.mix import MIXTURE_FILE, Mixture
 from tread_local.export.render import render
 from tread_local.export.rlds import (
-    LANGUAGE_GLOB,
     RldsError,
     RldsResult,
     build_rlds,
-    language_keys,
     prepare_rlds,
     split_validation,
 )
@@ -260,6 +258,7 @@ def write_octo_hook(
                 image_format=image_format,
                 only=only if k == "D" else None,
                 all_paraphrases=all_paraphrases,
+                origin=mixture.dataset("D").path,
             )
         except ValueError as e:  # RldsError, DatasetError, EpisodeError: already one line
             raise OctoHookError(str(e)) from None
@@ -270,7 +269,7 @@ def write_octo_hook(
                 f"{mixdir / MIXTURE_FILE}: field 'datasets[{k}].frames' = {entry.frames}, but {root} "
                 f"has {frames} frames in the episodes it mixes (rerun `tread mix` after `tread export`)"
             )
-        too_long += _too_long(counter, name, episodes, language_keys(len(episodes[0].instructions)))
+        too_long += _too_long(counter, name, episodes, jobs[k].spec["keys"])
 
     # Held out from the source episodes every dataset has, so each keeps a train and a val split.
     shared = set.intersection(*({e.source_episode for e in job.episodes} for job in jobs.values()))
@@ -290,9 +289,7 @@ def write_octo_hook(
     results = {k: replace(r, data_dir=target) for k, r in zip(jobs, built, strict=True)}
 
     weights = [mixture.weights[k] for k in mixture.domains]
-    kwargs_list = [
-        _dataset_kwargs(results[k], target, wrist=jobs[k].spec["wrist"] is not None) for k in mixture.domains
-    ]
+    kwargs_list = [_dataset_kwargs(results[k], target, jobs[k].octo_keys) for k in mixture.domains]
     config_file = mixdir / CONFIG_FILE
     write_atomic(config_file, config_source(mixdir, mixture, kwargs_list, weights, settings))
     report = OctoReport(
@@ -312,13 +309,11 @@ def write_octo_hook(
     return OctoHookResult(mixdir, config_file, report_file, report)
 
 
-def _dataset_kwargs(result: RldsResult, data_dir: Path, wrist: bool) -> dict[str, object]:
+def _dataset_kwargs(result: RldsResult, data_dir: Path, octo_keys: dict) -> dict[str, object]:
     return {
         "name": result.name,
         "data_dir": str(data_dir),
-        "image_obs_keys": {"primary": "image", "wrist": "wrist_image" if wrist else None},
-        "proprio_obs_key": "state",
-        "language_key": LANGUAGE_GLOB,
+        **octo_keys,
         "action_proprio_normalization_type": "normal",
     }
 

@@ -16,6 +16,13 @@ frames come from), ``start_frame``/``end_frame`` (the frame range in it, end exc
 (the episode's index in the exported LeRobot dataset). Key names follow openvla's LIBERO RLDS
 (``image``, ``wrist_image``, ``state``), so its Octo/openvla configs map onto them unchanged.
 
+RLDS input. When the run's D is the LeRobot copy of an RLDS source (``origin``, sources/rlds.py), the
+steps are the source's own instead, read from its shards (sources/rlds_tf.py, images left encoded): every
+step feature under its name, dtype and encoding (so images are the source's bytes), the source's
+``episode_metadata`` beside the four numbers above; only ``is_first`` / ``is_last`` (the segment's ends)
+and the language key (its name the source's, e.g. ``language_instruction``; the paraphrase keys follow
+it) differ. An Octo config written for the source then needs only the new dataset names.
+
 Paraphrases. By default D_H holds one instruction per segment, its chosen paraphrase: the paper's D_H
 (Algorithm 1 chooses one of G(o1, l) per sub-trajectory), and what the LeRobot and openpi routes train on.
 ``all_paraphrases`` writes every paraphrase instead, as extra keys Octo draws from per trajectory: a
@@ -46,24 +53,24 @@ leaves the target as it was.
 
 from __future__ import annotations
 
-import json
 import os
 import random
 import shutil
-import subprocess
 import sys
 import tempfile
 from collections.abc import Collection, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from tread_local.errors import TreadError
 from tread_local.formats.lerobot_v3 import LeRobotV3Dataset
 from tread_local.labels import EpisodeLabels
+from tread_local.sources.rlds import EPISODE_PREFIX, RldsPlan, rlds_origin
+from tread_local.tf_child import child_main, run_tf_child
 
 LANGUAGE_KEY = "language_instruction"
-UNSAMPLED_KEY = "language_instruction_zz_unsampled"  # sorts last among language_instruction*; see the module doc
-LANGUAGE_GLOB = "language_instruction*"
+UNSAMPLED_SUFFIX = "_zz_unsampled"  # sorts last among language_instruction*; see the module doc
+UNSAMPLED_KEY = LANGUAGE_KEY + UNSAMPLED_SUFFIX
 VERSION = "1.0.0"
 STATE_KEY = "observation.state"
 ACTION_KEY = "action"
@@ -105,10 +112,10 @@ class RldsResult:
         return {**asdict(self), "data_dir": str(self.data_dir), "builder_dir": str(self.builder_dir)}
 
 
-def language_keys(k: int) -> list[str]:
-    """Step keys for k instructions: language_instruction, _2 .. _k, and the unsampled copy when k > 1."""
-    keys = [LANGUAGE_KEY] + [f"{LANGUAGE_KEY}_{i}" for i in range(2, k + 1)]
-    return [*keys, UNSAMPLED_KEY] if k > 1 else keys
+def language_keys(k: int, base: str = LANGUAGE_KEY) -> list[str]:
+    """Step keys for k instructions: language_instruction (`base`), _2 .. _k, and the unsampled copy when k > 1."""
+    keys = [base] + [f"{base}_{i}" for i in range(2, k + 1)]
+    return [*keys, base + UNSAMPLED_SUFFIX] if k > 1 else keys
 
 
 def step_instructions(instructions: Sequence[str]) -> list[str]:
@@ -219,6 +226,7 @@ class RldsJob:
     name: str
     spec: dict = field(repr=False)  # what the child reads: root, cameras, keys, episodes
     episodes: tuple[RldsEpisode, ...] = field(repr=False)
+    octo_keys: dict = field(repr=False)  # Octo's image_obs_keys, proprio_obs_key and language_key for it
 
 
 def prepare_rlds(
@@ -233,8 +241,12 @@ def prepare_rlds(
     image_format: str = "png",
     only: Collection[int] | None = None,
     all_paraphrases: bool = False,
+    origin: Path | None = None,
 ) -> RldsJob:
-    """Check everything about one export that needs no TensorFlow; RldsError (one line) if anything is wrong."""
+    """Check everything about one export that needs no TensorFlow; RldsError (one line) if anything is wrong.
+
+    `origin`: the run's D; when it is the LeRobot copy of an RLDS source (sources/rlds.py), the export
+    holds the source's own steps under its own feature names (see the module doc)."""
     if not name.isidentifier() or name != name.lower():
         raise RldsError(f"RLDS name {name!r}: must be a lower-case identifier such as tread_d_h")
     if image_format not in IMAGE_FORMATS:
@@ -247,6 +259,22 @@ def prepare_rlds(
             raise RldsError(f"{dataset.root / 'meta/info.json'}: field 'features': no numeric feature {key!r}")
     primary, wrist = cameras(dataset, primary, wrist)
     episodes = plan_episodes(dataset, variant, records, labels_path, only, all_paraphrases)
+    source = rlds_origin(origin) if origin is not None else None
+    base = LANGUAGE_KEY if source is None else source.plan.language.rsplit("/", 1)[-1]
+    keys = language_keys(len(episodes[0].instructions), base)
+    octo = {
+        "image_obs_keys": {"primary": "image", "wrist": "wrist_image" if wrist else None},
+        "proprio_obs_key": "state",
+        "language_key": base + "*",
+    }
+    if source is not None:
+        if variant == "D":  # numbered as the source numbers them (D_A / D_H's are: labels.jsonl's)
+            episodes = [replace(e, source_episode=source.source_episodes[e.episode]) for e in episodes]
+        octo["image_obs_keys"] = {
+            role: None if key is None else source.plan.rlds_path(key).removeprefix("observation/")
+            for role, key in (("primary", primary), ("wrist", wrist))
+        }
+        octo["proprio_obs_key"] = source.plan.state.removeprefix("observation/")
     spec = {
         "root": str(dataset.root.absolute()),
         "name": name,
@@ -254,10 +282,11 @@ def prepare_rlds(
         "primary": primary,
         "wrist": wrist,
         "image_format": image_format,
-        "keys": language_keys(len(episodes[0].instructions)),
+        "keys": keys,
         "episodes": [asdict(e) for e in episodes],
+        "source": None if source is None else asdict(source.plan),
     }
-    return RldsJob(name, spec, tuple(episodes))
+    return RldsJob(name, spec, tuple(episodes), octo)
 
 
 def build_rlds(jobs: Sequence[RldsJob], data_dir: str | Path, val: Collection[int] = ()) -> list[RldsResult]:
@@ -278,7 +307,9 @@ def build_rlds(jobs: Sequence[RldsJob], data_dir: str | Path, val: Collection[in
     data_dir.mkdir(parents=True, exist_ok=True)
     results = []
     with tempfile.TemporaryDirectory(prefix=".rlds.tmp-", dir=data_dir) as stage:
-        reports = _run_child([{**j.spec, "data_dir": stage, "val": val} for j in jobs])
+        specs = [{**j.spec, "data_dir": stage, "val": val} for j in jobs]
+        what = f"RLDS export of {', '.join(j['root'] for j in specs)}"
+        reports = run_tf_child("tread_local.export.rlds", specs, RldsError, what)
         old = Path(tempfile.mkdtemp(prefix=".rlds.old-", dir=data_dir))
         try:
             for job in jobs:
@@ -322,37 +353,6 @@ def export_rlds(
     return build_rlds([prepare_rlds(dataset_root, name, variant, records, **options)], data_dir)[0]
 
 
-def _run_child(jobs: list[dict]) -> list[dict]:
-    env = {
-        **os.environ,
-        "TF_CPP_MIN_LOG_LEVEL": "2",
-        "CUDA_VISIBLE_DEVICES": os.environ.get("CUDA_VISIBLE_DEVICES", ""),
-    }
-    proc = subprocess.run(
-        [sys.executable, "-m", "tread_local.export.rlds"],
-        input=json.dumps(jobs),
-        capture_output=True,
-        text=True,
-        env=env,
-        check=False,
-    )
-    if proc.returncode != 0:
-        lines = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()]
-        mine = [ln[len("rlds-error: ") :] for ln in lines if ln.startswith("rlds-error: ")]
-        if mine:
-            raise RldsError(mine[-1])
-        if any("No module named 'tensorflow" in ln for ln in lines):
-            raise RldsError(
-                "the RLDS export needs TensorFlow and tensorflow-datasets: pip install -e '.[rlds]' "
-                "(scripts/setup.sh installs requirements-rlds.txt)"
-            )
-        raise RldsError(
-            f"RLDS export of {', '.join(j['root'] for j in jobs)} failed (exit {proc.returncode}): "
-            f"{lines[-1] if lines else 'no output'}"
-        )
-    return json.loads(proc.stdout.strip().splitlines()[-1])
-
-
 # --------------------------------------------------------------------------------------------
 # The child process: everything that imports TensorFlow
 # --------------------------------------------------------------------------------------------
@@ -365,38 +365,79 @@ def _build(job: dict) -> dict:
     import tensorflow_datasets as tfds
 
     t0 = time.monotonic()
-    dataset = LeRobotV3Dataset(job["root"])
     episodes = [RldsEpisode(**{**e, "instructions": tuple(e["instructions"])}) for e in job["episodes"]]
-    primary, wrist, keys, val = job["primary"], job["wrist"], job["keys"], set(job["val"])
+    keys, val = job["keys"], set(job["val"])
     f = tfds.features
-
-    def image(camera: str) -> object:
-        h, w, c = _hwc(dataset, camera)
-        return f.Image(shape=(h, w, c), dtype=np.uint8, encoding_format=job["image_format"])
-
-    obs = {"image": image(primary), "state": f.Tensor(shape=_shape(dataset, STATE_KEY), dtype=np.float32)}
-    if wrist:
-        obs["wrist_image"] = image(wrist)
-    step = {
-        "observation": f.FeaturesDict(obs),
-        "action": f.Tensor(shape=_shape(dataset, ACTION_KEY), dtype=np.float32),
-        **{key: f.Text() for key in keys},
-        "is_first": f.Scalar(dtype=np.bool_),
-        "is_last": f.Scalar(dtype=np.bool_),
-        "is_terminal": f.Scalar(dtype=np.bool_),
-        "reward": f.Scalar(dtype=np.float32),
-        "discount": f.Scalar(dtype=np.float32),
-    }
-    meta = {k: f.Scalar(dtype=np.int64) for k in ("episode", "source_episode", "start_frame", "end_frame")}
-    features = f.FeaturesDict({"steps": f.Dataset(step), "episode_metadata": f.FeaturesDict(meta)})
+    layout = (_SourceSteps if job["source"] else _CopySteps)(job, tfds)
+    meta = {**layout.metadata, **{k: f.Scalar(dtype=np.int64) for k in TREAD_METADATA}}
+    features = f.FeaturesDict({"steps": f.Dataset(layout.step), "episode_metadata": f.FeaturesDict(meta)})
     counted = {"train": 0, "val": 0}
 
     def examples(split: str, chosen: Sequence[RldsEpisode]):
+        for e, (steps, metadata) in zip(chosen, layout.episodes(chosen), strict=True):
+            counted[split] += len(steps)
+            numbers = (e.episode, e.source_episode, e.start_frame, e.end_frame)
+            yield (
+                f"{e.episode:07d}",
+                {"steps": steps, "episode_metadata": {**metadata, **dict(zip(TREAD_METADATA, numbers, strict=True))}},
+            )
+
+    tfds.dataset_builders.store_as_tfds_dataset(
+        name=job["name"],
+        version=VERSION,
+        features=features,
+        split_datasets={
+            "train": examples("train", [e for e in episodes if e.source_episode not in val]),
+            **({"val": examples("val", [e for e in episodes if e.source_episode in val])} if val else {}),
+        },
+        data_dir=job["data_dir"],
+        disable_shuffling=True,
+        description=f"tread-local RLDS export of {job['variant']} ({job['root']}); language keys {', '.join(keys)}",
+    )
+    return {"steps": counted["train"], "val_steps": counted["val"], "seconds": round(time.monotonic() - t0, 3)}
+
+
+TREAD_METADATA = ("episode", "source_episode", "start_frame", "end_frame")
+
+
+class _CopySteps:
+    """Steps made from the LeRobot dataset: its frames encoded as PNG / JPEG, the keys of the module doc."""
+
+    def __init__(self, job: dict, tfds) -> None:
+        import numpy as np
+
+        self.job, self.dataset = job, LeRobotV3Dataset(job["root"])
+        f, dataset, primary, wrist = tfds.features, self.dataset, job["primary"], job["wrist"]
+
+        def image(camera: str) -> object:
+            h, w, c = _hwc(dataset, camera)
+            return f.Image(shape=(h, w, c), dtype=np.uint8, encoding_format=job["image_format"])
+
+        obs = {"image": image(primary), "state": f.Tensor(shape=_shape(dataset, STATE_KEY), dtype=np.float32)}
+        if wrist:
+            obs["wrist_image"] = image(wrist)
+        self.step = {
+            "observation": f.FeaturesDict(obs),
+            "action": f.Tensor(shape=_shape(dataset, ACTION_KEY), dtype=np.float32),
+            **{key: f.Text() for key in job["keys"]},
+            "is_first": f.Scalar(dtype=np.bool_),
+            "is_last": f.Scalar(dtype=np.bool_),
+            "is_terminal": f.Scalar(dtype=np.bool_),
+            "reward": f.Scalar(dtype=np.float32),
+            "discount": f.Scalar(dtype=np.float32),
+        }
+        self.metadata: dict = {}
+
+    def episodes(self, chosen: Sequence[RldsEpisode]):
+        import numpy as np
+
+        dataset, primary, wrist, keys = self.dataset, self.job["primary"], self.job["wrist"], self.job["keys"]
         for e in chosen:
             ep = dataset.episode(e.episode)
             arrays = dataset.read_arrays(e.episode)
             n = ep.length
-            frames = {cam: _encoded(dataset, e.episode, cam, n, job["image_format"]) for cam in (primary, wrist) if cam}
+            fmt = self.job["image_format"]
+            frames = {cam: _encoded(dataset, e.episode, cam, n, fmt) for cam in (primary, wrist) if cam}
             texts = step_instructions(e.instructions)
             steps = []
             for t in range(n):
@@ -416,33 +457,86 @@ def _build(job: dict) -> dict:
                         "discount": 1.0,
                     }
                 )
-            counted[split] += n
-            yield (
-                f"{e.episode:07d}",
-                {
-                    "steps": steps,
-                    "episode_metadata": {
-                        "episode": e.episode,
-                        "source_episode": e.source_episode,
-                        "start_frame": e.start_frame,
-                        "end_frame": e.end_frame,
-                    },
-                },
-            )
+            yield steps, {}
 
-    tfds.dataset_builders.store_as_tfds_dataset(
-        name=job["name"],
-        version=VERSION,
-        features=features,
-        split_datasets={
-            "train": examples("train", [e for e in episodes if e.source_episode not in val]),
-            **({"val": examples("val", [e for e in episodes if e.source_episode in val])} if val else {}),
-        },
-        data_dir=job["data_dir"],
-        disable_shuffling=True,
-        description=f"tread-local RLDS export of {job['variant']} ({job['root']}); language keys {', '.join(keys)}",
-    )
-    return {"steps": counted["train"], "val_steps": counted["val"], "seconds": round(time.monotonic() - t0, 3)}
+
+class _SourceSteps:
+    """Steps copied from the RLDS source of D (sources/rlds_tf.py reads them, images left encoded): every
+    feature as the source holds it, but is_first / is_last at the segment's ends and the language key
+    (and its paraphrase keys) holding the episode's instructions."""
+
+    def __init__(self, job: dict, tfds) -> None:
+        self.job, self.plan = job, RldsPlan(**job["source"])
+        f, language = tfds.features, self.plan.language
+        features = tfds.builder_from_directory(self.plan.root).info.features
+        meta = features["episode_metadata"] if "episode_metadata" in features else f.FeaturesDict({})
+        meta = f.FeaturesDict({k: v for k, v in meta.items() if k not in TREAD_METADATA})
+        self.episode_level = language.startswith(EPISODE_PREFIX)
+        self.path = language.removeprefix(EPISODE_PREFIX).split("/")
+        if self.episode_level:
+            meta = _with_text_keys(meta, self.path, job["keys"], f)
+        self.step = (
+            features["steps"].feature
+            if self.episode_level
+            else _with_text_keys(features["steps"].feature, self.path, job["keys"], f)
+        )
+        self.metadata = dict(meta.items())
+
+    def episodes(self, chosen: Sequence[RldsEpisode]):
+        from tread_local.sources.rlds_tf import read_episodes
+
+        reader = read_episodes(self.plan, {e.source_episode for e in chosen})
+        source = None
+        for e in chosen:
+            while source is None or source.index != e.source_episode:
+                source = next(reader, None)
+                if source is None:
+                    raise RldsError(f"{self.plan.root}: episode {e.source_episode}: not in split {self.plan.split!r}")
+            if source.steps is None:
+                raise RldsError(source.error)
+            if e.end_frame > source.length:
+                raise RldsError(
+                    f"{source.file}: episode {source.index}: field 'steps': {source.length} steps, but frames "
+                    f"{e.start_frame}..{e.end_frame} are exported; is the copy stale? run `tread export`"
+                )
+            texts = dict(zip(self.job["keys"], step_instructions(e.instructions), strict=True))
+            steps = []
+            for t in range(e.start_frame, e.end_frame):
+                step = _at(source.steps, t)
+                if not self.episode_level:
+                    _put_texts(step, self.path, texts)
+                if "is_first" in step:
+                    step["is_first"] = t == e.start_frame
+                if "is_last" in step:
+                    step["is_last"] = t == e.end_frame - 1
+                steps.append(step)
+            metadata = {k: v for k, v in source.metadata.items() if k in self.metadata}
+            if self.episode_level:
+                _put_texts(metadata, self.path, texts)
+            yield steps, metadata
+
+
+def _with_text_keys(features, path: Sequence[str], keys: Sequence[str], f):
+    """A FeaturesDict like `features` with the text feature at `path` replaced by one per key in `keys`."""
+    items = dict(features.items())
+    if len(path) == 1:
+        del items[path[0]]
+        items |= {key: f.Text() for key in keys}
+    else:
+        items[path[0]] = _with_text_keys(items[path[0]], path[1:], keys, f)
+    return f.FeaturesDict(items)
+
+
+def _put_texts(tree: dict, path: Sequence[str], texts: dict[str, str]) -> None:
+    for part in path[:-1]:
+        tree = tree[part]
+    del tree[path[-1]]
+    tree.update(texts)
+
+
+def _at(tree, t: int):
+    """Step t of batched steps (nested dicts of arrays), as nested dicts of values."""
+    return {k: _at(v, t) if isinstance(v, dict) else v[t] for k, v in tree.items()}
 
 
 def _encoded(dataset: LeRobotV3Dataset, episode: int, camera: str, n: int, fmt: str) -> list[bytes]:
@@ -480,19 +574,5 @@ def _hwc(dataset: LeRobotV3Dataset, camera: str) -> tuple[int, int, int]:
     return shape[0], shape[1], shape[2]
 
 
-def _child_main() -> int:
-    import logging
-
-    logging.getLogger("absl").setLevel(logging.ERROR)
-    jobs = json.loads(sys.stdin.read())
-    try:
-        report = [_build(job) for job in jobs]
-    except ValueError as e:  # DatasetError / EpisodeError / RldsError: one line naming the file and episode
-        print(f"rlds-error: {' '.join(str(e).split())}", file=sys.stderr)
-        return 2
-    print(json.dumps(report))
-    return 0
-
-
 if __name__ == "__main__":
-    sys.exit(_child_main())
+    sys.exit(child_main(lambda jobs: [_build(job) for job in jobs]))

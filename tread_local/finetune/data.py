@@ -60,7 +60,7 @@ from tread_local.schemas import (
     segmentation_json,
     time_grid,
 )
-from tread_local.sources import open_source, run_camera
+from tread_local.sources import run_camera, source_episodes
 from tread_local.stages import make_stages
 from tread_local.stages.base import StageContext, StageError, validate
 from tread_local.stages.decompose import DecomposeStage
@@ -112,7 +112,7 @@ def labels_examples(labels_path: Path, run: RunConfig, card: ModelCard, stages: 
             f"{counts['failed']} failed); finish a relabel run (tread relabel) first"
         )
     try:
-        by_index = {ep.index: ep for ep in open_source(run.dataset, run.camera)}
+        by_index = {ep.index: ep for ep in source_episodes(run)}
     except (DatasetError, EpisodeError, OSError) as e:
         raise FinetuneDataError(f"source dataset of {labels_path}: {e}") from None
     if not by_index:

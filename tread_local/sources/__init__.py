@@ -16,19 +16,25 @@ from tread_local.formats.lerobot_v3.reader import read_json_object
 from tread_local.formats.lerobot_v21 import READ_VERSIONS
 from tread_local.lock import output_lock
 
-SourceKind = Literal["lerobot_v3", "lerobot_v21", "libero_hdf5"]
+SourceKind = Literal["lerobot_v3", "lerobot_v21", "libero_hdf5", "rlds"]
 V1_INFO_PATH = "meta_data/info.json"  # LeRobot v1.x's
 
 
 def source_kind(path: str | Path) -> SourceKind:
     """Which reader a dataset path needs: a folder with meta/info.json is LeRobot v3.0 or v2.1 / v2.0 (its
-    codebase_version says which); a .hdf5/.h5 file, or a folder of them, is LIBERO HDF5. Anything else
-    raises DatasetError."""
+    codebase_version says which); one with dataset_info.json and features.json an RLDS (TFDS) builder
+    folder; a .hdf5/.h5 file, or a folder of them, is LIBERO HDF5. Anything else raises DatasetError."""
+    from tread_local.sources.rlds import FEATURES_FILE as RLDS_FEATURES
+    from tread_local.sources.rlds import INFO_FILE as RLDS_INFO
+    from tread_local.sources.rlds import is_rlds_dir
+
     path = Path(path)
     if path.is_dir() and (path / INFO_PATH).is_file():
         return _lerobot_kind(path / INFO_PATH)
     if path.is_dir() and (path / V1_INFO_PATH).is_file():
         _lerobot_kind(path / V1_INFO_PATH)  # raises: no version before v2.0 is read
+    if is_rlds_dir(path):
+        return "rlds"
     from tread_local.sources.libero_hdf5 import (  # h5py only where it is needed
         SUFFIXES,
         is_hdf5_path,
@@ -39,7 +45,7 @@ def source_kind(path: str | Path) -> SourceKind:
     if path.is_dir():
         raise DatasetError(
             f"{path}: not a LeRobot v3.0 dataset (no {INFO_PATH}) nor a folder of LIBERO HDF5 files "
-            f"({', '.join('*' + s for s in SUFFIXES)})"
+            f"({', '.join('*' + s for s in SUFFIXES)}) nor an RLDS builder folder (no {RLDS_INFO} and {RLDS_FEATURES})"
         )
     if path.exists():
         raise DatasetError(
@@ -65,7 +71,8 @@ def _lerobot_kind(info_path: Path) -> SourceKind:
 
 def open_source(path: str | Path, camera: str | None = None) -> list[Episode]:
     """The episodes of a LeRobot v3.0, v2.1 or v2.0 dataset or of LIBERO HDF5 demos (LIBERO's defaults: its
-    control rate, images rotated upright), in index order; `camera` first in Episode.cameras."""
+    control rate, images rotated upright), in index order; `camera` first in Episode.cameras. RLDS input
+    is read through its copy in a run's output folder: `source_episodes`."""
     kind = source_kind(path)
     if kind == "lerobot_v3":
         from tread_local.sources.lerobot_v3 import open_lerobot_v3
@@ -75,15 +82,27 @@ def open_source(path: str | Path, camera: str | None = None) -> list[Episode]:
         from tread_local.sources.lerobot_v21 import open_lerobot_v21
 
         return open_lerobot_v21(path, camera)
+    if kind == "rlds":
+        raise DatasetError(f"{path}: an RLDS dataset is read through a run config (its rlds section and output)")
     from tread_local.sources.libero_hdf5 import open_libero_hdf5
 
     return open_libero_hdf5(path, camera)
 
 
+def source_episodes(config: RunConfig) -> list[Episode]:
+    """Every episode of the config's dataset: open_source's, or for RLDS input those of its LeRobot
+    copy at `<output>/D` (converted first when missing or stale: sources/rlds.py)."""
+    if source_kind(config.dataset) == "rlds":
+        from tread_local.sources.rlds import open_rlds
+
+        return open_rlds(config)
+    return open_source(config.dataset, config.camera)
+
+
 def config_episodes(config: RunConfig) -> list[Episode]:
     """The episodes a run config names (`episodes`, in its order; default: all), then those its
     `select` section keeps, metadata only."""
-    episodes = open_source(config.dataset, config.camera)
+    episodes = source_episodes(config)
     if config.episodes is not None:
         by_index = {ep.index: ep for ep in episodes}
         missing = [i for i in config.episodes if i not in by_index]

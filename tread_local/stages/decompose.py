@@ -23,6 +23,8 @@ class DecomposeStage(StageRunner):
         self.prefix = (Message("system", (self.prompt.render_system(),)),)
 
     def requests(self, episode: Episode, labels: EpisodeLabels) -> list[Request]:
+        if episode.unreadable:
+            raise EpisodeError(episode.unreadable)
         if not episode.instruction.strip():
             raise EpisodeError(f"{episode.source}: episode {episode.index}: field 'task': no instruction to decompose")
         firsts = episode.check(min_frames(self.ctx.config.segment.min_segment_s, episode.fps))

@@ -1,0 +1,369 @@
+"""RLDS (TFDS builder folder) input: a dataset written by tensorflow-datasets' own writer, OXE-style (two
+jpeg cameras, state, joint_state, action, language per step, episode_metadata), relabelled end to end; the
+LeRobot copy at <output>/D and when it is kept; `tread hooks octo` writing D / D_A / D_H back with the
+source's feature names and steps; bad input failing alone.
+
+Frames show a 16-bit code as 4 x 4 black/white blocks (test_lerobot_v3's coded frames), which survive
+jpeg and the copy's lossy video. TensorFlow is only ever imported in child processes, as tread_local does.
+"""
+
+from __future__ import annotations
+
+import ast
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import SchemaAnswers
+from test_bad_input import one_line_error
+from test_lerobot_v3 import coded_frames, frame_code, read_codes
+from typer.testing import CliRunner
+
+from tread_local.cli import app
+from tread_local.config import RldsSection, load_config
+from tread_local.executors import local
+from tread_local.export.mix import build_mixture
+from tread_local.export.octo import REPORT_FILE
+from tread_local.formats.lerobot_v3 import LeRobotV3Dataset
+from tread_local.labels import read_labels
+from tread_local.sources import source_kind
+from tread_local.sources.copy import SOURCE_MAP_PATH
+from tread_local.sources.rlds import ensure_rlds_copy
+
+pytestmark = pytest.mark.skipif(
+    importlib.util.find_spec("tensorflow_datasets") is None,
+    reason="the rlds extra (requirements-rlds.txt) is not installed",
+)
+
+cli = CliRunner()
+OCTO_PYTHON = Path(__file__).resolve().parents[1] / ".venv" / "octo-tf215" / "bin" / "python"  # scripts/setup.sh
+TASKS = ("put the bowl on the plate", "open the top drawer")
+LENGTHS = (30, 24, 27, 26)
+CAMERAS = ("image", "wrist_image")
+
+# Writes an OXE-style RLDS dataset with tensorflow-datasets' adhoc builder (the arrays come from an npz), then
+# damages it as asked: one record rewritten without a feature, the last shard cut short.
+WRITER = textwrap.dedent(
+    """
+    import json, sys
+    import numpy as np
+    import tensorflow as tf
+    import tensorflow_datasets as tfds
+
+    job = json.loads(sys.argv[1])
+    z = np.load(job["arrays"])
+    f = tfds.features
+    img = lambda: f.Image(shape=(64, 64, 3), dtype=np.uint8, encoding_format="jpeg")
+    step = {
+        "observation": f.FeaturesDict({"image": img(), "wrist_image": img(),
+                                       "state": f.Tensor(shape=(8,), dtype=np.float32),
+                                       "joint_state": f.Tensor(shape=(7,), dtype=np.float32)}),
+        "action": f.Tensor(shape=(7,), dtype=np.float32),
+        "language_instruction": f.Text(),
+        "reward": f.Scalar(dtype=np.float32), "discount": f.Scalar(dtype=np.float32),
+        "is_first": f.Scalar(dtype=np.bool_), "is_last": f.Scalar(dtype=np.bool_),
+        "is_terminal": f.Scalar(dtype=np.bool_),
+    }
+    features = f.FeaturesDict({"steps": f.Dataset(step), "episode_metadata": f.FeaturesDict({"file_path": f.Text()})})
+
+    def episodes():
+        for e, (task, n) in enumerate(zip(job["tasks"], job["lengths"])):
+            steps = [{
+                "observation": {k: z[f"{e}/{k}"][t] for k in ("image", "wrist_image", "state", "joint_state")},
+                "action": z[f"{e}/action"][t], "language_instruction": task,
+                "reward": float(t == n - 1), "discount": 1.0,
+                "is_first": t == 0, "is_last": t == n - 1, "is_terminal": t == n - 1,
+            } for t in range(n)]
+            yield f"{e:04d}", {"steps": steps, "episode_metadata": {"file_path": f"demo_{e}.hdf5"}}
+
+    b = tfds.dataset_builders.store_as_tfds_dataset(
+        name=job["name"], version="1.0.0", features=features, split_datasets={"train": episodes()},
+        data_dir=job["data_dir"], disable_shuffling=True,
+        download_config=tfds.download.DownloadConfig(num_shards=job["shards"]))
+    split = b.info.splits["train"]
+    files, lengths = [str(p) for p in split.filepaths], split.shard_lengths
+    if job.get("drop"):
+        episode, key = job["drop"]
+        shard = next(i for i in range(len(lengths)) if episode < sum(lengths[: i + 1]))
+        records = [r.numpy() for r in tf.data.TFRecordDataset(files[shard])]
+        k = episode - sum(lengths[:shard])
+        example = tf.train.Example.FromString(records[k])
+        del example.features.feature[key]
+        records[k] = example.SerializeToString()
+        with tf.io.TFRecordWriter(files[shard]) as w:
+            for r in records:
+                w.write(r)
+    if job.get("truncate"):
+        with open(files[-1], "r+b") as fh:
+            fh.truncate(fh.seek(0, 2) - job["truncate"])
+    print(json.dumps({"builder": str(b.data_dir), "files": files, "lengths": lengths}))
+    """
+)
+
+# Reads builder folders with tfds.builder_from_directory: every step field of every episode of every split.
+READER = textwrap.dedent(
+    """
+    import json, sys
+    import numpy as np
+    import tensorflow_datasets as tfds
+
+    job = json.loads(sys.argv[1])
+    out, arrays = {}, {}
+    def flat(d, prefix=""):
+        for k, v in d.items():
+            if isinstance(v, dict):
+                yield from flat(v, prefix + k + "/")
+            else:
+                yield prefix + k, v
+    for tag, path in job["builders"].items():
+        b = tfds.builder_from_directory(path)
+        eps = []
+        read = [(split, ep) for split in sorted(b.info.splits) for ep in tfds.as_numpy(b.as_dataset(split=split))]
+        for e, (split, ep) in enumerate(read):
+            steps = [dict(flat(s)) for s in ep["steps"]]
+            for key in steps[0]:
+                if not isinstance(steps[0][key], bytes):
+                    arrays[f"{tag}/{e}/{key}"] = np.stack([s[key] for s in steps])
+            eps.append({
+                "split": split,
+                "meta": {k: (v.decode() if isinstance(v, bytes) else int(v)) for k, v in flat(ep["episode_metadata"])},
+                "text": {k: sorted({s[k].decode() for s in steps}) for k in steps[0] if isinstance(steps[0][k], bytes)},
+                "keys": sorted(steps[0]),
+            })
+        serialized = b.info.features["steps"].feature.get_serialized_info()
+        out[tag] = {"episodes": eps, "features": sorted(dict(flat(serialized)))}
+    np.savez(job["arrays"], **arrays)
+    print(json.dumps(out))
+    """
+)
+
+
+def _child(script: str, job: dict, tmp: Path, python: str = sys.executable) -> dict:
+    path = tmp / f"script_{abs(hash(script)) % 10**8}.py"
+    path.write_text(script)
+    env = {"TF_CPP_MIN_LOG_LEVEL": "2", "PATH": "/usr/bin:/bin", "HOME": str(tmp), "PYTHONPATH": ""}
+    proc = subprocess.run([python, str(path), json.dumps(job)], capture_output=True, text=True, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def source_arrays(e: int, n: int) -> dict[str, np.ndarray]:
+    t = np.arange(n, dtype=np.float64)
+    numbers = {
+        "state": np.stack([np.full(n, e), t, t / 3, np.sin(t), np.cos(t), t / 10, t / 100, -t / 100], 1),
+        "joint_state": np.stack([t * k / 9 + e for k in range(7)], 1),
+        "action": np.stack([t * k / 7 - e for k in range(7)], 1),
+    }
+    images = {key: coded_frames(frame_code(c, e, np.arange(n))) for c, key in enumerate(CAMERAS)}
+    return images | {k: v.astype(np.float32) for k, v in numbers.items()}
+
+
+def write_rlds(tmp: Path, name: str, lengths=LENGTHS, tasks=None, shards: int = 2, **damage) -> dict:
+    tasks = tasks or [TASKS[e % 2] for e in range(len(lengths))]
+    arrays = {f"{e}/{k}": v for e, n in enumerate(lengths) for k, v in source_arrays(e, n).items()}
+    np.savez(tmp / f"{name}.npz", **arrays)
+    job = {
+        "name": name,
+        "data_dir": str(tmp / "rlds"),
+        "arrays": str(tmp / f"{name}.npz"),
+        "tasks": list(tasks),
+        "lengths": list(lengths),
+        "shards": shards,
+        **damage,
+    }
+    return _child(WRITER, job, tmp)
+
+
+def read_rlds(builders: dict[str, Path], tmp: Path, python: str = sys.executable) -> tuple[dict, dict]:
+    job = {"builders": {k: str(v) for k, v in builders.items()}, "arrays": str(tmp / "read.npz")}
+    out = _child(READER, job, tmp, python)
+    with np.load(job["arrays"]) as z:
+        return out, {k: z[k] for k in z.files}
+
+
+@pytest.fixture(scope="module")
+def source(tmp_path_factory) -> dict:
+    tmp = tmp_path_factory.mktemp("rlds_source")
+    return write_rlds(tmp, "oxe_toy")
+
+
+@pytest.fixture(scope="module")
+def relabelled(source, tmp_path_factory):
+    """The source relabelled (the schema's answers), then a D_A 1:1 mixture and `tread hooks octo` on it."""
+    out = tmp_path_factory.mktemp("rlds_run") / "out"
+    cfg = load_config(None, {"dataset": source["builder"], "output": str(out), "rlds": {"fps": 10}})
+    summary = local.run(cfg, backend=SchemaAnswers())
+    assert summary.failed == 0
+    mix = build_mixture(cfg, list(read_labels(out / "labels.jsonl").values()), "D_A", "1:1", materialise=False)
+    result = cli.invoke(app, ["hooks", "octo", "--mixture", str(mix.path)])
+    assert result.exit_code == 0, result.output
+    report = json.loads((mix.path / REPORT_FILE).read_text())
+    return cfg, mix, report
+
+
+def test_the_builder_folder_is_rlds_input(source) -> None:
+    assert source_kind(source["builder"]) == "rlds"
+    assert sum(source["lengths"]) == len(LENGTHS) and len(source["files"]) == 2
+
+
+def test_the_copy_holds_the_chosen_features(source, tmp_path) -> None:
+    copy = ensure_rlds_copy(source["builder"], tmp_path / "D", RldsSection(fps=20))
+    assert not copy.reused and copy.source_episodes == (0, 1, 2, 3) and copy.frames == sum(LENGTHS)
+    dataset = LeRobotV3Dataset(copy.root)
+    assert dataset.fps == 20
+    assert dataset.video_keys == ("observation.images.image", "observation.images.wrist_image")
+    for e, n in enumerate(LENGTHS):
+        meta, arrays, want = dataset.episode(e), dataset.read_arrays(e), source_arrays(e, n)
+        assert meta.length == n and meta.tasks == (TASKS[e % 2],)
+        np.testing.assert_array_equal(arrays["observation.state"], want["state"])
+        np.testing.assert_array_equal(arrays["action"], want["action"])
+        assert arrays["action"].dtype == np.float32
+        for c, key in enumerate(dataset.video_keys):
+            assert read_codes(dataset.decode_frames(e, key, range(n))) == [frame_code(c, e, t) for t in range(n)]
+
+
+def test_the_copy_is_kept_while_the_source_and_settings_are_unchanged(source, tmp_path) -> None:
+    first = ensure_rlds_copy(source["builder"], tmp_path / "D", RldsSection())
+    assert not first.reused
+    assert ensure_rlds_copy(source["builder"], tmp_path / "D", RldsSection()).reused
+    assert not ensure_rlds_copy(source["builder"], tmp_path / "D", RldsSection(images=["observation/image"])).reused
+    assert LeRobotV3Dataset(tmp_path / "D").video_keys == ("observation.images.image",)
+    os.utime(source["files"][0])  # touched: a changed source
+    assert not ensure_rlds_copy(source["builder"], tmp_path / "D", RldsSection()).reused
+    (tmp_path / "D" / SOURCE_MAP_PATH).unlink()  # as a conversion killed before its end leaves it
+    assert not ensure_rlds_copy(source["builder"], tmp_path / "D", RldsSection()).reused
+
+
+def test_rlds_input_is_relabelled_with_the_source_numbering(relabelled) -> None:
+    cfg, _, _ = relabelled
+    records = read_labels(cfg.output_dir / "labels.jsonl")
+    assert sorted(records) == [0, 1, 2, 3] and all(r.status == "done" for r in records.values())
+    assert [records[e].length for e in range(4)] == list(LENGTHS)
+    assert (cfg.output_dir / "D" / "meta" / "info.json").is_file()
+    d_a = LeRobotV3Dataset(cfg.output_dir / "D_A")
+    assert len(d_a.episodes) == sum(len(r.segments) for r in records.values())
+
+
+def test_the_rlds_written_back_keeps_the_source_names_and_steps(relabelled, source, tmp_path) -> None:
+    """D and D_A as RLDS: the source's features (names, jpeg images, joint_state, episode_metadata), and
+    each episode's steps equal the source's over its segment, but is_first / is_last (the segment's ends)
+    and language_instruction (D_A: the sub-task label); the held-out source episodes in val in both."""
+    cfg, mix, report = relabelled
+    builders = {d["domain"]: Path(d["builder_dir"]) for d in report["datasets"]} | {"src": Path(source["builder"])}
+    back, arrays = read_rlds(builders, tmp_path)
+    assert back["D"]["features"] == back["D_A"]["features"] == back["src"]["features"]
+    records = read_labels(cfg.output_dir / "labels.jsonl")
+    segments = {(e, seg.start_frame): seg for e in sorted(records) for seg in records[e].segments}
+    whole = {(e, 0): None for e in range(len(LENGTHS))}
+    val = set(report["val_source_episodes"])
+    assert len(val) == 1
+    fields = [k for k in back["src"]["episodes"][0]["keys"] if k != "language_instruction"]
+    for tag, items in (("D", whole), ("D_A", segments)):
+        found = {
+            (ep["meta"]["source_episode"], ep["meta"]["start_frame"]): i for i, ep in enumerate(back[tag]["episodes"])
+        }
+        assert sorted(found) == sorted(items)
+        for (e, start), seg in items.items():
+            i = found[e, start]
+            ep = back[tag]["episodes"][i]
+            end = LENGTHS[e] if seg is None else seg.end_frame
+            assert ep["meta"]["end_frame"] == end and ep["split"] == ("val" if e in val else "train")
+            assert ep["meta"]["file_path"] == f"demo_{e}.hdf5"  # the source's own episode_metadata
+            assert ep["text"]["language_instruction"] == [TASKS[e % 2] if seg is None else seg.label]
+            for key in fields:
+                got, want = arrays[f"{tag}/{i}/{key}"], arrays[f"src/{e}/{key}"][start:end]
+                if key == "is_first":
+                    want = np.arange(start, end) == start
+                elif key == "is_last":
+                    want = np.arange(start, end) == end - 1
+                np.testing.assert_array_equal(got, want, err_msg=f"{tag} episode {i} {key}")
+    if not OCTO_PYTHON.is_file():
+        pytest.fail(f"{OCTO_PYTHON}: no Octo reader environment (run scripts/setup.sh)")
+    (tmp_path / "octo").mkdir()
+    octo_back, octo_arrays = read_rlds(builders, tmp_path / "octo", str(OCTO_PYTHON))  # TF 2.15, tfds 4.9.2
+    assert octo_back == back and octo_arrays.keys() == arrays.keys()
+    for key, values in arrays.items():
+        np.testing.assert_array_equal(octo_arrays[key], values, err_msg=key)
+    kwargs = _octo_kwargs(mix.path / "octo_finetune_config.py")
+    assert [k["image_obs_keys"] for k in kwargs] == [{"primary": "image", "wrist": "wrist_image"}] * 2
+    assert [(k["proprio_obs_key"], k["language_key"]) for k in kwargs] == [("state", "language_instruction*")] * 2
+
+
+def _octo_kwargs(config_file: Path) -> list[dict]:
+    """DATASET_KWARGS_LIST of the Octo config (a Python literal line; the file imports Octo, absent here)."""
+    line = next(ln for ln in config_file.read_text().splitlines() if ln.startswith("DATASET_KWARGS_LIST = "))
+    return ast.literal_eval(line.split(" = ", 1)[1])
+
+
+# ---- bad input ----------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def bad(tmp_path_factory):
+    """Six episodes in three shards: 1 has no steps, 2 an empty instruction, 4's record lacks the wrist
+    image, and the last shard is cut short inside episode 5; 0 and 3 are fine. Relabelled."""
+    tmp = tmp_path_factory.mktemp("rlds_bad")
+    tasks = [TASKS[0], TASKS[1], "   ", TASKS[1], TASKS[0], TASKS[1]]
+    written = write_rlds(
+        tmp,
+        "oxe_bad",
+        lengths=(30, 0, 26, 28, 25, 27),
+        tasks=tasks,
+        shards=3,
+        drop=[4, "steps/observation/wrist_image"],
+        truncate=9,
+    )
+    cfg = load_config(None, {"dataset": written["builder"], "output": str(tmp / "out")})
+    summary = local.run(cfg, backend=SchemaAnswers())
+    return written, cfg, summary
+
+
+def _shard(written: dict, episode: int) -> str:
+    ends = np.cumsum(written["lengths"])
+    return written["files"][int(np.searchsorted(ends, episode, side="right"))]
+
+
+@pytest.mark.parametrize(
+    ("episode", "field"),
+    [
+        (1, "field 'steps': no steps"),
+        (2, "field 'steps/language_instruction': empty"),
+        (4, "field 'steps/observation/wrist_image': missing"),
+        (5, "record 1 of the shard: truncated or corrupt (DataLossError: truncated record at"),
+    ],
+    ids=["zero-length episode", "episode without language", "missing image key", "truncated shard"],
+)
+def test_a_bad_episode_fails_alone_with_a_one_line_error(bad, episode, field) -> None:
+    written, cfg, summary = bad
+    records = read_labels(cfg.output_dir / "labels.jsonl")
+    error = records[episode].error
+    assert records[episode].status == "failed" and "\n" not in error
+    assert error.startswith(f"{_shard(written, episode)}: episode {episode}: ") and field in error
+    assert summary.failed == 4
+    copy = LeRobotV3Dataset(cfg.output_dir / "D")  # the others complete
+    assert [(m.index, m.length) for m in copy.episodes] == [(0, 30), (1, 28)]
+    assert [records[e].status for e in (0, 3)] == ["done", "done"]
+    for c, key in enumerate(copy.video_keys):
+        assert read_codes(copy.decode_frames(1, key, range(28))) == [frame_code(c, 3, t) for t in range(28)]
+
+
+@pytest.mark.parametrize(
+    ("setting", "where"),
+    [
+        ("rlds.images=[observation/top_image]", "field 'steps/observation/top_image' (rlds.images)"),
+        ("rlds.language=natural_language_instruction", "field 'steps/natural_language_instruction' (rlds.language)"),
+        ("rlds.state=observation/proprio", "field 'steps/observation/proprio' (rlds.state)"),
+        ("rlds.split=val", "field 'splits': no split 'val'"),
+    ],
+)
+def test_a_key_the_source_lacks_is_a_one_line_error(source, tmp_path, setting, where) -> None:
+    line = one_line_error(
+        cli.invoke(app, ["decompose", "--dataset", source["builder"], "-o", str(tmp_path / "o"), "--set", setting])
+    )
+    assert where in line and ("features.json" in line or "dataset_info.json" in line)
