@@ -30,6 +30,7 @@ from tread_local.config import RldsSection, load_config
 from tread_local.executors import local
 from tread_local.export.mix import build_mixture
 from tread_local.export.octo import REPORT_FILE
+from tread_local.export.rlds import export_rlds
 from tread_local.formats.lerobot_v3 import LeRobotV3Dataset
 from tread_local.labels import read_labels
 from tread_local.sources import source_kind
@@ -65,22 +66,26 @@ WRITER = textwrap.dedent(
                                        "state": f.Tensor(shape=(8,), dtype=np.float32),
                                        "joint_state": f.Tensor(shape=(7,), dtype=np.float32)}),
         "action": f.Tensor(shape=(7,), dtype=np.float32),
-        "language_instruction": f.Text(),
         "reward": f.Scalar(dtype=np.float32), "discount": f.Scalar(dtype=np.float32),
         "is_first": f.Scalar(dtype=np.bool_), "is_last": f.Scalar(dtype=np.bool_),
         "is_terminal": f.Scalar(dtype=np.bool_),
     }
-    features = f.FeaturesDict({"steps": f.Dataset(step), "episode_metadata": f.FeaturesDict({"file_path": f.Text()})})
+    in_episode = job.get("episode_language", False)  # else per step
+    text = {"language_instruction": f.Text()}
+    meta = {"file_path": f.Text(), **(text if in_episode else {})}
+    features = f.FeaturesDict({"steps": f.Dataset({**step, **({} if in_episode else text)}),
+                               "episode_metadata": f.FeaturesDict(meta)})
 
     def episodes():
         for e, (task, n) in enumerate(zip(job["tasks"], job["lengths"])):
             steps = [{
                 "observation": {k: z[f"{e}/{k}"][t] for k in ("image", "wrist_image", "state", "joint_state")},
-                "action": z[f"{e}/action"][t], "language_instruction": task,
+                "action": z[f"{e}/action"][t], **({} if in_episode else {"language_instruction": task}),
                 "reward": float(t == n - 1), "discount": 1.0,
                 "is_first": t == 0, "is_last": t == n - 1, "is_terminal": t == n - 1,
             } for t in range(n)]
-            yield f"{e:04d}", {"steps": steps, "episode_metadata": {"file_path": f"demo_{e}.hdf5"}}
+            meta = {"file_path": f"demo_{e}.hdf5", **({"language_instruction": task} if in_episode else {})}
+            yield f"{e:04d}", {"steps": steps, "episode_metadata": meta}
 
     b = tfds.dataset_builders.store_as_tfds_dataset(
         name=job["name"], version="1.0.0", features=features, split_datasets={"train": episodes()},
@@ -293,6 +298,26 @@ def test_the_rlds_written_back_keeps_the_source_names_and_steps(relabelled, sour
     kwargs = _octo_kwargs(mix.path / "octo_finetune_config.py")
     assert [k["image_obs_keys"] for k in kwargs] == [{"primary": "image", "wrist": "wrist_image"}] * 2
     assert [(k["proprio_obs_key"], k["language_key"]) for k in kwargs] == [("state", "language_instruction*")] * 2
+
+
+def test_an_episode_level_language_key(tmp_path) -> None:
+    """language: episode_metadata/<key>: the copy's tasks come from it, and the RLDS written back holds the
+    new instruction there, the steps unchanged."""
+    written = write_rlds(tmp_path, "oxe_meta", lengths=(12, 14), episode_language=True)
+    section = RldsSection(language="episode_metadata/language_instruction")
+    line = one_line_error(cli.invoke(app, ["decompose", "-d", written["builder"], "-o", str(tmp_path / "o")]))
+    assert (
+        "field 'steps/language_instruction' (rlds.language)" in line and "episode_metadata/language_instruction" in line
+    )
+    copy = ensure_rlds_copy(written["builder"], tmp_path / "D", section)
+    assert [m.tasks for m in LeRobotV3Dataset(copy.root).episodes] == [(TASKS[0],), (TASKS[1],)]
+    result = export_rlds(copy.root, tmp_path / "rlds_out", "tread_d", origin=copy.root)
+    back, arrays = read_rlds({"D": result.builder_dir, "src": Path(written["builder"])}, tmp_path)
+    assert [ep["meta"]["language_instruction"] for ep in back["D"]["episodes"]] == list(TASKS)
+    assert back["D"]["features"] == back["src"]["features"]
+    for e, n in enumerate((12, 14)):
+        np.testing.assert_array_equal(arrays[f"D/{e}/observation/image"], arrays[f"src/{e}/observation/image"])
+        assert len(arrays[f"D/{e}/action"]) == n
 
 
 def _octo_kwargs(config_file: Path) -> list[dict]:
