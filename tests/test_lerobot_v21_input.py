@@ -29,6 +29,7 @@ from tread_local.episodes import EpisodeError
 from tread_local.executors import local
 from tread_local.export.convert import SOURCE_MAP_PATH
 from tread_local.export.lerobot_v2 import ensure_v3_dataset
+from tread_local.export.rlds import prepare_rlds
 from tread_local.formats.lerobot_v3 import DatasetError, LeRobotV3Dataset
 from tread_local.formats.lerobot_v21 import LeRobotV21Dataset
 from tread_local.labels import read_labels
@@ -406,6 +407,16 @@ def test_bad_episodes_fail_alone_and_d_leaves_them_out(bad_run) -> None:
         "path": str((out / "D").absolute()),
         "episodes": 2,
     }
+
+
+def test_octos_export_numbers_d_as_the_source_so_val_holds_the_same_demos(bad_run) -> None:
+    """D (the copy) left episodes 1-5 out, so its episode 1 is the source's 6: the RLDS plan names the
+    source's numbers, as D_A's do (labels.jsonl's), and the held-out val split draws from both alike."""
+    _, out, _, labels, _ = bad_run
+    d = prepare_rlds(out / "D", "tread_d", "D")
+    d_a = prepare_rlds(out / "D_A", "tread_d_a", "D_A", list(labels.values()), labels_path=out / "labels.jsonl")
+    assert [(e.episode, e.source_episode) for e in d.episodes] == [(0, 0), (1, 6)]
+    assert {e.source_episode for e in d_a.episodes} == {0, 6}
 
 
 # ------------------------------------------------------------------------------------ image features

@@ -65,6 +65,7 @@ from pathlib import Path
 from tread_local.errors import TreadError
 from tread_local.formats.lerobot_v3 import LeRobotV3Dataset
 from tread_local.labels import EpisodeLabels
+from tread_local.sources.copy import copy_numbering
 from tread_local.sources.rlds import EPISODE_PREFIX, RldsPlan, rlds_origin
 from tread_local.tf_child import child_main, run_tf_child
 
@@ -259,22 +260,23 @@ def prepare_rlds(
             raise RldsError(f"{dataset.root / 'meta/info.json'}: field 'features': no numeric feature {key!r}")
     primary, wrist = cameras(dataset, primary, wrist)
     episodes = plan_episodes(dataset, variant, records, labels_path, only, all_paraphrases)
-    source = rlds_origin(origin) if origin is not None else None
-    base = LANGUAGE_KEY if source is None else source.plan.language.rsplit("/", 1)[-1]
+    source = rlds_origin(origin) if origin is not None else None  # the RLDS source's plan, if D is its copy
+    base = LANGUAGE_KEY if source is None else source.language.rsplit("/", 1)[-1]
     keys = language_keys(len(episodes[0].instructions), base)
     octo = {
         "image_obs_keys": {"primary": "image", "wrist": "wrist_image" if wrist else None},
         "proprio_obs_key": "state",
         "language_key": base + "*",
     }
+    numbering = copy_numbering(dataset.root) if variant == "D" else None
+    if numbering is not None:  # D is a copy: numbered as its source numbers them (D_A / D_H's are: labels.jsonl's)
+        episodes = [replace(e, source_episode=numbering[e.episode]) for e in episodes]
     if source is not None:
-        if variant == "D":  # numbered as the source numbers them (D_A / D_H's are: labels.jsonl's)
-            episodes = [replace(e, source_episode=source.source_episodes[e.episode]) for e in episodes]
         octo["image_obs_keys"] = {
-            role: None if key is None else source.plan.rlds_path(key).removeprefix("observation/")
+            role: None if key is None else source.rlds_path(key).removeprefix("observation/")
             for role, key in (("primary", primary), ("wrist", wrist))
         }
-        octo["proprio_obs_key"] = source.plan.state.removeprefix("observation/")
+        octo["proprio_obs_key"] = source.state.removeprefix("observation/")
     spec = {
         "root": str(dataset.root.absolute()),
         "name": name,
@@ -284,7 +286,7 @@ def prepare_rlds(
         "image_format": image_format,
         "keys": keys,
         "episodes": [asdict(e) for e in episodes],
-        "source": None if source is None else asdict(source.plan),
+        "source": None if source is None else asdict(source),
     }
     return RldsJob(name, spec, tuple(episodes), octo)
 

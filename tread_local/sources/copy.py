@@ -51,6 +51,13 @@ def read_record(out: Path) -> dict[str, Any]:
     return _read_json(out / SOURCE_MAP_PATH)
 
 
+def copy_numbering(root: Path) -> tuple[int, ...] | None:
+    """For each episode of the copy at `root`, in order, the source episode it comes from (labels.jsonl's
+    numbering); None when `root` is no copy (a LeRobot v3.0 source is numbered as it numbers itself)."""
+    episodes = read_record(root).get("episodes")
+    return None if episodes is None else tuple(e["source_episode"] for e in episodes)
+
+
 def write_record(out: Path, record: dict[str, Any]) -> None:
     """Write the record, last: it marks the copy at `out` complete."""
     write_atomic(out / SOURCE_MAP_PATH, json.dumps(record, indent=2, ensure_ascii=False) + "\n")

@@ -182,17 +182,9 @@ def ensure_rlds_copy(source: str | Path, out: str | Path, section: RldsSection) 
     return conversion(out, record, report["frames"], reused=False)
 
 
-@dataclass(frozen=True)
-class RldsOrigin:
-    """The RLDS source behind a LeRobot copy: the plan it was made with, and each copy episode's source number."""
-
-    plan: RldsPlan
-    source_episodes: tuple[int, ...]
-
-
-def rlds_origin(copy_root: str | Path) -> RldsOrigin | None:
-    """The RLDS source whose LeRobot copy `copy_root` is (its record), checked unchanged since; None when
-    it is no RLDS copy."""
+def rlds_origin(copy_root: str | Path) -> RldsPlan | None:
+    """The plan of the RLDS source whose LeRobot copy `copy_root` is (its record), checked unchanged since;
+    None when it is no RLDS copy."""
     record = read_record(Path(copy_root))
     if record.get("format") != FORMAT:
         return None
@@ -201,7 +193,7 @@ def rlds_origin(copy_root: str | Path) -> RldsOrigin | None:
         raise DatasetError(
             f"{plan.root}: the RLDS source changed since {copy_root} was made from it; run `tread export` again"
         )
-    return RldsOrigin(plan, tuple(e["source_episode"] for e in record["episodes"]))
+    return plan
 
 
 def open_rlds(config: RunConfig) -> list[Episode]:
