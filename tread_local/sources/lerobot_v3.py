@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 from pathlib import Path
 
 from tread_local.episodes import Episode
@@ -14,8 +15,11 @@ def open_lerobot_v3(root: str | Path, camera: str | None = None) -> list[Episode
     return dataset_episodes(LeRobotV3Dataset(root), camera)
 
 
-def dataset_episodes(dataset: LeRobotV3Dataset, camera: str | None = None) -> list[Episode]:
-    """One Episode per episode of an opened dataset, in its episodes' order.
+def dataset_episodes(
+    dataset: LeRobotV3Dataset, camera: str | None = None, numbering: Sequence[int] | None = None
+) -> list[Episode]:
+    """One Episode per episode of an opened dataset, in its episodes' order; `numbering` gives each its
+    Episode.index (a copy's source numbers; default: its episode_index).
 
     `camera` is the configured camera key (default: the first camera feature, camera_keys). It comes first in
     every Episode.cameras, followed by the dataset's other video keys. The instruction is the
@@ -32,7 +36,7 @@ def dataset_episodes(dataset: LeRobotV3Dataset, camera: str | None = None) -> li
         episodes.append(
             Episode(
                 source=str(dataset.root),
-                index=meta.index,
+                index=meta.index if numbering is None else numbering[meta.index],
                 instruction=meta.tasks[0] if meta.tasks else "",
                 fps=dataset.fps,
                 length=meta.length,

@@ -39,6 +39,7 @@ from tread_local.sources.copy import (
     reused_copy,
     write_record,
 )
+from tread_local.sources.lerobot_v3 import dataset_episodes
 from tread_local.tf_child import run_tf_child
 
 INFO_FILE = "dataset_info.json"
@@ -202,22 +203,8 @@ def open_rlds(config: RunConfig) -> list[Episode]:
     first in Episode.cameras. An episode the copy left out is one that fails its check with its error."""
     copy = ensure_rlds_copy(config.dataset, config.output_dir / "D", config.rlds)
     dataset = LeRobotV3Dataset(copy.root)
-    chosen = config.camera or dataset.video_keys[0]
-    dataset.check_camera(chosen)
-    cameras = (chosen, *(k for k in dataset.video_keys if k != chosen))
-    episodes = [
-        Episode(
-            source=str(dataset.root),
-            index=copy.source_episodes[meta.index],
-            instruction=meta.tasks[0] if meta.tasks else "",
-            fps=dataset.fps,
-            length=meta.length,
-            cameras=cameras,
-            read_frames=functools.partial(dataset.decode_frames, meta.index),
-            read_arrays=functools.partial(dataset.read_arrays, meta.index),
-        )
-        for meta in dataset.episodes
-    ]
+    episodes = dataset_episodes(dataset, config.camera, copy.source_episodes)
+    cameras = episodes[0].cameras if episodes else (config.camera or dataset.video_keys[0],)
     for index, error in copy.skipped:
         unread = functools.partial(_unreadable, error)
         episodes.append(Episode(str(dataset.root), index, "", dataset.fps, 0, cameras, unread, unread, error))
