@@ -5,6 +5,7 @@ episode, the count respected, segments at least min_frames long; refinement movi
 from __future__ import annotations
 
 import itertools
+import tracemalloc
 
 import numpy as np
 import pytest
@@ -72,6 +73,48 @@ def test_changepoints_recover_steps_exactly_and_the_penalty_counts_them():
     assert found.best(penalty=1e6) == []
 
 
+def _l2(x: np.ndarray, edges: list[int]) -> float:
+    return float(sum(((x[a:b] - x[a:b].mean(axis=0)) ** 2).sum() for a, b in itertools.pairwise(edges)))
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.lists(st.lists(st.integers(-3, 3), min_size=2, max_size=2), min_size=1, max_size=11),
+    st.integers(1, 4),
+    st.integers(1, 3),
+)
+def test_changepoints_are_the_least_cost_of_every_segmentation(rows, max_parts, min_frames):
+    """Against brute force: every way to cut T <= 11 frames into k parts of >= min_frames frames."""
+    x = np.array(rows, dtype=np.float64) / 2
+    t = len(x)
+    found = optimal_partitions(x, max_parts, min_frames)
+    for k in range(1, max_parts + 1):
+        every = [
+            [0, *cuts, t]
+            for cuts in itertools.combinations(range(1, t), k - 1)
+            if all(b - a >= min_frames for a, b in itertools.pairwise([0, *cuts, t]))
+        ]
+        if not every:
+            assert found.costs[k - 1] == np.inf and found.bounds[k - 1] == []
+            continue
+        least = min(_l2(x, edges) for edges in every)
+        assert found.costs[k - 1] == pytest.approx(least, abs=1e-9)
+        assert _l2(x, [0, *found.bounds[k - 1], t]) == pytest.approx(least, abs=1e-9)
+
+
+def test_changepoints_memory_grows_with_the_episode_not_its_square():
+    """A 3,000-frame episode (5 minutes at 10 fps): a T x T table of costs alone would be 72 MB."""
+    x = np.repeat(np.eye(4), 750, axis=0)
+    tracemalloc.start()
+    try:
+        found = optimal_partitions(x, 4, min_frames=5)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert found.bounds[3] == [750, 1500, 2250]
+    assert peak < 8e6
+
+
 def test_segmenter_finds_the_scripted_boundaries():
     arrays = _trace(PICK, close_at=25)
     starts = arrays["starts"]
@@ -80,9 +123,27 @@ def test_segmenter_finds_the_scripted_boundaries():
     length = len(arrays["action"])
     sig = _sig(arrays)
     assert kinematic_boundaries(sig, length=length, parts=len(truth) + 1, min_frames=2) == truth
-    # its own count: the moves; a 0.6 s grasp in a 6 s episode does not pay the penalty of one more boundary
-    assert kinematic_boundaries(sig, length=length, parts=None, min_frames=2) == [13, 31, 41]
+    # its own count: the grasp and the moves in hand; the free turn from the approach into the descent (a turn
+    # weighted 1/2 against a turn in hand, CARRY_WEIGHT^2) does not pay the penalty of one more boundary
+    assert kinematic_boundaries(sig, length=length, parts=None, min_frames=2) == [25, 31, 41]
     assert kinematic_boundaries(sig, length=length, parts=2, min_frames=2)[0] in truth
+
+
+# in hand from the start: lift, carry across, lower [release: open at 34, in the hold], retreat up and back
+PLACE = [((0.0, 0.0, 0.1), 8, 2), ((0.25, 0.1, 0.0), 12, 2), ((0.0, 0.0, -0.1), 8, 6), ((0.0, -0.02, 0.08), 6, 2)]
+
+
+def test_with_few_parts_a_turn_in_hand_is_kept_before_a_free_one():
+    """The sample data's place-phase shape: with three parts, lift | carry | lower-release-retreat. The retreat's
+    reversal is the sharpest turn, but a free one (after the release), so the carried turns are kept instead."""
+    arrays = _trace(PLACE, close_at=0)
+    assert arrays["starts"] == [0, 10, 24, 38]
+    arrays["action"][34:, 6] = -1.0
+    arrays["observation.state"][37:, 6], arrays["observation.state"][37:, 7] = 0.04, -0.04  # let go
+    length = len(arrays["action"])
+    sig = _sig(arrays)
+    assert kinematic_boundaries(sig, length=length, parts=3, min_frames=2) == [10, 24]
+    assert kinematic_boundaries(sig, length=length, parts=5, min_frames=2) == [10, 24, 34, 38]
 
 
 def test_without_a_state_the_episode_is_cut_evenly():

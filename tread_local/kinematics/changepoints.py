@@ -3,9 +3,10 @@
 A segmentation of frames [0, T) into parts costs the sum over its segments of the squared distances of the
 segment's feature vectors to their mean (the L2 cost, i.e. a Gaussian likelihood with unit variance); every
 segment holds at least `min_frames` frames. `optimal_partitions` finds, by dynamic programming, the least-cost
-segmentation into exactly k parts for every k up to a bound (O(k T^2)); `penalised` chooses the count that
-minimises cost + penalty * (k - 1) among them (the penalised-likelihood criterion of optimal partitioning).
-Boundaries are the start frames of every segment but the first.
+segmentation into exactly k parts for every k up to a bound (O(k T^2 d) time, O(k T) memory: the segment costs
+ending at frame b are computed from prefix sums when b is reached, never stored as a T x T table);
+`Partitions.best` chooses the count that minimises cost + penalty * (k - 1) among them (the penalised-likelihood
+criterion of optimal partitioning). Boundaries are the start frames of every segment but the first.
 """
 
 from __future__ import annotations
@@ -26,38 +27,31 @@ class Partitions:
         return self.bounds[int(np.argmin(scores))]
 
 
-def _segment_costs(features: np.ndarray) -> np.ndarray:
-    """cost[a, b] for 0 <= a < b <= T: the L2 cost of the segment [a, b) (inf for a >= b)."""
-    t = len(features)
-    s1 = np.concatenate([np.zeros((1, features.shape[1])), np.cumsum(features, axis=0)])
-    s2 = np.concatenate([[0.0], np.cumsum((features**2).sum(axis=1))])
-    a, b = np.arange(t + 1)[:, None], np.arange(t + 1)[None, :]
-    n = np.maximum(b - a, 1)
-    norms = (s1**2).sum(axis=1)
-    between = norms[None, :] + norms[:, None] - 2 * (s1 @ s1.T)  # |s1[b] - s1[a]|^2, in (T+1)^2 memory
-    cost = (s2[None, :] - s2[:, None]) - between / n
-    return np.where(b > a, np.maximum(cost, 0.0), np.inf)
-
-
 def optimal_partitions(features: np.ndarray, max_parts: int, min_frames: int) -> Partitions:
     """The least-cost segmentations of (T, d) features into 1 .. max_parts parts of >= min_frames frames each."""
     t = len(features)
-    min_frames = max(1, min_frames)
-    cost = _segment_costs(np.asarray(features, dtype=np.float64).reshape(t, -1))
-    short = np.arange(t + 1)[None, :] - np.arange(t + 1)[:, None] < min_frames
-    cost[short] = np.inf
-    best = cost[0].copy()  # best[b]: least cost of [0, b) in k parts (k = 1 here)
-    back: list[np.ndarray] = []
-    costs, bounds = [float(best[t])], [[]]
-    for _ in range(2, max_parts + 1):
-        total = best[:, None] + cost  # [a, b]: k-1 parts in [0, a), one in [a, b)
-        arg = np.argmin(total, axis=0)
-        best = total[arg, np.arange(t + 1)]
-        back.append(arg)
-        costs.append(float(best[t]))
+    x = np.asarray(features, dtype=np.float64).reshape(t, -1)
+    min_frames, parts = max(1, min_frames), max(1, max_parts)
+    s1 = np.concatenate([np.zeros((1, x.shape[1])), np.cumsum(x, axis=0)])  # s1[b]: sum of frames [0, b)
+    s2 = np.concatenate([[0.0], np.cumsum((x**2).sum(axis=1))])
+    best = np.full((parts, t + 1), np.inf)  # best[k - 1, b]: least cost of [0, b) in k parts
+    back = np.zeros((parts, t + 1), dtype=np.int64)  # back[k - 1, b]: where its last part starts
+    for b in range(min_frames, t + 1):
+        a = np.arange(b - min_frames + 1)  # the last part [a, b) holds at least min_frames frames
+        cost = np.maximum((s2[b] - s2[a]) - ((s1[b] - s1[a]) ** 2).sum(axis=1) / (b - a), 0.0)
+        best[0, b] = cost[0]
+        if parts > 1:
+            total = best[:-1, a] + cost  # [k - 2, a]: k-1 parts in [0, a), the last in [a, b)
+            arg = np.argmin(total, axis=1)
+            best[1:, b] = total[np.arange(parts - 1), arg]
+            back[1:, b] = arg
+    costs, bounds = [], []
+    for k in range(1, parts + 1):
+        costs.append(float(best[k - 1, t]))
         cuts, b = [], t
-        for step in reversed(back):
-            b = int(step[b])
-            cuts.append(b)
-        bounds.append(sorted(cuts) if np.isfinite(best[t]) else [])
+        if np.isfinite(best[k - 1, t]):
+            for j in range(k - 1, 0, -1):
+                b = int(back[j, b])
+                cuts.append(b)
+        bounds.append(sorted(cuts))
     return Partitions(costs, bounds)

@@ -5,7 +5,10 @@ Features per frame (signals.py), each of unit scale:
   REST_FRACTION of the episode's peak): a sub-task is a move with one purpose (over the object, down to it,
   up, across), and a pause belongs to the move before it, so the next sub-task starts where the arm sets off;
 - gripper command (+1 close, -1 open), weighted GRIPPER_WEIGHT: grasping and releasing start where it flips;
-- carrying: the fingers are commanded closed yet held apart (an object between them), weighted GRIPPER_WEIGHT.
+- carrying: the fingers are commanded closed yet held apart (an object between them), weighted GRIPPER_WEIGHT;
+  the heading is weighted CARRY_WEIGHT while carrying and 1 / CARRY_WEIGHT while not: a move with the object in
+  hand (lift, transport, lower) is the task's own, a free move (approach, retreat) only gets the hand there or
+  away, so with few parts a turn in hand is kept before a free one (a sub-task holds its approach or retreat);
 A segmentation is the least L2-cost piecewise-constant fit of these (changepoints.py): with a given count, the
 optimal one; without, the count minimising cost + PENALTY * log(T) per boundary (a BIC-like penalty with unit
 noise variance, which is what the unit-scale features assume). Without a position signal the episode is cut
@@ -24,6 +27,7 @@ REST_FRACTION = 0.2  # a frame is at rest below this share of the episode's peak
 PEAK_QUANTILE = 0.98  # the episode's peak speed: this quantile (robust to a single jump)
 GRIPPER_WEIGHT = 0.5
 CARRY_FRACTION = 0.15  # commanded closed with the fingers at least this share of their widest apart: carrying
+CARRY_WEIGHT = np.sqrt(2.0)  # the heading's weight while carrying (1 / it while free): a turn in hand costs twice
 PENALTY = 1.5  # per boundary, times log(T), for the segmenter's own count
 ONSET_S = 0.5  # how far back a boundary may move to where its move set off
 MAX_PARTS = 16  # the most parts the own count may reach
@@ -71,11 +75,13 @@ def features(sig: Signals) -> np.ndarray | None:
     """(T, d) features of an episode, None without a position signal."""
     if sig.velocity is None:
         return None
-    parts = [heading(sig.velocity)]
+    direction = heading(sig.velocity)
+    parts = [direction]
     if sig.command is not None:
         parts.append(GRIPPER_WEIGHT * sig.command[:, None])
         if sig.opening is not None and sig.opening.max() > 0:
             carrying = (sig.command > 0) & (sig.opening >= CARRY_FRACTION * sig.opening.max())
+            parts[0] = direction * np.where(carrying, CARRY_WEIGHT, 1 / CARRY_WEIGHT)[:, None]
             parts.append(GRIPPER_WEIGHT * carrying[:, None].astype(np.float64))
     return np.concatenate(parts, axis=1)
 
