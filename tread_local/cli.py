@@ -771,7 +771,7 @@ def hooks_octo_cmd(
     for d in report.datasets:
         _say(
             f"RLDS {d.domain}: {d.builder_dir} ({d.episodes} episodes, {d.steps} train steps, {d.val_episodes} "
-            f"episodes and {d.val_steps} steps held out as val, {d.bytes} "
+            f"episode{'s' * (d.val_episodes != 1)} and {d.val_steps} steps held out as val, {d.bytes} "
             f"bytes, weight {d.weight:.4f}; language keys {', '.join(d.language_keys)})"
         )
     _say(
