@@ -20,7 +20,7 @@ import pytest
 from conftest import SchemaAnswers
 from test_bad_input import one_line_error
 from test_lerobot_v3 import coded_frames, frame_code, read_codes
-from test_openpi_v21 import V21_DIR, read_v21
+from test_openpi_v21 import V21_DIR, _openpi_stubs, read_v21
 from typer.testing import CliRunner
 
 from tread_local.cli import app
@@ -29,10 +29,15 @@ from tread_local.episodes import EpisodeError
 from tread_local.executors import local
 from tread_local.export.convert import SOURCE_MAP_PATH
 from tread_local.export.lerobot_v2 import ensure_v3_dataset
+from tread_local.export.mix import MIXTURE_FILE, Mixture
+from tread_local.export.openpi import export_openpi
 from tread_local.export.rlds import prepare_rlds
 from tread_local.formats.lerobot_v3 import DatasetError, LeRobotV3Dataset
 from tread_local.formats.lerobot_v21 import LeRobotV21Dataset
+from tread_local.formats.openpi_norm import NORM_STATS_FILE
+from tread_local.kinematics import LIBERO_LAYOUT, signals
 from tread_local.labels import read_labels
+from tread_local.remix.data import DataSettings, load_mixture_data
 from tread_local.sources import open_source, source_kind
 
 cli = CliRunner()
@@ -484,6 +489,52 @@ def test_an_image_that_does_not_decode_fails_its_episode(v21_image_dataset: Path
         episodes[1].frames("wrist_image", [3, 4])
     assert str(info.value).startswith(f"{path}: episode 1: field 'wrist_image': frame 4: cannot decode the image: ")
     assert episodes[1].frames("image", [4]).shape == (1, 64, 64, 3) and episodes[2].check(6)
+
+
+def test_openpis_feature_names_are_read_wherever_the_state_or_action_is(v21_image_dataset: Path, tmp_path) -> None:
+    """openpi's LIBERO copy names them `state` and `actions`: D_A keeps the names, and the kinematic signals, the
+    norm stats, the openpi config, the RLDS export and Re-Mix read them; lerobot's policies read only
+    `observation.state` / `action`, so its hook stops with one line."""
+    out = tmp_path / "out"
+    config = load_config(None, {"dataset": str(v21_image_dataset), "output": str(out)})
+    assert local.run(config, backend=SchemaAnswers()).failed == 0
+    mixed = cli.invoke(app, ["mix", "--dataset", str(v21_image_dataset), "--output", str(out), "--with", "D_A"])
+    assert mixed.exit_code == 0, mixed.output
+    mixture = next(out.glob("mix_D_A_*"))
+    d_a = LeRobotV3Dataset(out / "D_A")
+    assert {"state", "actions"} <= set(d_a.numeric_keys) and "observation.state" not in d_a.numeric_keys
+
+    sig = signals(d_a.read_arrays(0), 10, LIBERO_LAYOUT, "D_A episode 0")
+    assert sig.velocity is not None and sig.command is not None and sig.opening is not None
+
+    actions = np.concatenate([d_a.read_arrays(m.index)["actions"] for m in d_a.episodes]).astype(np.float64)
+    written = json.loads((out / "D_A" / NORM_STATS_FILE).read_text())["norm_stats"]
+    np.testing.assert_allclose(written["actions"]["mean"], actions.mean(0), rtol=1e-9, atol=1e-9)
+
+    result = export_openpi(mixture, "pi0", image_key="image", wrist_key="wrist_image", video="lossless")
+    ns = _openpi_stubs()
+    exec(compile(result.config_file.read_text(), "block", "exec"), ns)
+    cfg = ns["_CONFIGS_DICT"][result.config_name]
+    data = cfg.data.create(Path("/assets"), cfg.model)
+    ((_, repack),) = data.repack_transforms[1]
+    assert data.action_sequence_keys == ("actions",)
+    assert (repack["observation/state"], repack["actions"]) == ("state", "actions")
+
+    labels = read_labels(out / "labels.jsonl")
+    job = prepare_rlds(out / "D_A", "tread_d_a", "D_A", list(labels.values()), labels_path=out / "labels.jsonl")
+    assert job.spec["numbers"] == {"state": "state", "action": "actions"}
+
+    path = mixture / MIXTURE_FILE
+    read = load_mixture_data(Mixture.load(path), path, DataSettings(image_size=8), lambda t: np.zeros((len(t), 384)))
+    assert [d.name for d in read.domains] == ["D", "D_A"] and read.state_dim == 8
+    assert all(d.actions.shape[1] == 7 for d in read.domains)
+
+    bad = cli.invoke(app, ["hooks", "lerobot", "--mixture", str(mixture)])
+    assert one_line_error(bad) == (
+        f"error: {mixture / 'meta/info.json'}: field 'features': lerobot's policies read 'observation.state' where "
+        "this mixture has 'state', 'action' where this mixture has 'actions' (openpi's LIBERO names): train it "
+        "with `tread hooks openpi`"
+    )
 
 
 def test_a_d_without_any_episode_is_one_line(v21_dataset: Path, tmp_path: Path) -> None:

@@ -10,6 +10,7 @@ import importlib.util
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -33,14 +34,16 @@ from tread_local.export.hooks import (
 from tread_local.export.mix import build_mixture
 from tread_local.export.norm_stats import compute_norm_stats, write_norm_stats
 from tread_local.formats.lerobot_v3 import DatasetError, LeRobotV3Dataset
-from tread_local.formats.openpi_norm import NORM_STATS_FILE, OPENPI_KEYS
+from tread_local.formats.openpi_norm import NORM_STATS_FILE
 from tread_local.labels import read_labels
+
+OPENPI_FEATURES = {"state": "observation.state", "actions": "action"}  # the sample data's names
 
 
 def _numpy_stats(root: Path) -> dict[str, dict[str, np.ndarray]]:
     ds = LeRobotV3Dataset(root)
     out = {}
-    for key, feature in OPENPI_KEYS.items():
+    for key, feature in OPENPI_FEATURES.items():
         x = np.concatenate([ds.read_arrays(m.index)[feature] for m in ds.episodes]).astype(np.float64)
         out[key] = {
             "mean": x.mean(0),
@@ -57,7 +60,7 @@ def _check_file(root: Path) -> None:
     assert list(data) == ["norm_stats"] and set(data["norm_stats"]) == {"state", "actions"}
     want = _numpy_stats(root)
     meta_stats = json.loads((root / "meta" / "stats.json").read_text())
-    for key, feature in OPENPI_KEYS.items():
+    for key, feature in OPENPI_FEATURES.items():
         got = data["norm_stats"][key]
         assert set(got) == {"mean", "std", "q01", "q99"}
         for name in ("mean", "std", "q01", "q99"):
@@ -95,9 +98,13 @@ def test_norm_stats_of_the_sample_dataset(sample_dataset, tmp_path):
     assert json.loads(path.read_text())["norm_stats"]["actions"]["q99"] == stats["actions"].as_json()["q99"]
 
 
-def test_missing_feature_is_a_clear_error(sample_dataset):
-    with pytest.raises(DatasetError, match="no numeric feature 'joints'"):
-        compute_norm_stats(sample_dataset, {"state": "joints"})
+def test_missing_feature_is_a_clear_error(sample_dataset, tmp_path):
+    root = Path(shutil.copytree(sample_dataset, tmp_path / "no_state"))
+    info = json.loads((root / "meta/info.json").read_text())
+    info["features"]["joints"] = info["features"].pop("observation.state")
+    (root / "meta/info.json").write_text(json.dumps(info))
+    with pytest.raises(DatasetError, match=r"field 'features': no numeric feature 'observation.state' \(or 'state'\)"):
+        compute_norm_stats(root)
 
 
 @pytest.fixture(scope="module")

@@ -599,10 +599,13 @@ def stats_cmd(
 ) -> None:
     """Write openpi's norm_stats.json (state, actions: mean, std, q01, q99 per dimension) and print it."""
     from tread_local.export.norm_stats import write_norm_stats
-    from tread_local.formats.openpi_norm import OPENPI_KEYS
+    from tread_local.formats.lerobot_v3 import LeRobotV3Dataset
+    from tread_local.formats.openpi_norm import openpi_features
 
     path, stats = write_norm_stats(dataset, output)
-    sources = ", ".join(f"{k} = {v}" for k, v in OPENPI_KEYS.items())
+    sources = ", ".join(
+        f"{k} = {v}" for k, v in (openpi_features(LeRobotV3Dataset(dataset).numeric_keys) or {}).items()
+    )
     table = Table("key", "dim", "mean", "std", "q01", "q99", title=f"{path} ({stats['state'].count} frames; {sources})")
     for key, s in stats.items():
         for i in range(len(s.mean)):

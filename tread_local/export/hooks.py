@@ -30,6 +30,8 @@ from tread_local.atomic import write_atomic
 from tread_local.export.mix import MIXTURE_FILE, Mixture
 from tread_local.export.render import render
 from tread_local.export.settings import HookError, TrainSettings
+from tread_local.formats.features import NAMES, feature_for
+from tread_local.formats.lerobot_v3 import LeRobotV3Dataset
 
 
 @dataclass(frozen=True)
@@ -123,6 +125,16 @@ def write_train_script(
     """Write `<mixdir>/train_<policy>.sh` (executable, atomically); returns its path and the arguments."""
     mixdir = Path(mixdir)
     check_mixture(mixdir)
+    numeric = LeRobotV3Dataset(mixdir).numeric_keys
+    renamed = {
+        NAMES[role][0]: found for role in NAMES if (found := feature_for(role, numeric)) not in (None, NAMES[role][0])
+    }
+    if renamed:
+        raise HookError(
+            f"{mixdir / 'meta/info.json'}: field 'features': lerobot's policies read "
+            + ", ".join(f"{want!r} where this mixture has {found!r}" for want, found in renamed.items())
+            + " (openpi's LIBERO names): train it with `tread hooks openpi`"
+        )
     args = lerobot_train_args(mixdir, policy, settings, output_dir, pretrained_path)
     path = mixdir / f"train_{policy}.sh"
     write_atomic(path, train_script(mixdir, args, policy))

@@ -9,26 +9,27 @@ streamed in batches (``tread_local.formats.stats``), so memory does not grow wit
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
 
 from tread_local.atomic import write_atomic
+from tread_local.formats.features import either, feature_for
 from tread_local.formats.lerobot_v3 import DatasetError, LeRobotV3Dataset
-from tread_local.formats.openpi_norm import NORM_STATS_FILE, OPENPI_KEYS, NormStats, serialize
+from tread_local.formats.openpi_norm import NORM_STATS_FILE, OPENPI_ROLES, NormStats, openpi_features, serialize
 from tread_local.formats.stats import moments_of, quantiles
 
 
-def compute_norm_stats(root: str | Path, keys: Mapping[str, str] = OPENPI_KEYS) -> dict[str, NormStats]:
+def compute_norm_stats(root: str | Path) -> dict[str, NormStats]:
     """{openpi key: NormStats} over every frame of every episode of the LeRobot v3.0 dataset at `root`."""
     dataset = LeRobotV3Dataset(root)
-    for feature in keys.values():
-        if feature not in dataset.numeric_keys:
-            raise DatasetError(
-                f"{dataset.root / 'meta/info.json'}: field 'features': no numeric feature {feature!r} "
-                f"(numeric features: {', '.join(dataset.numeric_keys) or 'none'})"
-            )
+    keys = openpi_features(dataset.numeric_keys)
+    if keys is None:
+        lacking = [either(role) for role in OPENPI_ROLES.values() if feature_for(role, dataset.numeric_keys) is None]
+        raise DatasetError(
+            f"{dataset.root / 'meta/info.json'}: field 'features': no numeric feature {' nor '.join(lacking)} "
+            f"(numeric features: {', '.join(dataset.numeric_keys) or 'none'})"
+        )
     if not dataset.episodes:
         raise DatasetError(f"{dataset.root}: no episodes, so no normalisation stats")
     features = list(dict.fromkeys(keys.values()))

@@ -51,21 +51,25 @@ sample data) or the wrist camera tread-local's own LIBERO HDF5 converter writes
 from __future__ import annotations
 
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
 from tread_local.atomic import write_atomic
 from tread_local.export.hooks import check_mixture
-from tread_local.export.norm_stats import OPENPI_KEYS, compute_norm_stats, serialize
+from tread_local.export.norm_stats import compute_norm_stats, serialize
 from tread_local.export.render import render
 from tread_local.export.settings import HookError, TrainSettings
+from tread_local.formats.features import NAMES, either
 from tread_local.formats.lerobot_v3 import LeRobotV3Dataset
 from tread_local.formats.lerobot_v21 import ENCODINGS, V21Report, write_v21
-from tread_local.formats.openpi_norm import NORM_STATS_FILE
+from tread_local.formats.openpi_norm import NORM_STATS_FILE, OPENPI_ROLES, openpi_features
 from tread_local.sources.libero_hdf5 import WRIST_CAMERA as LIBERO_WRIST_CAMERA
 
 OPENPI_PEAK_LR = 2.5e-5  # _optimizer.CosineDecaySchedule's default peak_lr, as pi0_libero and pi0_fast_libero train
 OPENPI_DIR = "openpi"  # under the mixture folder; HF_LEROBOT_HOME points here
+# openpi key -> the feature it reads, by LeRobot's names (a dataset may use openpi's own: formats/features.py)
+LEROBOT_FEATURES: dict[str, str] = {key: NAMES[role][0] for key, role in OPENPI_ROLES.items()}
 
 # Names the config block uses without defining them -> where openpi's training/config.py gets them.
 OPENPI_NAMES: dict[str, str] = {
@@ -150,6 +154,7 @@ def config_block(
     settings: TrainSettings | None = None,
     mixdir: Path | None = None,
     instructions: str = "",
+    features: Mapping[str, str] = LEROBOT_FEATURES,
 ) -> str:
     """Python source to append to openpi's src/openpi/training/config.py (see the module doc)."""
     p, s = POLICIES[policy], settings or TrainSettings()
@@ -162,8 +167,8 @@ def config_block(
         model=p.model.format(action_dim=action_dim),
         weights=p.weights,
         cameras=cameras,
-        state_key=OPENPI_KEYS["state"],
-        action_key=OPENPI_KEYS["actions"],
+        state_key=features["state"],
+        action_key=features["actions"],
         s=s,
         peak_lr=OPENPI_PEAK_LR if s.lr is None else s.lr,
         assets_base_dir=str(assets_base_dir),
@@ -208,7 +213,13 @@ def export_openpi(
     stats = (
         written.read_text() if written.is_file() else serialize(compute_norm_stats(mixdir))
     )  # DatasetError: state / action missing or not finite
-    action_dim = int(dataset.features[OPENPI_KEYS["actions"]]["shape"][0])
+    features = openpi_features(dataset.numeric_keys)
+    if features is None:
+        raise HookError(
+            f"{dataset.root / 'meta/info.json'}: field 'features': openpi trains on the state and the action, "
+            f"{either('state')} and {either('action')} (numeric features: {', '.join(dataset.numeric_keys) or 'none'})"
+        )
+    action_dim = int(dataset.features[features["actions"]]["shape"][0])
 
     home = mixdir / OPENPI_DIR
     assets = home / "assets"
@@ -217,7 +228,9 @@ def export_openpi(
     write_atomic(norm_path, stats)
     config_file = home / f"{name}.py"
     text = instructions(name, repo_id, home, norm_path, config_file, report)
-    write_atomic(config_file, config_block(name, repo_id, policy, action_dim, cameras, assets, settings, mixdir, text))
+    write_atomic(
+        config_file, config_block(name, repo_id, policy, action_dim, cameras, assets, settings, mixdir, text, features)
+    )
     instructions_file = home / f"{name}.txt"
     write_atomic(instructions_file, text)
     return OpenpiExport(name, repo_id, home, report, norm_path, config_file, instructions_file, text, cameras)

@@ -4,8 +4,8 @@ One RLDS episode per LeRobot episode, in the same order. Each step holds::
 
     observation/image        primary camera (uint8 HxWx3, PNG: lossless, so equal to the decoded mp4 frame)
     observation/wrist_image  second camera, when the dataset has one
-    observation/state        float32 (the LeRobot ``observation.state``)
-    action                   float32 (the LeRobot ``action``)
+    observation/state        float32 (the LeRobot ``observation.state``, or ``state``: formats/features.py)
+    action                   float32 (the LeRobot ``action``, or ``actions``)
     language_instruction     the episode's task: D's instruction, D_A's sub-task label, D_H's chosen paraphrase
     language_instruction_2.. (D_H with all_paraphrases only) the segment's other paraphrases from labels.jsonl
     language_instruction_zz_unsampled  (the same) a copy of language_instruction, see below
@@ -63,6 +63,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from tread_local.errors import TreadError
+from tread_local.formats.features import NAMES, either, feature_for
 from tread_local.formats.lerobot_v3 import LeRobotV3Dataset
 from tread_local.labels import EpisodeLabels
 from tread_local.sources.copy import copy_numbering
@@ -73,8 +74,6 @@ LANGUAGE_KEY = "language_instruction"
 UNSAMPLED_SUFFIX = "_zz_unsampled"  # sorts last among language_instruction*; see the module doc
 UNSAMPLED_KEY = LANGUAGE_KEY + UNSAMPLED_SUFFIX
 VERSION = "1.0.0"
-STATE_KEY = "observation.state"
-ACTION_KEY = "action"
 IMAGE_FORMATS = ("png", "jpeg")
 
 
@@ -255,9 +254,10 @@ def prepare_rlds(
     dataset = LeRobotV3Dataset(dataset_root)
     if not dataset.episodes:
         raise RldsError(f"{dataset.root}: no episodes to export")
-    for key in (STATE_KEY, ACTION_KEY):
-        if key not in dataset.numeric_keys:
-            raise RldsError(f"{dataset.root / 'meta/info.json'}: field 'features': no numeric feature {key!r}")
+    numbers = {role: feature_for(role, dataset.numeric_keys) for role in NAMES}
+    for role, key in numbers.items():
+        if key is None:
+            raise RldsError(f"{dataset.root / 'meta/info.json'}: field 'features': no numeric feature {either(role)}")
     primary, wrist = cameras(dataset, primary, wrist)
     episodes = plan_episodes(dataset, variant, records, labels_path, only, all_paraphrases)
     source = rlds_origin(origin) if origin is not None else None  # the RLDS source's plan, if D is its copy
@@ -285,6 +285,7 @@ def prepare_rlds(
         "wrist": wrist,
         "image_format": image_format,
         "keys": keys,
+        "numbers": numbers,  # role (state, action) -> the dataset's feature
         "episodes": [asdict(e) for e in episodes],
         "source": None if source is None else asdict(source),
     }
@@ -415,12 +416,13 @@ class _CopySteps:
             h, w, c = _hwc(dataset, camera)
             return f.Image(shape=(h, w, c), dtype=np.uint8, encoding_format=job["image_format"])
 
-        obs = {"image": image(primary), "state": f.Tensor(shape=_shape(dataset, STATE_KEY), dtype=np.float32)}
+        state, action = job["numbers"]["state"], job["numbers"]["action"]
+        obs = {"image": image(primary), "state": f.Tensor(shape=_shape(dataset, state), dtype=np.float32)}
         if wrist:
             obs["wrist_image"] = image(wrist)
         self.step = {
             "observation": f.FeaturesDict(obs),
-            "action": f.Tensor(shape=_shape(dataset, ACTION_KEY), dtype=np.float32),
+            "action": f.Tensor(shape=_shape(dataset, action), dtype=np.float32),
             **{key: f.Text() for key in job["keys"]},
             "is_first": f.Scalar(dtype=np.bool_),
             "is_last": f.Scalar(dtype=np.bool_),
@@ -434,6 +436,7 @@ class _CopySteps:
         import numpy as np
 
         dataset, primary, wrist, keys = self.dataset, self.job["primary"], self.job["wrist"], self.job["keys"]
+        state, action = self.job["numbers"]["state"], self.job["numbers"]["action"]
         for e in chosen:
             ep = dataset.episode(e.episode)
             arrays = dataset.read_arrays(e.episode)
@@ -443,14 +446,14 @@ class _CopySteps:
             texts = step_instructions(e.instructions)
             steps = []
             for t in range(n):
-                o = {"image": frames[primary][t], "state": arrays[STATE_KEY][t].astype(np.float32)}
+                o = {"image": frames[primary][t], "state": arrays[state][t].astype(np.float32)}
                 if wrist:
                     o["wrist_image"] = frames[wrist][t]
                 last = t == n - 1
                 steps.append(
                     {
                         "observation": o,
-                        "action": arrays[ACTION_KEY][t].astype(np.float32),
+                        "action": arrays[action][t].astype(np.float32),
                         **dict(zip(keys, texts, strict=True)),
                         "is_first": t == 0,
                         "is_last": last,

@@ -10,7 +10,8 @@ with ``indent=2``; the keys are the ``["state", "actions"]`` of ``scripts/comput
 
 ``openpi.shared.normalize.load(<dataset>)`` reads the file written here. ``state`` comes from the
 dataset's ``observation.state``, ``actions`` from ``action``: the LeRobot names of the features
-openpi's LIBERO-style repack transforms map to ``state`` / ``actions``.
+openpi's LIBERO-style repack transforms map to ``state`` / ``actions`` (or from ``state`` / ``actions``
+themselves in a dataset that uses openpi's names: ``tread_local.formats.features``).
 
 How the numbers differ from openpi's ``compute_norm_stats``:
 
@@ -36,14 +37,15 @@ How the numbers differ from openpi's ``compute_norm_stats``:
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass
 
 import numpy as np
 
+from tread_local.formats.features import Role, feature_for
+
 NORM_STATS_FILE = "norm_stats.json"
-# openpi key -> the LeRobot feature it is computed from
-OPENPI_KEYS: dict[str, str] = {"state": "observation.state", "actions": "action"}
+OPENPI_ROLES: dict[str, Role] = {"state": "state", "actions": "action"}  # openpi key -> the feature's role
 STAT_NAMES = ("mean", "std", "q01", "q99")
 
 
@@ -69,12 +71,18 @@ class NormStats:
         return {name: getattr(self, name).astype(float).tolist() for name in STAT_NAMES}
 
 
+def openpi_features(features: Collection[str]) -> dict[str, str] | None:
+    """{openpi key: the feature it is computed from} among a dataset's numeric features; None when the
+    dataset lacks the state or the action (then openpi's keys do not apply to it)."""
+    found = {key: feature_for(role, features) for key, role in OPENPI_ROLES.items()}
+    return {key: feature for key, feature in found.items() if feature} if all(found.values()) else None
+
+
 def openpi_norm_stats(features: Mapping[str, Mapping[str, np.ndarray]]) -> dict[str, NormStats] | None:
     """{openpi key: NormStats} from dataset-level stats per LeRobot feature; None when the dataset
     lacks one of the features (then openpi's keys do not apply to it)."""
-    if not all(feature in features for feature in OPENPI_KEYS.values()):
-        return None
-    return {key: NormStats.from_stats(features[feature]) for key, feature in OPENPI_KEYS.items()}
+    keys = openpi_features(features)
+    return None if keys is None else {key: NormStats.from_stats(features[f]) for key, f in keys.items()}
 
 
 def serialize(stats: Mapping[str, NormStats]) -> str:

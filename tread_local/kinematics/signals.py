@@ -2,9 +2,10 @@
 
 Default layout (`StateLayout()`): LIBERO's, which the sample data, the physics data and `sources/libero_hdf5.py`
 share: `observation.state` = ee position (0:3, metres), ee axis-angle (3:6), the two finger joints (6:8);
-`action[:, -1]` the gripper command (-1 open, +1 close). Another robot's config names its own columns
-(`refine.state` in the run config). Frames are 0-based; the velocity of frame t is the motion from frame t to
-t+1 (what frame t's action caused), the last frame repeating the one before.
+`action[:, -1]` the gripper command (-1 open, +1 close). The state and action are found by either of their
+names (formats/features.py: openpi's LIBERO copy calls them `state` and `actions`). Another robot's config
+names its own columns (`refine.state` in the run config). Frames are 0-based; the velocity of frame t is the
+motion from frame t to t+1 (what frame t's action caused), the last frame repeating the one before.
 """
 
 from __future__ import annotations
@@ -15,9 +16,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, model_validator
 
 from tread_local.errors import TreadError
-
-STATE_KEY = "observation.state"
-ACTION_KEY = "action"
+from tread_local.formats.features import feature_for
 
 
 class KinematicsError(TreadError, ValueError):
@@ -69,22 +68,24 @@ def _columns(array: np.ndarray, cols: tuple[int, int], field: str, where: str) -
 def signals(arrays: dict[str, np.ndarray], fps: float, layout: StateLayout, where: str) -> Signals:
     """The episode's signals by `layout`. An episode without `observation.state` (or `action`) has no position
     (or command) signal; one whose state or action is narrower than the layout names is an error."""
-    state, action = arrays.get(STATE_KEY), arrays.get(ACTION_KEY)
+    state_key, action_key = feature_for("state", arrays), feature_for("action", arrays)
+    state = arrays[state_key] if state_key else None
+    action = arrays[action_key] if action_key else None
     velocity = command = opening = None
     if state is not None and len(state):
-        position = _columns(state, layout.position, STATE_KEY, where)
+        position = _columns(state, layout.position, state_key, where)
         step = np.diff(position, axis=0, append=position[-1:])  # frame t's motion to t+1
         if len(step) > 1:
             step[-1] = step[-2]  # the last frame repeats the one before
         velocity = step * fps
         if layout.gripper_state is not None:
-            opening = np.abs(_columns(state, layout.gripper_state, STATE_KEY, where)).sum(axis=1)
+            opening = np.abs(_columns(state, layout.gripper_state, state_key, where)).sum(axis=1)
     if action is not None and len(action) and layout.gripper_command is not None:
         col = layout.gripper_command
         if action.ndim != 2 or not -action.shape[1] <= col < action.shape[1]:
             width = action.shape[1] if action.ndim == 2 else "no"
             raise KinematicsError(
-                f"{where}: field '{ACTION_KEY}': {width} columns, but the state layout's gripper_command is column "
+                f"{where}: field '{action_key}': {width} columns, but the state layout's gripper_command is column "
                 f"{col} (set refine.state for this robot)"
             )
         command = np.where(action[:, col] > 0, 1.0, -1.0)

@@ -22,9 +22,9 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from tread_local.errors import DatasetError, TreadError
 from tread_local.export.mix import Mixture
+from tread_local.formats.features import either, feature_for
 from tread_local.formats.lerobot_v3 import LeRobotV3Dataset
 
-STATE_KEY, ACTION_KEY = "observation.state", "action"
 Encoder = Callable[[Sequence[str]], np.ndarray]  # texts -> (N, 384), as tread_local.eval.paraphrase.minilm_encoder
 
 
@@ -131,9 +131,9 @@ def load_mixture_data(
                 f"{ds.root}: field 'data.camera': {camera!r} is not a camera of domain {name} "
                 f"(its cameras: {', '.join(ds.video_keys) or 'none'})"
             )
-        if ACTION_KEY not in ds.numeric_keys:
-            raise RemixDataError(f"{ds.root}: no {ACTION_KEY!r} feature in meta/info.json, so nothing to imitate")
-    use_state = settings.use_state and all(STATE_KEY in ds.numeric_keys for ds in datasets.values())
+        if feature_for("action", ds.numeric_keys) is None:
+            raise RemixDataError(f"{ds.root}: no {either('action')} feature in meta/info.json, so nothing to imitate")
+    use_state = settings.use_state and all(feature_for("state", ds.numeric_keys) for ds in datasets.values())
     texts: dict[str, int] = {}
     domains = []
     for entry in mixture.datasets:
@@ -145,11 +145,10 @@ def load_mixture_data(
             if not frames or not meta.tasks:
                 raise RemixDataError(f"{ds.root}: episode {index}: no frames or no task to train on")
             arrays = ds.read_arrays(index)
+            action, state = feature_for("action", arrays), feature_for("state", arrays)
             images.append(_resize(ds.decode_frames(index, camera, frames), settings.image_size))
-            actions.append(arrays[ACTION_KEY].reshape(meta.length, -1)[frames])
-            states.append(
-                arrays[STATE_KEY].reshape(meta.length, -1)[frames] if use_state else np.zeros((len(frames), 0))
-            )
+            actions.append(arrays[action].reshape(meta.length, -1)[frames])
+            states.append(arrays[state].reshape(meta.length, -1)[frames] if use_state else np.zeros((len(frames), 0)))
             instructions.append(np.full(len(frames), texts.setdefault(meta.tasks[0], len(texts))))
             advance(1)
         domains.append(
