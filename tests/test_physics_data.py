@@ -1,6 +1,7 @@
 """The physics sample data: scripted robosuite demos simulated in the side venv (.venv/robosuite, built by
 scripts/setup.sh), their ground truth against the simulator's own phase switches, determinism, the written
-dataset. Small: two short episodes at 64x64 with one camera, simulated once per session."""
+dataset. Small: two short episodes at 64x64 with one camera, and one each of NutAssembly and Door without
+cameras, simulated once per session."""
 
 from __future__ import annotations
 
@@ -20,7 +21,11 @@ from tread_local.sample_data import AGENT_CAMERA
 from tread_local.sample_data.writer import write_sample_dataset
 
 SPECS = [("Lift", 7), ("Stack", 7)]
+MORE_SPECS = [("NutAssembly", 7), ("Door", 7)]  # arrays and ground truth only
 SIZE = 64
+PHASES = {"Lift": 4, "Stack": 8, "NutAssembly": 8, "Door": 9}
+HELD = {"Lift": "red cube", "Stack": "red cube", "NutAssembly": "square nut", "Door": "door handle"}
+EPISODES = pytest.mark.parametrize("episodes", ["physics_episodes", "more_episodes"])
 
 
 @pytest.fixture(scope="session")
@@ -30,12 +35,24 @@ def physics_episodes() -> list[PhysicsEpisode]:
 
 
 @pytest.fixture(scope="session")
+def more_episodes() -> list[PhysicsEpisode]:
+    return list(simulate(MORE_SPECS, cameras=()))
+
+
+def _episodes(request: pytest.FixtureRequest, name: str) -> list[tuple[str, PhysicsEpisode]]:
+    """(the task asked for, its episode) of the session fixture `name`."""
+    specs = {"physics_episodes": SPECS, "more_episodes": MORE_SPECS}[name]
+    return list(zip((t for t, _ in specs), request.getfixturevalue(name), strict=True))
+
+
+@pytest.fixture(scope="session")
 def physics_dataset(physics_episodes: list[PhysicsEpisode], tmp_path_factory: pytest.TempPathFactory) -> Path:
     return write_sample_dataset(tmp_path_factory.mktemp("physics") / "physics", physics_episodes, robot_type="panda")
 
 
-def test_demos_succeed_and_the_ground_truth_tiles_every_frame(physics_episodes: list[PhysicsEpisode]) -> None:
-    for (task, _), ep in zip(SPECS, physics_episodes, strict=True):
+@EPISODES
+def test_demos_succeed_and_the_ground_truth_tiles_every_frame(request: pytest.FixtureRequest, episodes: str) -> None:
+    for task, ep in _episodes(request, episodes):
         assert ep.task == task and ep.success and ep.fps == 20
         length = len(ep.state)
         assert len(ep.action) == len(ep.phase) == len(ep.object_xyz) == length
@@ -43,25 +60,32 @@ def test_demos_succeed_and_the_ground_truth_tiles_every_frame(physics_episodes: 
         assert gt.segments[0].start_frame == 0 and gt.length == length
         assert all(a.end_frame == b.start_frame for a, b in itertools.pairwise(gt.segments))
         assert gt.plan == list(ep.labels)  # every phase the script went through, in order, once
-        assert len(gt.plan) == (4 if task == "Lift" else 8)
+        assert len(gt.plan) == PHASES[task]
 
 
-def test_ground_truth_is_where_the_simulator_switched_phase(physics_episodes: list[PhysicsEpisode]) -> None:
-    for ep in physics_episodes:
-        starts = {s.label: s.start_frame for s in ep.segments}
+@EPISODES
+def test_ground_truth_is_where_the_simulator_switched_phase(request: pytest.FixtureRequest, episodes: str) -> None:
+    for task, ep in _episodes(request, episodes):
+        segment = {s.label: s for s in ep.segments}
         for s in ep.segments:
             assert set(ep.phase[s.start_frame : s.end_frame]) == {ep.labels.index(s.label)}
-        name = "red cube"
+        name, xyz = HELD[task], ep.object_xyz
+        grasp = segment[f"grasp the {name}"].start_frame
         grip = ep.action[:, -1]
         closes = [int(t) for t in np.flatnonzero((grip[1:] > 0) & (grip[:-1] < 0)) + 1]
         opens = [int(t) for t in np.flatnonzero((grip[1:] < 0) & (grip[:-1] > 0)) + 1]
-        assert closes[0] == starts[f"grasp the {name}"]  # grasping starts with the close command
-        lift = next(s for s in ep.segments if s.label == f"lift the {name}")
-        z = ep.object_xyz[:, 2]
-        assert z[lift.end_frame - 1] - z[lift.start_frame] > 0.05  # the lift phase lifts the object
-        assert np.ptp(z[: starts[f"grasp the {name}"]]) < 0.005  # nothing moves it before the grasp
-        if ep.task == "Stack":
-            assert opens[-1] == starts[f"release the {name}"]
+        assert closes[0] == grasp  # grasping starts with the close command
+        assert np.ptp(xyz[:grasp], axis=0).max() < 0.005  # nothing moves it before the grasp
+        if task != "Lift":
+            assert opens[-1] == segment[f"release the {name}"].start_frame
+        if task == "Door":  # the handle turned down, then pulled toward the robot (the door about its hinge)
+            turn, pull = segment["turn the handle"], segment["pull the door open"]
+            assert xyz[turn.start_frame, 2] - xyz[turn.end_frame - 1, 2] > 0.05
+            assert np.linalg.norm(xyz[pull.end_frame - 1] - xyz[pull.start_frame]) > 0.05
+            assert abs(ep.action[turn.start_frame : pull.end_frame, 3:6]).max() > 0  # the gripper turns with it
+        else:
+            lift = segment[f"lift the {name}"]
+            assert xyz[lift.end_frame - 1, 2] - xyz[lift.start_frame, 2] > 0.05  # the lift phase lifts the object
 
 
 def test_frames_and_state_layout(physics_episodes: list[PhysicsEpisode]) -> None:
@@ -104,8 +128,8 @@ def test_splits_keep_heldout_tasks_and_seeds_apart() -> None:
 
 
 def test_errors_name_what_is_missing(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
-    with pytest.raises(PhysicsError, match=r"tasks \['Door'\]: not among"):
-        next(simulate([("Door", 0)]))
+    with pytest.raises(PhysicsError, match=r"tasks \['Wipe'\]: not among"):
+        next(simulate([("Wipe", 0)]))
     with pytest.raises(PhysicsError, match=r"cameras \['frontview'\]"):
         next(simulate([("Lift", 0)], cameras=("frontview",)))
     with pytest.raises(PhysicsError, match="split 'test'"):

@@ -26,11 +26,11 @@ PYTHON_ENV = "TREAD_PHYSICS_PYTHON"  # another interpreter with requirements-phy
 # robosuite's cameras, written under the sample data's (and lerobot/libero's) keys
 CAMERAS = {"agentview": AGENT_CAMERA, "robot0_eye_in_hand": WRIST_CAMERA}
 # The kinematic segmenter's splits: tuned on dev, its failures studied on val, measured on heldout (tasks and a
-# seed neither of the others has: another object, and a two-step task among distractors).
+# seed neither of the others has: another object, a two-step task among distractors, and the nut on its peg).
 SPLITS: dict[str, tuple[tuple[str, ...], int]] = {
     "dev": (("Lift", "Stack"), 0),
-    "val": (("PickPlaceCan", "PickPlaceBread", "PickPlaceMilk"), 1),
-    "heldout": (("PickPlaceCereal", "PickPlaceCanBread"), 2),
+    "val": (("PickPlaceCan", "PickPlaceBread", "PickPlaceMilk", "Door"), 1),
+    "heldout": (("PickPlaceCereal", "PickPlaceCanBread", "NutAssembly"), 2),
 }
 
 
@@ -49,7 +49,7 @@ class PhysicsEpisode:
     phase: np.ndarray  # (T,) int: index into labels, non-decreasing
     state: np.ndarray  # (T, 8) float32: ee xyz, ee axis-angle, finger joints
     action: np.ndarray  # (T, 7) float32: OSC delta xyz, delta rotation, gripper command (-1 open, +1 close)
-    object_xyz: np.ndarray  # (T, 3) the manipulated object's position, metres (world frame)
+    object_xyz: np.ndarray  # (T, 3) world metres: the manipulated object (NutAssembly, Door: its handle)
     frames: dict[str, np.ndarray]  # dataset camera key -> uint8 (T, H, W, 3)
     success: bool  # robosuite's own success check at the end
 

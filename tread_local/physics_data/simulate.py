@@ -9,16 +9,18 @@ REQUEST.json: {"episodes": [{"task": "Lift", "seed": 3, "index": 0}, ...], "imag
 "cameras": ["agentview", "robot0_eye_in_hand"]}. For each episode it writes OUT_DIR/episode_<index>.npz:
 state (T, 8) float32 (LIBERO's layout: ee xyz, ee axis-angle, the two finger joints), action (T, 7)
 float32 (OSC delta xyz, delta rotation, gripper command -1 open / +1 close), phase (T,) int32 (the phase
-whose action frame t sends), object_xyz (T, 3) (the manipulated object), image_<camera> (T, H, W, 3) uint8,
-and a JSON string `meta` (task, instruction, phase labels, success). Frame t is the observation before
-action t, at the control rate (20 fps).
+whose action frame t sends), object_xyz (T, 3) (the manipulated object; NutAssembly and Door: its handle),
+image_<camera> (T, H, W, 3) uint8, and a JSON string `meta` (task, instruction, phase labels, success). Frame t
+is the observation before action t, at the control rate (20 fps).
 
 The script is a state machine: each phase ends on the simulator's own condition (the end effector within
-TOLERANCE of its waypoint, the fingers at rest), then holds for an optional pause; the next phase starts
-with the next action. Per episode (from its own rng, seeded by [seed, index, attempt]): object placement (robosuite's
-placement sampler), travel speed, per-phase pace, approach and carry heights, pauses, and sometimes a
-re-grasp (open, shift, close again) within the grasp phase. A demo that fails robosuite's success check is
-drawn again (rng [seed, index, attempt], at most ATTEMPTS). Deterministic per (task, seed, index).
+TOLERANCE of its waypoint, the gripper within ORI_TOLERANCE of its orientation, the fingers at rest, a door
+joint at its angle), then holds for an optional pause; the next phase starts with the next action. Per episode
+(from its own rng, seeded by [seed, index, attempt]): object placement (robosuite's placement sampler), travel
+speed, per-phase pace, approach and carry heights, pauses, the angles a door's handle and hinge are turned to,
+and sometimes a re-grasp (open, shift, close again) within the grasp phase. A demo that fails robosuite's
+success check is drawn again (rng [seed, index, attempt], at most ATTEMPTS). Deterministic per (task, seed,
+index).
 """
 
 from __future__ import annotations
@@ -33,14 +35,46 @@ import numpy as np
 
 FPS = 20
 POS_SCALE = 0.05  # metres per unit of OSC delta action (robosuite's default output_max)
+ROT_SCALE = 0.5  # radians per unit of OSC delta rotation action (robosuite's default output_max)
 TOLERANCE = 0.006  # metres: a waypoint is reached
+ORI_TOLERANCE = 0.05  # radians: an orientation is reached
+ANGULAR_SPEED = 1.0  # radians/second of a face() turn, before the episode's pace
+MAX_LEAD = 0.15  # radians a turn's reference may run ahead of the joint it turns
 SETTLE_S = 0.5  # seconds simulated (not recorded) after a reset
 ATTEMPTS = 3  # draws per episode until robosuite's success check passes (else the last is kept)
 MAX_SETTLE_S = 2.0  # a waypoint not reached within this after its reference ends counts as reached
+MAX_TURN_S = 8.0  # a joint not turned to its angle within this counts as turned (the demo then fails its check)
 # robosuite env per task; PickPlace<Object>: that object alone; PickPlaceCanBread: all four objects in the bin
-# (two of them distractors), the can then the bread put in their bins (a two-step task, 16 phases)
-TASKS = ("Lift", "Stack", "PickPlaceCan", "PickPlaceBread", "PickPlaceMilk", "PickPlaceCereal", "PickPlaceCanBread")
+# (two of them distractors), the can then the bread put in their bins (a two-step task, 16 phases); NutAssembly:
+# the square nut alone, picked by its handle and put around the square peg; Door: the latched door, its handle
+# grasped from the front, turned and pulled
+TASKS = (
+    "Lift",
+    "Stack",
+    "PickPlaceCan",
+    "PickPlaceBread",
+    "PickPlaceMilk",
+    "PickPlaceCereal",
+    "PickPlaceCanBread",
+    "NutAssembly",
+    "Door",
+)
 TWO_STEP = {"PickPlaceCanBread": ("can", "bread")}
+NUT_YAW = 0.2  # radians: NutAssembly's square nut turned at most this from the peg's sides (robosuite: any yaw)
+
+
+def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    """The rotation matrix of `angle` radians about `axis` (Rodrigues; any length but zero)."""
+    x, y, z = axis / np.linalg.norm(axis)
+    k = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+
+
+def _rotvec(rotation: np.ndarray) -> np.ndarray:
+    """The axis-angle vector of a rotation matrix (angles below pi)."""
+    angle = np.arccos(np.clip((np.trace(rotation) - 1) / 2, -1.0, 1.0))
+    axis = np.array([rotation[2, 1] - rotation[1, 2], rotation[0, 2] - rotation[2, 0], rotation[1, 0] - rotation[0, 1]])
+    return axis * (angle / (2 * np.sin(angle)) if angle > 1e-6 else 0.5)
 
 
 class Recorder:
@@ -54,6 +88,7 @@ class Recorder:
             self.obs, _, _, _ = env.step(np.array([0.0] * 6 + [-1.0]))
         self.speed = rng.uniform(0.12, 0.24)  # this episode's travel speed, metres/second
         self.command = -1.0
+        self.facing: np.ndarray | None = None  # an orientation held from face() on (else the action turns nothing)
         self.phase = -1
         self.labels: list[str] = []
         self.rows: dict[str, list] = {"state": [], "action": [], "phase": [], "object_xyz": []}
@@ -71,9 +106,22 @@ class Recorder:
         self.phase += 1
         self.labels.append(label)
 
+    @property
+    def orientation(self) -> np.ndarray:
+        """The gripper's rotation matrix (world frame)."""
+        x, y, z, w = self.obs["robot0_eef_quat"]
+        return np.array(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+            ]
+        )
+
     def step(self, target: np.ndarray) -> None:
         delta = np.clip((target - self.ee) / POS_SCALE, -1.0, 1.0)
-        action = np.concatenate([delta, np.zeros(3), [self.command]])
+        turn = np.zeros(3) if self.facing is None else _rotvec(self.facing @ self.orientation.T) / ROT_SCALE
+        action = np.concatenate([delta, np.clip(turn, -1.0, 1.0), [self.command]])
         quat = np.array(self.obs["robot0_eef_quat"], dtype=np.float64)  # xyzw
         angle = 2 * np.arccos(np.clip(quat[3], -1.0, 1.0))
         axis = quat[:3] / max(np.sqrt(1 - quat[3] ** 2), 1e-9)
@@ -117,9 +165,44 @@ class Recorder:
             if still >= 2 and k >= FPS // 4:
                 break
 
+    def face(self, turn: np.ndarray) -> None:
+        """Turn the gripper in place by `turn` (a rotation vector, world frame) and hold the orientation it turns
+        to from then on; ends within ORI_TOLERANCE of it (or MAX_SETTLE_S after the turn's reference ends)."""
+        start, hold = self.orientation, self.ee
+        n = max(4, round(np.linalg.norm(turn) / (ANGULAR_SPEED * self.rng.uniform(0.8, 1.25)) * FPS))
+        for k in range(1, n + 1):
+            tau = k / n
+            self.facing = _rotation(turn, np.linalg.norm(turn) * tau**3 * (10 - 15 * tau + 6 * tau**2)) @ start
+            self.step(hold)
+        for _ in range(round(MAX_SETTLE_S * FPS)):
+            if np.linalg.norm(_rotvec(self.facing @ self.orientation.T)) < ORI_TOLERANCE:
+                break
+            self.step(hold)
 
-def _pick_and_place(rec: Recorder, name: str, grasp_z: float, goal: np.ndarray | None, place_z: float) -> None:
-    """approach, descend, grasp, lift[, move, place, release, retreat] for the object at rec.obj()."""
+    def turn(self, joint: int, until: float, pace: float = 1.0) -> None:
+        """Turn the gripper (after face()) with what it holds about `joint`'s hinge axis until the joint's angle
+        reaches `until` (or MAX_TURN_S): a rigid rotation of the grasp, its reference at most MAX_LEAD ahead."""
+        data = self.env.sim.data
+        address = self.env.sim.model.jnt_qposadr[joint]
+        pivot, axis = np.array(data.xanchor[joint]), np.array(data.xaxis[joint])
+        arm, facing, start = self.ee - pivot, self.facing, data.qpos[address]
+        sense = np.sign(until - start)
+        radius = max(np.linalg.norm(arm - axis * (arm @ axis)), 0.02)
+        rate = self.speed * pace * self.rng.uniform(0.8, 1.25) / radius / FPS  # radians per frame
+        angle = 0.0
+        for _ in range(round(MAX_TURN_S * FPS)):
+            turned = (data.qpos[address] - start) * sense
+            if turned >= abs(until - start):
+                break
+            angle = min(angle + rate, turned + MAX_LEAD)
+            rotation = _rotation(axis, sense * angle)
+            self.facing = rotation @ facing
+            self.step(pivot + rotation @ arm)
+        self.facing = _rotation(axis, data.qpos[address] - start) @ facing  # held as turned, not as led
+
+
+def _grasp(rec: Recorder, name: str, grasp_z: float) -> None:
+    """approach, descend, grasp the object at rec.obj() (its xy, at grasp_z) from above."""
     rng = rec.rng
     obj = np.array(rec.obj())
     above = np.array([*obj[:2], grasp_z + rng.uniform(0.07, 0.14)])
@@ -130,41 +213,75 @@ def _pick_and_place(rec: Recorder, name: str, grasp_z: float, goal: np.ndarray |
     rec.begin(f"descend to the {name}")
     rec.move(grasp, pace=0.6)
     rec.pause(0.2)
+    _close(rec, name, grasp)
+
+
+def _close(rec: Recorder, name: str, grasp: np.ndarray) -> None:
+    """grasp at `grasp`, sometimes with a small re-grasp (open, shift a little, close again)."""
+    rng = rec.rng
     rec.begin(f"grasp the {name}")
     rec.grip(1.0)
-    if rng.random() < 0.25:  # a small re-grasp: open, shift a little, close again
+    if rng.random() < 0.25:
         rec.grip(-1.0)
         rec.move(grasp + np.array([*rng.uniform(-0.006, 0.006, 2), rng.uniform(-0.004, 0.0)]), pace=0.3)
         rec.grip(1.0)
     rec.pause(0.3)
-    carry_z = max(grasp_z, place_z) + rng.uniform(0.1, 0.18)
+
+
+def _release(rec: Recorder, name: str, frame: np.ndarray | None = None) -> None:
+    """release, then move the gripper away: up and a little aside, in `frame`'s axes where given (a rotation
+    matrix; its z the way out), else the world's."""
+    rng = rec.rng
+    rec.begin(f"release the {name}")
+    rec.grip(-1.0)
+    rec.pause(0.3)
+    rec.begin("move the gripper away")
+    away = np.array([rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03), rng.uniform(0.07, 0.12)])
+    rec.move(rec.ee + (away if frame is None else frame @ away))
+
+
+def _pick_and_place(
+    rec: Recorder,
+    name: str,
+    grasp_z: float,
+    goal: Callable[[], np.ndarray] | None,
+    place_z: float,
+    *,
+    goal_name: str = "its goal",
+    top_z: float = 0.0,
+) -> None:
+    """approach, descend, grasp, lift[, move, place, release, retreat] for the object at rec.obj(), carried above
+    grasp_z, place_z and top_z (the top of what it is carried over); goal(): where the gripper puts it down (asked
+    once it is lifted); goal_name: the goal in the labels."""
+    rng = rec.rng
+    _grasp(rec, name, grasp_z)
+    carry_z = max(grasp_z, place_z, top_z) + rng.uniform(0.1, 0.18)
     rec.begin(f"lift the {name}")
     rec.move(np.array([*rec.ee[:2], carry_z]), pace=0.8)
     rec.pause()
     if goal is None:
         return
-    rec.begin(f"move the {name} over its goal")
-    rec.move(np.array([*goal[:2], carry_z]))
+    xy = goal()[:2]
+    rec.begin(f"move the {name} over {goal_name}")
+    rec.move(np.array([*xy, carry_z]))
     rec.pause()
     rec.begin(f"lower the {name}")
-    rec.move(np.array([*goal[:2], place_z]), pace=0.6)
+    rec.move(np.array([*xy, place_z]), pace=0.6)
     rec.pause(0.2)
-    rec.begin(f"release the {name}")
-    rec.grip(-1.0)
-    rec.pause(0.3)
-    rec.begin("move the gripper away")
-    rec.move(rec.ee + np.array([rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03), rng.uniform(0.07, 0.12)]))
+    _release(rec, name)
 
 
 def make_env(task: str, cameras: list[str], size: int, seed: int):
     import robosuite as suite
 
     kwargs = {}
-    if task in TWO_STEP:
+    if task == "NutAssembly":
+        kwargs = {"single_object_mode": 2, "nut_type": "square"}
+    elif task in TWO_STEP:
         kwargs = {"single_object_mode": 0}
     elif task.startswith("PickPlace"):
         kwargs = {"single_object_mode": 2, "object_type": task.removeprefix("PickPlace").lower()}
-    return suite.make(
+    env = suite.make(
         "PickPlace" if task.startswith("PickPlace") else task,
         robots="Panda",
         has_renderer=False,
@@ -180,6 +297,9 @@ def make_env(task: str, cameras: list[str], size: int, seed: int):
         hard_reset=False,  # the env is made for one episode: a hard reset would only rebuild it
         **kwargs,
     )
+    if task == "NutAssembly":  # the handle toward the robot, give or take NUT_YAW: the fingers close across it
+        env.placement_initializer.samplers["SquareNutSampler"].rotation = (np.pi - NUT_YAW, np.pi + NUT_YAW)
+    return env
 
 
 def run_episode(env, task: str, rng: np.random.Generator, cameras: list[str]) -> tuple[Recorder, str, bool]:
@@ -194,8 +314,12 @@ def run_episode(env, task: str, rng: np.random.Generator, cameras: list[str]) ->
         rec = Recorder(env, rng, lambda: data.body_xpos[env.cubeA_body_id], cameras)
         below = np.array(data.body_xpos[env.cubeB_body_id])
         place_z = below[2] + 0.045  # cube B's top plus half of cube A (robosuite's cubes: 2-2.5 cm half sizes)
-        _pick_and_place(rec, "red cube", rec.obj()[2], below, place_z)
+        _pick_and_place(rec, "red cube", rec.obj()[2], lambda: below, place_z)
         return rec, "stack the red cube on the green cube", bool(env._check_success())
+    if task == "NutAssembly":
+        return _nut_assembly(env, rng, cameras)
+    if task == "Door":
+        return _door(env, rng, cameras)
     names = TWO_STEP.get(task) or (task.removeprefix("PickPlace").lower(),)
     rec = Recorder(env, rng, lambda: np.zeros(3), cameras)
     for name in names:
@@ -203,10 +327,61 @@ def run_episode(env, task: str, rng: np.random.Generator, cameras: list[str]) ->
         rec.obj = lambda body=body: data.body_xpos[body]
         goal = env.target_bin_placements[env.object_to_id[name]]
         lift = {"milk": 0.02, "cereal": 0.03}.get(name, 0.0)  # tall boxes: grasped above their centre
-        _pick_and_place(rec, name, rec.obj()[2] + lift, goal, goal[2] + 0.1)
+        _pick_and_place(rec, name, rec.obj()[2] + lift, lambda goal=goal: goal, goal[2] + 0.1)
     env._check_success()  # updates objects_in_bins
     placed = [bool(env.objects_in_bins[env.object_to_id[n]]) for n in names]
     return rec, f"put the {' then the '.join(names)} in {'their bins' if len(names) > 1 else 'its bin'}", all(placed)
+
+
+def _nut_assembly(env, rng: np.random.Generator, cameras: list[str]) -> tuple[Recorder, str, bool]:
+    """The square nut picked by its handle and dropped around the square peg (the nut's centre over the peg)."""
+    data, model = env.sim.data, env.sim.model
+    rec = Recorder(env, rng, lambda: data.site_xpos[env.object_site_ids[env.nut_id]], cameras)
+    nut = env.obj_body_id[env.nuts[env.nut_id].name]
+    peg = np.array(data.body_xpos[env.peg1_body_id])
+    top_z = peg[2] + model.geom_size[model.body_geomadr[env.peg1_body_id]][2]
+
+    def over_peg() -> np.ndarray:
+        """Where the gripper holds the nut with its centre over the peg."""
+        return peg + rec.ee - data.body_xpos[nut]
+
+    z = rec.obj()[2]
+    _pick_and_place(rec, "square nut", z, over_peg, z + 0.015, goal_name="the peg", top_z=top_z)
+    return rec, "put the square nut on its peg", bool(env._check_success())
+
+
+def _door(env, rng: np.random.Generator, cameras: list[str]) -> tuple[Recorder, str, bool]:
+    """The door's handle grasped from the front (the gripper level, pointing at the door, its fingers above and below
+    the handle), turned down (the latch), pulled (the door about its hinge) and let turn back before the release."""
+    data, model = env.sim.data, env.sim.model
+    rec = Recorder(env, rng, lambda: env._handle_xpos, cameras)
+    hinge, latch = (model.joint_name2id(j) for j in env.door.joints)
+    inward = np.array(data.xaxis[latch])  # the latch's axis: level, into the door
+    grasp = rec.obj() - inward * rng.uniform(0.0, 0.008)
+    rec.begin("approach the door handle")
+    rec.move(grasp - inward * rng.uniform(0.12, 0.16))
+    rec.pause()
+    rec.begin("face the door handle")
+    up = np.array([0.0, 0.0, 1.0])
+    level = np.column_stack([np.cross(up, inward), up, inward])  # robot0_eef_quat's axes: y along the fingers
+    rec.face(_rotvec(level @ rec.orientation.T))
+    rec.face(-np.pi * inward)  # then the fingers rolled over: the wrist's room to turn the handle down
+    rec.pause(0.2)
+    rec.begin("reach the door handle")
+    rec.move(grasp, pace=0.5)
+    rec.pause(0.2)
+    _close(rec, "door handle", grasp)
+    rec.begin("turn the handle")
+    rec.turn(latch, rng.uniform(1.3, 1.45), pace=0.5)
+    rec.pause(0.2)
+    rec.begin("pull the door open")
+    rec.turn(hinge, rng.uniform(0.32, 0.37), pace=0.6)  # short of the hinge's stop (0.4), open past 0.3
+    rec.pause(0.3)
+    rec.begin("let the handle turn back")
+    rec.turn(latch, rng.uniform(0.0, 0.2), pace=0.5)
+    rec.pause(0.2)
+    _release(rec, "door handle", rec.facing @ np.diag([1.0, -1.0, -1.0]))  # out the way the gripper points in
+    return rec, "open the door", bool(env._check_success())
 
 
 def main(request_path: str, out_dir: str) -> None:
