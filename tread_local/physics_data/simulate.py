@@ -345,8 +345,8 @@ def _nut_assembly(env, rng: np.random.Generator, cameras: list[str]) -> tuple[Re
         """Where the gripper holds the nut with its centre over the peg."""
         return peg + rec.ee - data.body_xpos[nut]
 
-    z = rec.obj()[2]
-    _pick_and_place(rec, "square nut", z, over_peg, z + 0.015, goal_name="the peg", top_z=top_z)
+    z = rec.obj()[2] + 0.006  # the handle is 2 cm thick: grasped above its middle, the fingertips off the table
+    _pick_and_place(rec, "square nut", z, over_peg, z + 0.01, goal_name="the peg", top_z=top_z)
     return rec, "put the square nut on its peg", bool(env._check_success())
 
 
@@ -375,7 +375,7 @@ def _door(env, rng: np.random.Generator, cameras: list[str]) -> tuple[Recorder, 
     rec.turn(latch, rng.uniform(1.3, 1.45), pace=0.5)
     rec.pause(0.2)
     rec.begin("pull the door open")
-    rec.turn(hinge, rng.uniform(0.32, 0.37), pace=0.6)  # short of the hinge's stop (0.4), open past 0.3
+    rec.turn(hinge, rng.uniform(0.34, 0.38), pace=0.6)  # short of the hinge's stop (0.4), open past 0.3
     rec.pause(0.3)
     rec.begin("let the handle turn back")
     rec.turn(latch, rng.uniform(0.0, 0.2), pace=0.5)
