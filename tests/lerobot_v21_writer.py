@@ -42,9 +42,9 @@ def main(npz: str, root: str) -> None:
         image_writer_threads=0,
     )
     for e, task in enumerate(info["tasks"]):
-        keys = [*info["cameras"], *info["numeric"]]
-        for t in range(len(z[f"e{e}/{keys[0]}"])):
-            dataset.add_frame({key: z[f"e{e}/{key}"][t] for key in keys}, task=task)
+        episode = {key: z[f"e{e}/{key}"] for key in [*info["cameras"], *info["numeric"]]}  # each read once
+        for t in range(len(next(iter(episode.values())))):
+            dataset.add_frame({key: values[t] for key, values in episode.items()}, task=task)
         dataset.save_episode()
 
 

@@ -9,8 +9,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -18,9 +16,12 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from conftest import SchemaAnswers
+from source_writers import V21_REPO_ID as REPO_ID
+from source_writers import v21_arrays as episode_arrays
+from source_writers import write_with_lerobot_033
 from test_bad_input import one_line_error
 from test_lerobot_v3 import coded_frames, frame_code, read_codes
-from test_openpi_v21 import V21_DIR, _openpi_stubs, read_v21
+from test_openpi_v21 import _openpi_stubs, read_v21
 from typer.testing import CliRunner
 
 from tread_local.cli import app
@@ -41,8 +42,6 @@ from tread_local.remix.data import DataSettings, load_mixture_data
 from tread_local.sources import open_source, source_kind
 
 cli = CliRunner()
-WRITER = Path(__file__).with_name("lerobot_v21_writer.py")
-REPO_ID = "local/v21"
 FPS = 20
 CAMERAS = ("observation.images.image", "observation.images.wrist_image")  # openpi's LIBERO names
 TASKS = (
@@ -58,55 +57,15 @@ IMAGE_KEYS = ("image", "wrist_image")
 LENGTHS = (18, 20, 18, 19, 18, 18, 22)  # >= 3 minimum segments (6 frames): the schema answers plan 3 sub-tasks
 
 
-def episode_arrays(e: int, n: int) -> dict[str, np.ndarray]:
-    t = np.arange(n, dtype=np.float32)
-    return {
-        "observation.state": np.stack([np.full(n, e), t, t / 3, -t, t / 7, np.sin(t), np.cos(t), t * e], 1),
-        "action": np.stack([t * k / 7 - e for k in range(7)], 1),
-    }
-
-
 def expected_codes(camera: int, e: int, frames: range) -> list[int]:
     return [frame_code(camera, e, i) for i in frames]
-
-
-def write_with_lerobot_033(
-    tmp: Path, cameras: tuple[str, ...], camera_dtype: str, numeric: tuple[str, str], lengths, fps: int
-) -> Path:
-    """Episodes of coded frames (camera c of episode e shows frame_code(c, e, t)) and episode_arrays, written by
-    lerobot 0.3.3 at <tmp>/home/local/v21 (the $HF_LEROBOT_HOME layout in which lerobot 0.3.3 reads it back)."""
-    if not (V21_DIR / "lerobot-0.3.3.dist-info").is_dir():
-        pytest.fail(f"{V21_DIR}: no lerobot 0.3.3 (run scripts/setup.sh)")
-    arrays: dict[str, np.ndarray] = {}
-    for e, n in enumerate(lengths):
-        for c, cam in enumerate(cameras):
-            arrays[f"e{e}/{cam}"] = coded_frames(frame_code(c, e, np.arange(n)))
-        for key, values in zip(numeric, episode_arrays(e, n).values(), strict=True):
-            arrays[f"e{e}/{key}"] = values.astype(np.float32)
-    info = {"fps": fps, "cameras": cameras, "camera_dtype": camera_dtype, "numeric": numeric}
-    info["tasks"] = TASKS[: len(lengths)]
-    np.savez(tmp / "episodes.npz", info=np.array(json.dumps(info)), **arrays)
-    root = tmp / "home" / REPO_ID
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(V21_DIR), *filter(None, [os.environ.get("PYTHONPATH")])])}
-    env |= {"HF_HUB_OFFLINE": "1", "HF_DATASETS_CACHE": str(tmp / "hf_datasets")}
-    proc = subprocess.run(
-        [sys.executable, str(WRITER), str(tmp / "episodes.npz"), str(root)],
-        check=False,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    assert json.loads((root / "meta/info.json").read_text())["codebase_version"] == "v2.1"
-    return root
 
 
 @pytest.fixture(scope="session")
 def v21_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """7 episodes, 2 cameras of 64x64 coded frames (mp4: lerobot 0.3.3's AV1), state (8) and action (7)."""
     tmp = tmp_path_factory.mktemp("v21")
-    return write_with_lerobot_033(tmp, CAMERAS, "video", ("observation.state", "action"), LENGTHS, FPS)
+    return write_with_lerobot_033(tmp, CAMERAS, "video", ("observation.state", "action"), LENGTHS, FPS, TASKS)
 
 
 @pytest.fixture(scope="session")
@@ -114,7 +73,7 @@ def v21_image_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """As openpi's LIBERO copy stores it: cameras `image` and `wrist_image` as PNG in the parquet, `state` and
     `actions`, 10 fps; 3 episodes."""
     tmp = tmp_path_factory.mktemp("v21img")
-    return write_with_lerobot_033(tmp, IMAGE_KEYS, "image", ("state", "actions"), LENGTHS[:3], 10)
+    return write_with_lerobot_033(tmp, IMAGE_KEYS, "image", ("state", "actions"), LENGTHS[:3], 10, TASKS[:3])
 
 
 def copy_of(v21_dataset: Path, dest: Path) -> Path:

@@ -17,8 +17,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from source_writers import INSTRUCTION, expected_arrays, upright, write_libero
 from test_bad_input import one_line_error
-from test_lerobot_v3 import coded_episode, coded_frames, frame_code, read_codes
+from test_lerobot_v3 import coded_episode, frame_code, read_codes
 from typer.testing import CliRunner
 
 from tread_local.cli import app
@@ -31,61 +32,6 @@ from tread_local.sources.lerobot_v3 import open_lerobot_v3
 from tread_local.sources.libero_hdf5 import AGENT_CAMERA, WRIST_CAMERA, open_libero_hdf5
 
 cli = CliRunner()
-INSTRUCTION = "put the black bowl on the plate"
-CAMERA_FIELDS = {AGENT_CAMERA: "agentview_rgb", WRIST_CAMERA: "eye_in_hand_rgb"}
-
-
-def upright(tag: int, length: int) -> dict[str, np.ndarray]:
-    """The frames as they should be seen: camera c shows frame_code(c, tag, t)."""
-    t = np.arange(length)
-    return {key: coded_frames(frame_code(c, tag, t)) for c, key in enumerate(CAMERA_FIELDS)}
-
-
-def expected_arrays(tag: int, length: int) -> dict[str, np.ndarray]:
-    """float64 as LIBERO stores them: ee_pos (3), ee_ori (3), gripper_states (2), actions (7)."""
-    t = np.arange(length, dtype=np.float64)
-    return {
-        "ee_pos": np.stack([np.full(length, tag), t, t / 3], 1),
-        "ee_ori": np.stack([np.sin(t), np.cos(t), t / 10], 1),
-        "gripper_states": np.stack([t / 100, -t / 100], 1),
-        "actions": np.stack([t * k / 7 - tag for k in range(7)], 1),
-    }
-
-
-def write_libero(
-    path: Path,
-    demos: dict[int, int],
-    *,
-    instruction: str | None = INSTRUCTION,
-    control_freq: int | None = 20,
-    tag0: int = 0,
-) -> Path:
-    """A LIBERO-layout file with data/demo_<n> of the given lengths; demo n's frames carry tag tag0 + n."""
-    with h5py.File(path, "w") as f:
-        data = f.create_group("data")
-        if instruction is not None:
-            data.attrs["problem_info"] = json.dumps(
-                {"problem_name": "libero_tabletop_manipulation", "language_instruction": instruction}
-            )
-        env_kwargs = {"robots": ["Panda"]} | ({"control_freq": control_freq} if control_freq else {})
-        data.attrs["env_args"] = json.dumps(
-            {"type": 1, "env_name": "Libero_Tabletop_Manipulation", "env_kwargs": env_kwargs}
-        )
-        data.attrs["num_demos"] = len(demos)
-        for n, length in demos.items():
-            demo = data.create_group(f"demo_{n}")
-            demo.attrs["num_samples"] = length
-            for key, frames in upright(tag0 + n, length).items():
-                demo.create_dataset(f"obs/{CAMERA_FIELDS[key]}", data=frames[:, ::-1, ::-1])  # as OpenGL left them
-            arrays = expected_arrays(tag0 + n, length)
-            for name in ("ee_pos", "ee_ori", "gripper_states"):
-                demo.create_dataset(f"obs/{name}", data=arrays[name])
-            demo.create_dataset("obs/joint_states", data=np.zeros((length, 7)))
-            demo.create_dataset("actions", data=arrays["actions"])
-            demo.create_dataset("rewards", data=(np.arange(length) == length - 1).astype(np.uint8))
-            demo.create_dataset("dones", data=(np.arange(length) == length - 1).astype(np.uint8))
-            demo.create_dataset("states", data=np.zeros((length, 9)))
-    return path
 
 
 def state_of(tag: int, length: int) -> np.ndarray:

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import SchemaAnswers
+from source_writers import V21_DIR
 from typer.testing import CliRunner
 
 from tread_local.cli import app
@@ -40,9 +41,7 @@ from tread_local.formats.lerobot_v3 import (
 from tread_local.formats.lerobot_v21 import video_files, write_v21
 from tread_local.labels import read_labels
 
-REPO = Path(__file__).resolve().parents[1]
 READER = Path(__file__).with_name("lerobot_v21_reader.py")
-V21_DIR = Path(os.environ.get("TREAD_LEROBOT_V21_DIR", REPO / ".venv" / "lerobot-v21"))  # scripts/setup.sh
 HORIZON = 10  # pi0_fast_libero's action_horizon: the delta_timestamps openpi asks for
 LOSSY_MAX = 48  # h264 yuv420p CRF 18 re-encoding of the sample's frames: 35-36 measured, at sharp colour edges
 LOSSY_MEAN = 2.5  # mean absolute pixel difference: about 1.4 measured

@@ -13,7 +13,6 @@ import ast
 import importlib.util
 import json
 import os
-import subprocess
 import sys
 import textwrap
 from pathlib import Path
@@ -21,8 +20,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import SchemaAnswers
+from source_writers import rlds_arrays as source_arrays
+from source_writers import run_script, write_rlds
 from test_bad_input import one_line_error
-from test_lerobot_v3 import coded_frames, frame_code, read_codes
+from test_lerobot_v3 import frame_code, read_codes
 from typer.testing import CliRunner
 
 from tread_local.cli import app
@@ -46,70 +47,6 @@ cli = CliRunner()
 OCTO_PYTHON = Path(__file__).resolve().parents[1] / ".venv" / "octo-tf215" / "bin" / "python"  # scripts/setup.sh
 TASKS = ("put the bowl on the plate", "open the top drawer")
 LENGTHS = (30, 24, 27, 26)
-CAMERAS = ("image", "wrist_image")
-
-# Writes an OXE-style RLDS dataset with tensorflow-datasets' adhoc builder (the arrays come from an npz), then
-# damages it as asked: one record rewritten without a feature, the last shard cut short.
-WRITER = textwrap.dedent(
-    """
-    import json, sys
-    import numpy as np
-    import tensorflow as tf
-    import tensorflow_datasets as tfds
-
-    job = json.loads(sys.argv[1])
-    z = np.load(job["arrays"])
-    f = tfds.features
-    img = lambda: f.Image(shape=(64, 64, 3), dtype=np.uint8, encoding_format="jpeg")
-    step = {
-        "observation": f.FeaturesDict({"image": img(), "wrist_image": img(),
-                                       "state": f.Tensor(shape=(8,), dtype=np.float32),
-                                       "joint_state": f.Tensor(shape=(7,), dtype=np.float32)}),
-        "action": f.Tensor(shape=(7,), dtype=np.float32),
-        "reward": f.Scalar(dtype=np.float32), "discount": f.Scalar(dtype=np.float32),
-        "is_first": f.Scalar(dtype=np.bool_), "is_last": f.Scalar(dtype=np.bool_),
-        "is_terminal": f.Scalar(dtype=np.bool_),
-    }
-    in_episode = job.get("episode_language", False)  # else per step
-    text = {"language_instruction": f.Text()}
-    meta = {"file_path": f.Text(), **(text if in_episode else {})}
-    features = f.FeaturesDict({"steps": f.Dataset({**step, **({} if in_episode else text)}),
-                               "episode_metadata": f.FeaturesDict(meta)})
-
-    def episodes():
-        for e, (task, n) in enumerate(zip(job["tasks"], job["lengths"])):
-            steps = [{
-                "observation": {k: z[f"{e}/{k}"][t] for k in ("image", "wrist_image", "state", "joint_state")},
-                "action": z[f"{e}/action"][t], **({} if in_episode else {"language_instruction": task}),
-                "reward": float(t == n - 1), "discount": 1.0,
-                "is_first": t == 0, "is_last": t == n - 1, "is_terminal": t == n - 1,
-            } for t in range(n)]
-            meta = {"file_path": f"demo_{e}.hdf5", **({"language_instruction": task} if in_episode else {})}
-            yield f"{e:04d}", {"steps": steps, "episode_metadata": meta}
-
-    b = tfds.dataset_builders.store_as_tfds_dataset(
-        name=job["name"], version="1.0.0", features=features, split_datasets={"train": episodes()},
-        data_dir=job["data_dir"], disable_shuffling=True,
-        download_config=tfds.download.DownloadConfig(num_shards=job["shards"]))
-    split = b.info.splits["train"]
-    files, lengths = [str(p) for p in split.filepaths], split.shard_lengths
-    if job.get("drop"):
-        episode, key = job["drop"]
-        shard = next(i for i in range(len(lengths)) if episode < sum(lengths[: i + 1]))
-        records = [r.numpy() for r in tf.data.TFRecordDataset(files[shard])]
-        k = episode - sum(lengths[:shard])
-        example = tf.train.Example.FromString(records[k])
-        del example.features.feature[key]
-        records[k] = example.SerializeToString()
-        with tf.io.TFRecordWriter(files[shard]) as w:
-            for r in records:
-                w.write(r)
-    if job.get("truncate"):
-        with open(files[-1], "r+b") as fh:
-            fh.truncate(fh.seek(0, 2) - job["truncate"])
-    print(json.dumps({"builder": str(b.data_dir), "files": files, "lengths": lengths}))
-    """
-)
 
 # Reads builder folders with tfds.builder_from_directory: every step field of every episode of every split.
 READER = textwrap.dedent(
@@ -149,45 +86,9 @@ READER = textwrap.dedent(
 )
 
 
-def _child(script: str, job: dict, tmp: Path, python: str = sys.executable) -> dict:
-    path = tmp / f"script_{abs(hash(script)) % 10**8}.py"
-    path.write_text(script)
-    env = {"TF_CPP_MIN_LOG_LEVEL": "2", "PATH": "/usr/bin:/bin", "HOME": str(tmp), "PYTHONPATH": ""}
-    proc = subprocess.run([python, str(path), json.dumps(job)], capture_output=True, text=True, env=env)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return json.loads(proc.stdout.strip().splitlines()[-1])
-
-
-def source_arrays(e: int, n: int) -> dict[str, np.ndarray]:
-    t = np.arange(n, dtype=np.float64)
-    numbers = {
-        "state": np.stack([np.full(n, e), t, t / 3, np.sin(t), np.cos(t), t / 10, t / 100, -t / 100], 1),
-        "joint_state": np.stack([t * k / 9 + e for k in range(7)], 1),
-        "action": np.stack([t * k / 7 - e for k in range(7)], 1),
-    }
-    images = {key: coded_frames(frame_code(c, e, np.arange(n))) for c, key in enumerate(CAMERAS)}
-    return images | {k: v.astype(np.float32) for k, v in numbers.items()}
-
-
-def write_rlds(tmp: Path, name: str, lengths=LENGTHS, tasks=None, shards: int = 2, **damage) -> dict:
-    tasks = tasks or [TASKS[e % 2] for e in range(len(lengths))]
-    arrays = {f"{e}/{k}": v for e, n in enumerate(lengths) for k, v in source_arrays(e, n).items()}
-    np.savez(tmp / f"{name}.npz", **arrays)
-    job = {
-        "name": name,
-        "data_dir": str(tmp / "rlds"),
-        "arrays": str(tmp / f"{name}.npz"),
-        "tasks": list(tasks),
-        "lengths": list(lengths),
-        "shards": shards,
-        **damage,
-    }
-    return _child(WRITER, job, tmp)
-
-
 def read_rlds(builders: dict[str, Path], tmp: Path, python: str = sys.executable) -> tuple[dict, dict]:
     job = {"builders": {k: str(v) for k, v in builders.items()}, "arrays": str(tmp / "read.npz")}
-    out = _child(READER, job, tmp, python)
+    out = run_script(READER, job, tmp, python)
     with np.load(job["arrays"]) as z:
         return out, {k: z[k] for k in z.files}
 
@@ -195,7 +96,7 @@ def read_rlds(builders: dict[str, Path], tmp: Path, python: str = sys.executable
 @pytest.fixture(scope="module")
 def source(tmp_path_factory) -> dict:
     tmp = tmp_path_factory.mktemp("rlds_source")
-    return write_rlds(tmp, "oxe_toy")
+    return write_rlds(tmp, "oxe_toy", LENGTHS, [TASKS[e % 2] for e in range(len(LENGTHS))])
 
 
 @pytest.fixture(scope="module")
@@ -303,7 +204,7 @@ def test_the_rlds_written_back_keeps_the_source_names_and_steps(relabelled, sour
 def test_an_episode_level_language_key(tmp_path) -> None:
     """language: episode_metadata/<key>: the copy's tasks come from it, and the RLDS written back holds the
     new instruction there, the steps unchanged."""
-    written = write_rlds(tmp_path, "oxe_meta", lengths=(12, 14), episode_language=True)
+    written = write_rlds(tmp_path, "oxe_meta", (12, 14), TASKS, episode_language=True)
     section = RldsSection(language="episode_metadata/language_instruction")
     line = one_line_error(cli.invoke(app, ["decompose", "-d", written["builder"], "-o", str(tmp_path / "o")]))
     assert (
