@@ -40,6 +40,8 @@ import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
+from fresh_process import child_requested, run_child, serve_child
+
 REPO = Path(__file__).resolve().parent.parent
 BASELINE = "ce41cca"  # main before the streaming runner (batch by batch, stage by stage)
 SIM_SLOTS, SIM_LATENCY_S = 64, 0.5
@@ -319,21 +321,15 @@ def _measure(tree: Path, spec: dict) -> dict:
     shutil.rmtree(spec["out"], ignore_errors=True)
     spec_file = Path(spec["out"] + ".json")
     spec_file.write_text(json.dumps(spec | {"tree": str(tree)}))
-    env = os.environ | {"PYTHONPATH": str(tree), "HF_HUB_OFFLINE": "1"}
-    done = subprocess.run(
-        [sys.executable, __file__, "--child", str(spec_file)], env=env, capture_output=True, text=True, cwd=tree
-    )
-    lines = [line for line in done.stdout.splitlines() if line.startswith("RESULT ")]
-    if done.returncode or not lines:
-        raise SystemExit(f"run {spec} failed ({done.returncode}):\n{done.stderr[-4000:]}")
+    result = run_child(__file__, spec_file, pythonpath=tree, cwd=tree, what=f"run {spec}")
     shutil.rmtree(spec["out"], ignore_errors=True)
     spec_file.unlink()
-    return json.loads(lines[-1][len("RESULT ") :])
+    return result
 
 
 def main() -> None:
-    if sys.argv[1:2] == ["--child"]:
-        print("RESULT " + json.dumps(_child(json.loads(Path(sys.argv[2]).read_text()))), flush=True)
+    if child_requested():
+        serve_child(_child)
         return
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", default="100,1000,10000", help="episode counts for the new runner")

@@ -26,11 +26,12 @@ import json
 import os
 import resource
 import shutil
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from fresh_process import child_requested, run_child, serve_child
 
 REPO = Path(__file__).resolve().parent.parent
 KINDS = ("rlds", "lerobot_v21", "libero_hdf5")
@@ -136,19 +137,12 @@ def measure(kind: str, n: int, source: Path, out: Path) -> dict:
     out.mkdir(parents=True)
     spec = out / "spec.json"
     spec.write_text(json.dumps({"dataset": str(source), "out": str(out / "run")}))
-    env = os.environ | {"PYTHONPATH": str(REPO), "HF_HUB_OFFLINE": "1"}
-    done = subprocess.run(
-        [sys.executable, __file__, "--child", str(spec)], env=env, capture_output=True, text=True, cwd=REPO
-    )
-    lines = [line for line in done.stdout.splitlines() if line.startswith("RESULT ")]
-    if done.returncode or not lines:
-        raise SystemExit(f"{kind} N={n} failed ({done.returncode}):\n{done.stderr[-4000:]}")
-    return json.loads(lines[-1][len("RESULT ") :])
+    return run_child(__file__, spec, pythonpath=REPO, cwd=REPO, what=f"{kind} N={n}")
 
 
 def main() -> None:
-    if sys.argv[1:2] == ["--child"]:
-        print("RESULT " + json.dumps(_child(json.loads(Path(sys.argv[2]).read_text()))), flush=True)
+    if child_requested():
+        serve_child(_child)
         return
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--episodes", type=int, nargs="+", default=[100, 1000], help="source sizes")
