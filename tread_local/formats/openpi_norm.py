@@ -75,7 +75,7 @@ def openpi_features(features: Collection[str]) -> dict[str, str] | None:
     """{openpi key: the feature it is computed from} among a dataset's numeric features; None when the
     dataset lacks the state or the action (then openpi's keys do not apply to it)."""
     found = {key: feature_for(role, features) for key, role in OPENPI_ROLES.items()}
-    return {key: feature for key, feature in found.items() if feature} if all(found.values()) else None
+    return None if None in found.values() else {key: str(feature) for key, feature in found.items()}
 
 
 def openpi_norm_stats(features: Mapping[str, Mapping[str, np.ndarray]]) -> dict[str, NormStats] | None:

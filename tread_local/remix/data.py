@@ -138,6 +138,7 @@ def load_mixture_data(
     domains = []
     for entry in mixture.datasets:
         ds = datasets[entry.name]
+        action, state = feature_for("action", ds.numeric_keys), feature_for("state", ds.numeric_keys)
         images, states, actions, instructions = [], [], [], []
         for index, start, end in episodes[entry.name]:
             meta = ds.episode(index)
@@ -145,7 +146,6 @@ def load_mixture_data(
             if not frames or not meta.tasks:
                 raise RemixDataError(f"{ds.root}: episode {index}: no frames or no task to train on")
             arrays = ds.read_arrays(index)
-            action, state = feature_for("action", arrays), feature_for("state", arrays)
             images.append(_resize(ds.decode_frames(index, camera, frames), settings.image_size))
             actions.append(arrays[action].reshape(meta.length, -1)[frames])
             states.append(arrays[state].reshape(meta.length, -1)[frames] if use_state else np.zeros((len(frames), 0)))
