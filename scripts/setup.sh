@@ -99,6 +99,17 @@ V21_READER="$VENV/lerobot-v21"
 [ -f "$V21_READER/lerobot-0.3.3.dist-info/METADATA" ] && [ -f "$V21_READER/datasets-3.6.0.dist-info/METADATA" ] ||
   pip install --no-deps --upgrade --target "$V21_READER" lerobot==0.3.3 datasets==3.6.0
 
+# lerobot 0.6.1 (the newest release: datasets with language columns) for tests/test_lerobot_v61.py, kept out of the
+# venv's site-packages the same way, with what it pins apart from the main set (datasets < 5, draccus >= 0.11.6,
+# av < 16, gymnasium). It declares Python >= 3.12: installed without that check, its few lines of 3.12-only syntax
+# are rewritten for 3.11 (scripts/lerobot_py311.py); a Python 3.12 machine would install it as it is.
+V61_READER="$VENV/lerobot-v61"
+if [ ! -f "$V61_READER/.py311" ]; then
+  pip install --no-deps --upgrade --ignore-requires-python --target "$V61_READER" lerobot==0.6.1 datasets==4.8.5 \
+    draccus==0.11.6 av==15.1.0 gymnasium==1.2.2 farama-notifications==0.0.4
+  "$VENV/bin/python" scripts/lerobot_py311.py "$V61_READER/lerobot" && touch "$V61_READER/.py311"
+fi
+
 side_venv() {  # DIR REQUIREMENTS CHECK: a venv of its own from an exact requirements file, rebuilt when that changes
   local stamp="$1/.installed-$(sha256sum "$2" | cut -c1-16)"
   [ -f "$stamp" ] && return 0

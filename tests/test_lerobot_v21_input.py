@@ -213,7 +213,7 @@ def test_relabel_a_v21_folder_end_to_end(relabelled, v21_dataset: Path) -> None:
         (e, TASKS[e], n, "done") for e, n in enumerate(LENGTHS)
     ]
     summary = json.loads((out / "summary.json").read_text())
-    assert [x["name"] for x in summary["exports"]] == ["D", "D_A", "D_H"]
+    assert [x["name"] for x in summary["exports"]] == ["D", "D_A", "D_H", "D_L"]
     # D is the v3.0 view of the whole source; nothing in D, D_A, D_H is video of its own: every mp4 is the
     # source's file, hard-linked
     source_mp4 = {os.stat(p).st_ino for p in v21_dataset.rglob("*.mp4")}

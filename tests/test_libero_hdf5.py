@@ -303,7 +303,7 @@ def test_relabel_an_hdf5_file_end_to_end(relabelled, bad_file: Path) -> None:
         (5, INSTRUCTION, 20, 16),
     ]
     summary = json.loads((out / "summary.json").read_text())
-    assert [x["name"] for x in summary["exports"]] == ["D", "D_A", "D_H"]
+    assert [x["name"] for x in summary["exports"]] == ["D", "D_A", "D_H", "D_L"]
     # D, the LeRobot copy D_A and D_H point into, holds the readable demos 0 and 5 as its episodes 0 and 1.
     source = {ep.index: ep for ep in open_libero_hdf5(bad_file)}
     copy = open_lerobot_v3(out / "D")

@@ -75,6 +75,9 @@ class DiversifySection(_Section):
     k: int = Field(3, ge=1, le=10)  # paraphrases per sub-task
     choose: Literal["random", "first"] = "random"  # which paraphrase becomes D_H's task
     seed: int = 0  # for choose=random; the choice depends only on (seed, episode, sub-task)
+    # Rephrasings of the whole instruction per episode (one more request, on the episode's first frame): D_L's
+    # task_aug rows, which lerobot 0.6 draws the task from. 0: none asked.
+    task_rephrasings: int = Field(0, ge=0, le=10)
 
 
 class RetrySection(_Section):
@@ -121,6 +124,7 @@ class RldsSection(_Section):
 
 class ExportSection(_Section):
     video_mode: Literal["hardlink", "symlink", "copy"] = "hardlink"
+    language: bool = True  # D_L: D with lerobot 0.6's language columns (subtask, plan, task_aug rows)
 
 
 class ExecutorSection(_Section):

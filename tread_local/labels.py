@@ -83,6 +83,9 @@ class EpisodeLabels(_Record):
     answered_times: list[tuple[float, float]] | None = None  # stage 2, as answered (seconds)
     video: VideoSampling | None = None  # what stage 2 was shown
     segments: list[Segment] | None = None  # stage 2 after repair, + stage 3
+    # stage 3 with diversify.task_rephrasings > 0: rephrasings of the whole instruction (lerobot's task_aug rows);
+    # left out of the JSON when none was asked
+    task_paraphrases: list[str] = Field(default_factory=list, exclude_if=lambda v: not v)
     repairs: list[Repair] = Field(default_factory=list)
     retried: dict[Stage, str] = Field(default_factory=dict)  # why a stage's first answer was rejected
     provenance: dict[Stage, Provenance] = Field(default_factory=dict)
@@ -109,6 +112,7 @@ class EpisodeLabels(_Record):
             self.answered_times = self.video = self.segments = None
         for seg in self.segments or ():
             seg.paraphrases, seg.chosen = [], None
+        self.task_paraphrases = []
         self.status, self.failed_stage, self.error = "pending", None, None
 
 

@@ -1,15 +1,18 @@
-"""D_A (task = sub-task label) and D_H (task = chosen paraphrase) as LeRobot v3.0 datasets."""
+"""D_A (task = sub-task label) and D_H (task = chosen paraphrase) as LeRobot v3.0 datasets, and D_L (D with
+lerobot 0.6's language columns: the sub-tasks, plans and task rephrasings of every labelled episode)."""
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from tread_local.config import RunConfig
 from tread_local.export.convert import Conversion, ensure_converted
+from tread_local.export.language import language_rows
 from tread_local.export.lerobot_v2 import ensure_v3_dataset
 from tread_local.formats.lerobot_v3 import SubEpisode, write_subepisodes
+from tread_local.formats.lerobot_v3.language import FrameRow, write_language_dataset
 from tread_local.labels import EpisodeLabels, Segment
 from tread_local.sources import source_kind
 from tread_local.sources.libero_hdf5 import libero_files
@@ -72,7 +75,15 @@ def export_datasets(config: RunConfig, records: Iterable[EpisodeLabels], out: Pa
     (`ensure_d`), into which D_A/D_H then point.
     """
     out = out or config.output_dir
-    plans = {variant: items for variant, items in variant_plans(records).items() if items}
+    rows: dict[int, list[FrameRow]] = {}  # D_L's, by episode
+
+    def collected() -> Iterator[EpisodeLabels]:
+        for rec in records:
+            if config.export.language and rec.status == "done":
+                rows[rec.episode_index] = language_rows(rec)
+            yield rec
+
+    plans = {variant: items for variant, items in variant_plans(collected()).items() if items}
     if not plans:
         return []
     source, results = config.dataset, []
@@ -86,6 +97,7 @@ def export_datasets(config: RunConfig, records: Iterable[EpisodeLabels], out: Pa
             variant: [replace(item, source_episode=copy.index_of(item.source_episode)) for item in items]
             for variant, items in plans.items()
         }
+        rows = {copy.index_of(episode): episode_rows for episode, episode_rows in rows.items()}
         source = copy.root
     for variant, items in plans.items():
         report = write_subepisodes(source, out / variant, items, video_mode=config.export.video_mode)
@@ -94,6 +106,9 @@ def export_datasets(config: RunConfig, records: Iterable[EpisodeLabels], out: Pa
                 variant, out / variant, report.episodes, report.frames, report.output_bytes, report.source_bytes
             )
         )
+    if rows:
+        lang = write_language_dataset(source, out / "D_L", rows, video_mode=config.export.video_mode)
+        results.append(ExportResult("D_L", lang.root, lang.episodes, lang.frames, lang.output_bytes, lang.source_bytes))
     return results
 
 

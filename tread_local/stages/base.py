@@ -66,6 +66,11 @@ class StageRunner(ABC):
         return f"{self.name}/{episode.index}/{i}"
 
     @classmethod
+    def settings_read(cls, config: RunConfig) -> tuple[str, ...]:
+        """The settings_fields the stage reads under `config` (an optional request's settings only where it is on)."""
+        return cls.settings_fields
+
+    @classmethod
     def prompt_sha256(cls, config: RunConfig) -> str:
         """Of the stage's prompt templates (and whatever else the stage shows the model every time)."""
         return load_prompt(cls.name, config.prompts).sha256
@@ -84,7 +89,7 @@ class StageSettings:
 def stage_settings(stage: type[StageRunner], ctx: StageContext, model_identity: dict[str, Any]) -> StageSettings:
     config = ctx.config.model_dump(mode="json")
     settings: dict[str, Any] = {"camera": ctx.camera}
-    for name in stage.settings_fields:
+    for name in stage.settings_read(ctx.config):
         node, leaf = dotted_parent(config, name)
         assert node is not None, f"{stage.name}: no setting {name!r}"
         settings[name] = node[leaf]

@@ -1,16 +1,23 @@
-"""Stage 3: first frame of each segment + its label -> k grounded paraphrases, one chosen."""
+"""Stage 3: first frame of each segment + its label -> k grounded paraphrases, one chosen; and, with
+diversify.task_rephrasings > 0, the episode's first frame + its instruction -> that many rephrasings of the whole
+instruction (D_L's task_aug rows)."""
 
 from __future__ import annotations
 
+import hashlib
 import random
 
 from tread_local.backends.base import Answer, Image, Message, Request
+from tread_local.config import RunConfig
 from tread_local.episodes import Episode
 from tread_local.labels import EpisodeLabels
 from tread_local.prompts import load_prompt
 from tread_local.repair import Repair, RepairRejected, repair_paraphrases
 from tread_local.schemas import json_schema, paraphrases_model
 from tread_local.stages.base import AnswerRejected, StageContext, StageRunner, validate
+
+REPHRASE_PROMPT = "rephrase"  # prompts/rephrase/: the whole instruction's rephrasings
+TASK = -1  # a Repair's `subtask` for the whole instruction's rephrasings
 
 
 class DiversifyStage(StageRunner):
@@ -24,13 +31,45 @@ class DiversifyStage(StageRunner):
         self.model = paraphrases_model(self.k)
         self.schema = json_schema(self.model)
         self.prefix = (Message("system", (self.prompt.render_system(),)),)
+        self.rephrasings = ctx.config.diversify.task_rephrasings
+        if self.rephrasings:
+            self.rephrase = load_prompt(REPHRASE_PROMPT, ctx.config.prompts)
+            self.rephrase_model = paraphrases_model(self.rephrasings)
+            self.rephrase_schema = json_schema(self.rephrase_model)
+            self.rephrase_prefix = (Message("system", (self.rephrase.render_system(),)),)
+
+    @classmethod
+    def settings_read(cls, config: RunConfig) -> tuple[str, ...]:
+        rephrase = ("diversify.task_rephrasings",) if config.diversify.task_rephrasings else ()
+        return cls.settings_fields + rephrase
+
+    @classmethod
+    def prompt_sha256(cls, config: RunConfig) -> str:
+        """Of the paraphrase templates, and of the rephrasing ones where they are asked."""
+        own = super().prompt_sha256(config)
+        if not config.diversify.task_rephrasings:
+            return own
+        return hashlib.sha256((own + load_prompt(REPHRASE_PROMPT, config.prompts).sha256).encode()).hexdigest()
 
     def ready(self, labels: EpisodeLabels) -> bool:
         return labels.finished("segment")
 
     def requests(self, episode: Episode, labels: EpisodeLabels) -> list[Request]:
         assert labels.segments is not None
-        return self.segment_requests(episode, labels, [self.k] * len(labels.segments))
+        requests = self.segment_requests(episode, labels, [self.k] * len(labels.segments))
+        if self.rephrasings:
+            (first,) = episode.frames(self.ctx.camera, [0])
+            text = self.rephrase.render_user(instruction=episode.instruction, k=self.rephrasings)
+            requests.append(
+                Request(
+                    self.request_id(episode, len(requests)),
+                    (Message("user", (Image(first), text)),),
+                    self.rephrase_schema,
+                    self.ctx.sampling,
+                    self.rephrase_prefix,
+                )
+            )
+        return requests
 
     def segment_requests(self, episode: Episode, labels: EpisodeLabels, counts: list[int]) -> list[Request]:
         """The requests for each segment's paraphrases, asking counts[i] of segment i (the run asks
@@ -53,16 +92,17 @@ class DiversifyStage(StageRunner):
         cfg = self.ctx.config.diversify
         kept: list[list[str]] = []
         repairs: list[Repair] = []
+        rephrased: list[str] = []
+        if self.rephrasings:
+            *answers, last = answers
+            rephrased, dropped = self._checked(
+                self.rephrase_model, last, episode, labels.instruction, TASK, "rephrasings of the instruction"
+            )
+            repairs.extend(dropped)
         for i, (seg, answer) in enumerate(
             zip(labels.segments, answers, strict=True)
         ):  # all checked before any is stored
-            paraphrases = list(validate(self.model, answer, episode, self.name).paraphrases)
-            try:
-                good, dropped = repair_paraphrases(seg.label, paraphrases, subtask=i)
-            except RepairRejected as e:
-                raise AnswerRejected(
-                    f"{episode.source}: episode {episode.index}: paraphrases of segment {i} rejected: {e}"
-                ) from None
+            good, dropped = self._checked(self.model, answer, episode, seg.label, i, f"paraphrases of segment {i}")
             kept.append(good)
             repairs.extend(dropped)
         for i, (seg, paraphrases) in enumerate(zip(labels.segments, kept, strict=True)):
@@ -70,4 +110,15 @@ class DiversifyStage(StageRunner):
             # The choice depends only on (seed, episode, sub-task), so reruns and resumes agree.
             rng = random.Random(f"{cfg.seed}/{episode.index}/{i}")
             seg.chosen = paraphrases[0] if cfg.choose == "first" else rng.choice(paraphrases)
+        labels.task_paraphrases = rephrased
         labels.repairs.extend(repairs)
+
+    def _checked(
+        self, model: type, answer: Answer, episode: Episode, text: str, subtask: int, what: str
+    ) -> tuple[list[str], list[Repair]]:
+        """The paraphrases of `text` an answer gives, less those the written rules drop; AnswerRejected if none."""
+        paraphrases = list(validate(model, answer, episode, self.name).paraphrases)
+        try:
+            return repair_paraphrases(text, paraphrases, subtask=subtask)
+        except RepairRejected as e:
+            raise AnswerRejected(f"{episode.source}: episode {episode.index}: {what} rejected: {e}") from None

@@ -46,8 +46,7 @@ import pyarrow.parquet as pq
 from tread_local.atomic import staged_dir
 from tread_local.episodes import EpisodeError
 from tread_local.formats.lerobot_v3 import CHUNK_SIZE, DatasetError, LeRobotV3Dataset
-from tread_local.formats.lerobot_v3.layout import _parent_made, _write_json
-from tread_local.formats.lerobot_v3.writer import _place_file
+from tread_local.formats.lerobot_v3.layout import _parent_made, _place_file, _write_json
 from tread_local.formats.lerobot_v21.layout import (
     CODEBASE_VERSION,
     DATA_PATH,

@@ -3,6 +3,7 @@
 - layout: the files of a dataset and their paths (meta/, data/, videos/), the bookkeeping columns
 - reader: LeRobotV3Dataset, read lazily (metadata at construction, rows, stats and frames on demand)
 - writer: write_dataset (a new dataset from frames) and write_subepisodes (a derived dataset, video linked)
+- language: lerobot 0.6's language columns (schema, row rules, write_language_dataset: D with them)
 - video: mp4 encoding with lerobot's settings and decoding of the frames nearest to given times
 
 Both writers' exact stats come from tread_local.formats.stats, and their folder swap (a new dataset replaces

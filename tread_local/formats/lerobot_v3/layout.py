@@ -1,4 +1,5 @@
-"""The LeRobot v3.0 layout: where a dataset's files lie, and the per-frame columns every dataset has.
+"""The LeRobot v3.0 layout: where a dataset's files lie, the per-frame columns every dataset has, and how a
+derived dataset's files are put in place (linked, or copied).
 
 Layout (as lerobot 0.4.4 reads it)::
 
@@ -15,7 +16,10 @@ Frame ``i`` of an episode is shown at ``videos/<key>/from_timestamp + i / fps`` 
 
 from __future__ import annotations
 
+import errno
 import json
+import os
+import shutil
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -47,3 +51,25 @@ def _write_json(path: Path, data: Mapping[str, Any]) -> None:
 def _parent_made(path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     return path
+
+
+# Errors of os.link that mean "this filesystem cannot hard-link here", so copying is the answer.
+_NO_HARDLINK_ERRNOS = {errno.EXDEV, errno.EPERM, errno.EMLINK, errno.ENOTSUP, errno.EOPNOTSUPP}
+
+
+def _place_file(source: Path, staged: Path, final: Path, mode: str) -> bool:
+    """Put `source` at `staged` (which will move to `final`); True if its bytes were copied."""
+    _parent_made(staged)
+    if mode == "symlink":
+        # Relative to where the link will live after the rename, so the pair can move together.
+        os.symlink(os.path.relpath(source, final.parent), staged)
+        return False
+    if mode == "hardlink":
+        try:
+            os.link(source, staged)
+            return False
+        except OSError as exc:
+            if exc.errno not in _NO_HARDLINK_ERRNOS:
+                raise
+    shutil.copyfile(source, staged)
+    return True

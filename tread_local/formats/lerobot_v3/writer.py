@@ -7,6 +7,8 @@ What the writers produce (lerobot's ``LeRobotDataset`` reads both; see tests/tes
   (yuv420p, GOP 2, CRF 30).
 * ``write_subepisodes`` links (or copies) the source's mp4 files under the same relative paths and
   points each new episode into them with a shifted ``from_timestamp``; video is never decoded.
+* A source with lerobot 0.6's language columns gives each sub-episode the rows of its own time range
+  (``formats.lerobot_v3.language.for_subepisode``).
 * Both put the rows of 1000 episodes in each data parquet file (``data/chunk-{f // 1000}/file-{f % 1000}
   .parquet`` for the f-th), one row group per episode.
 
@@ -28,11 +30,8 @@ rows; the dataset-level stats come from passes over the data files at the end
 from __future__ import annotations
 
 import copy
-import errno
 import functools
 import json
-import os
-import shutil
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,6 +45,7 @@ import pyarrow.parquet as pq
 from tread_local.atomic import staged_dir
 from tread_local.episodes import EpisodeError
 from tread_local.errors import DatasetError
+from tread_local.formats.lerobot_v3.language import LANGUAGE_PERSISTENT, for_subepisode
 from tread_local.formats.lerobot_v3.layout import (
     BOOKKEEPING_FEATURES,
     CHUNK_SIZE,
@@ -57,6 +57,7 @@ from tread_local.formats.lerobot_v3.layout import (
     STATS_PATH,
     TASKS_PATH,
     _parent_made,
+    _place_file,
     _write_json,
 )
 from tread_local.formats.lerobot_v3.reader import (
@@ -70,8 +71,6 @@ from tread_local.formats.lerobot_v3.video import _VIDEO_ENCODERS, _VIDEO_PIX_FMT
 from tread_local.formats.openpi_norm import NORM_STATS_FILE, openpi_norm_stats, serialize
 from tread_local.formats.stats import Moments, Stats, _image_stats, _WeightedStats, moments_of, quantiles
 
-# Errors of os.link that mean "this filesystem cannot hard-link here", so copying is the answer.
-_NO_HARDLINK_ERRNOS = {errno.EXDEV, errno.EPERM, errno.EMLINK, errno.ENOTSUP, errno.EOPNOTSUPP}
 _EPISODE_ROWS_PER_WRITE = 256  # meta/episodes rows a writer buffers (about 30 KB each as Python objects)
 # Episodes per data file the writers write. A ParquetWriter keeps about 5 KB of metadata per row group until it
 # closes, so a new file every so many episodes keeps the writer's memory bounded.
@@ -498,6 +497,9 @@ def write_subepisodes(
             for item in items:
                 meta = source.episode(item.source_episode)
                 rows = episode_table(meta.index).slice(item.start, item.end - item.start)
+                if LANGUAGE_PERSISTENT in rows.column_names:  # lerobot 0.6's rows, moved to the sub-episode's time
+                    where = f"{source.root}: episode {meta.index}: sub-episode [{item.start}, {item.end})"
+                    rows = for_subepisode(rows, source.fps, where)
                 videos = {}
                 for key in source.video_keys:
                     relpath = source.video_relpath(meta.index, key)
@@ -538,21 +540,3 @@ def _check_item(source: LeRobotV3Dataset, n: int, item: SubEpisode) -> None:
         )
     if not isinstance(item.task, str) or not item.task.strip():
         raise EpisodeError(f"{where}: field 'task': empty task")
-
-
-def _place_file(source: Path, staged: Path, final: Path, mode: str) -> bool:
-    """Put `source` at `staged` (which will move to `final`); True if its bytes were copied."""
-    _parent_made(staged)
-    if mode == "symlink":
-        # Relative to where the link will live after the rename, so the pair can move together.
-        os.symlink(os.path.relpath(source, final.parent), staged)
-        return False
-    if mode == "hardlink":
-        try:
-            os.link(source, staged)
-            return False
-        except OSError as exc:
-            if exc.errno not in _NO_HARDLINK_ERRNOS:
-                raise
-    shutil.copyfile(source, staged)
-    return True
