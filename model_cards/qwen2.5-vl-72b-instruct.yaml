@@ -16,6 +16,9 @@ video:
   pixels:            # per frame: 64..256 vision tokens per 2 frames, so 4 clips (3 few-shot + query) fit
     min_pixels: 50176    # 64 * 28 * 28
     max_pixels: 200704   # 256 * 28 * 28
+media_per_prompt:   # stage 2: 3 few-shot clips + the query; or their contact sheets (segment.input: sheets)
+  images: 8
+  videos: 4
 backend: vllm
 tensor_parallel: 4  # bf16 weights ~145 GB: four 80 GB GPUs per engine (Ray executor default)
 structured_outputs:

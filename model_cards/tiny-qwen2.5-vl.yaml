@@ -17,6 +17,9 @@ video:
   pixels:
     min_pixels: 3136
     max_pixels: 3136
+media_per_prompt:   # stage 2: 3 few-shot clips + the query; or their contact sheets (segment.input: sheets)
+  images: 8
+  videos: 4
 backend: transformers
 cpu_kv_cache_gib: 1  # vLLM's CPU build: room for its few short prompts, on a busy machine
 structured_outputs:  # for the vLLM engines; the transformers backend always uses lm-format-enforcer

@@ -4,8 +4,8 @@ Side by side, in one run: (a) one request at a time against a vLLM server, (b) t
 concurrent path against the same server, (c) the in-process engine: episodes/s, requests/s,
 prompt tokens per episode and how many of them vLLM's prefix cache served. Then prompt tokens
 per episode for stage 2's native video input versus the same frames tiled into timestamped
-contact-sheet images (the approach of LeRobot's annotation pipeline), for the tiny card's and
-the 7B card's pixel budgets.
+contact-sheet images (segment.input: sheets, the approach of LeRobot's annotation pipeline), for the
+tiny, 3B and 7B cards' pixel budgets (`--sheets-only`: that table alone, no engine started).
 
     .venv/bin/python scripts/bench_backends.py [--episodes 8] [--concurrency 8]
 """
@@ -13,7 +13,6 @@ the 7B card's pixel budgets.
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import tempfile
 import time
@@ -21,24 +20,23 @@ import urllib.request
 from pathlib import Path
 
 import numpy as np
-from PIL import Image, ImageDraw
 from rich.console import Console
 from rich.table import Table
 
 from tread_local.backends.options import VllmOptions
 from tread_local.backends.vllm_engine import VllmBackend
-from tread_local.cards import ModelCard, load_card
-from tread_local.config import load_config
+from tread_local.cards import load_card
+from tread_local.config import SheetSettings, load_config
 from tread_local.executors import local
 from tread_local.labels import STAGES, EpisodeLabels, read_labels
 from tread_local.sample_data import generate_sample_dataset
 from tread_local.serve import start_server
+from tread_local.sheets import episode_sheets
 from tread_local.sources.lerobot_v3 import open_lerobot_v3
 from tread_local.tiny import build_tiny
 from tread_local.video import episode_video
 
 CARD = "tiny-qwen2.5-vl"
-SHEET_GRID = 4  # 4 x 4 frames per contact sheet
 
 
 def on_cpu() -> bool:
@@ -75,25 +73,9 @@ def row(name: str, seconds: float, labels: dict[int, EpisodeLabels]) -> list[str
     ]
 
 
-def contact_sheets(frames: np.ndarray, times: list[float], card: ModelCard) -> list[np.ndarray]:
-    """The frames tiled SHEET_GRID x SHEET_GRID per image, each stamped with its time, each sheet
-    at the card's largest image size."""
-    side = int(math.sqrt(card.image.max_pixels))
-    cell = side // SHEET_GRID
-    sheets = []
-    per = SHEET_GRID * SHEET_GRID
-    for start in range(0, len(frames), per):
-        sheet = Image.new("RGB", (cell * SHEET_GRID, cell * SHEET_GRID))
-        draw = ImageDraw.Draw(sheet)
-        for k, (frame, t) in enumerate(zip(frames[start : start + per], times[start : start + per], strict=False)):
-            x, y = (k % SHEET_GRID) * cell, (k // SHEET_GRID) * cell
-            sheet.paste(Image.fromarray(frame).resize((cell, cell)), (x, y))
-            draw.text((x + 2, y + 2), f"{t:.1f}s", fill=(255, 255, 0))
-        sheets.append(np.asarray(sheet))
-    return sheets
-
-
 def video_vs_sheets(dataset: Path, weights: str) -> Table:
+    """Stage 2's vision tokens of each sample episode shown as the card's video and as contact sheets
+    (tread_local.sheets, segment.sheets' defaults), as Qwen2.5-VL's processor counts them."""
     from transformers import AutoProcessor
 
     from tread_local.backends.qwen_inputs import pixel_size
@@ -101,26 +83,34 @@ def video_vs_sheets(dataset: Path, weights: str) -> Table:
     processor = AutoProcessor.from_pretrained(weights, local_files_only=True)
     merge = processor.image_processor.merge_size**2
     table = Table(title="stage 2 vision tokens per episode: native video vs timestamped contact sheets")
-    for col in ("card budget", "frames/ep", "video tok/ep", "sheets/ep", "sheet tok/ep", "sheets / video"):
+    for col in ("card budget", "frames/ep", "video tok/ep", "sheet frames/ep", "sheets/ep", "sheet tok/ep", "ratio"):
         table.add_column(col, justify="right")
     episodes = open_lerobot_v3(dataset)
-    for card in (load_card(CARD), load_card("qwen2.5-vl-7b-instruct")):
-        frames_n = video_tok = sheets_n = sheet_tok = 0
+    settings = SheetSettings()
+    for card in (load_card(CARD), load_card("qwen2.5-vl-3b-instruct"), load_card("qwen2.5-vl-7b-instruct")):
+        frames_n = video_tok = sheet_frames = sheets_n = sheet_tok = 0
         for ep in episodes:
             video, _ = episode_video(ep, ep.cameras[0], card.video)
             grid = processor.video_processor(
                 videos=[video.frames], size=pixel_size(card.video.pixels), do_sample_frames=False, return_tensors="np"
             )
             video_tok += int(np.prod(grid["video_grid_thw"], axis=1).sum()) // merge
-            sheets = contact_sheets(video.frames, [i / ep.fps for i in video.frame_indices], card)
-            grid = processor.image_processor(images=sheets, size=pixel_size(card.image), return_tensors="np")
+            sheets, sampling = episode_sheets(ep, ep.cameras[0], settings)
+            grid = processor.image_processor(
+                images=[s.pixels for s in sheets], size=pixel_size(card.image), return_tensors="np"
+            )
             sheet_tok += int(np.prod(grid["image_grid_thw"], axis=1).sum()) // merge
-            frames_n, sheets_n = frames_n + len(video.frames), sheets_n + len(sheets)
+            frames_n, sheet_frames, sheets_n = (
+                frames_n + len(video.frames),
+                sheet_frames + sampling.frames,
+                sheets_n + len(sheets),
+            )
         n = len(episodes)
         table.add_row(
             card.name,
             f"{frames_n / n:.1f}",
             f"{video_tok / n:.0f}",
+            f"{sheet_frames / n:.1f}",
             f"{sheets_n / n:.1f}",
             f"{sheet_tok / n:.0f}",
             f"{sheet_tok / video_tok:.2f}",
@@ -139,10 +129,16 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=8)
     ap.add_argument("--concurrency", type=int, default=8, help="requests in flight and per runner batch in (b)")
     ap.add_argument("--port", type=int, default=8765)
+    ap.add_argument("--sheets-only", action="store_true", help="only the video vs contact sheets token table")
     args = ap.parse_args()
     console = Console(width=200)
     card = load_card(CARD)
     build_tiny(Path(card.weights_path()))
+    if args.sheets_only:
+        with tempfile.TemporaryDirectory() as tmp:
+            dataset = generate_sample_dataset(Path(tmp) / "sample", episodes=args.episodes)
+            console.print(video_vs_sheets(dataset, card.weights_path()))
+        return
     cpu_args = ["--enforce-eager", "--distributed-executor-backend", "uni"] if on_cpu() else []
     table = Table(title=f"bench_backends: {args.episodes} sample episodes, tiny model, {'CPU' if on_cpu() else 'GPU'}")
     for col in (

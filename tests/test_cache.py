@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 from tread_local.backends.base import Image, Message, Request, SamplingSettings, Video
 from tread_local.backends.registry import create_backend
 from tread_local.cache import CACHE_FILE, RequestCache, model_identity, request_key
-from tread_local.cards import load_card
+from tread_local.cards import MediaPerPrompt, load_card
 from tread_local.cli import app
 from tread_local.config import load_config
 from tread_local.engine import EngineSpec
@@ -41,6 +41,8 @@ def test_keys_are_stable_and_ignore_the_request_id_and_backend(identity):
     card = load_card("tiny-qwen2.5-vl")
     assert request_key(make(), identity) == request_key(make(rid="other/9/9"), identity)
     assert model_identity(card.model_copy(update={"backend": "vllm"})) == identity
+    # the engine's sizes decide no answer: room for more images per prompt (contact sheets) keeps the keys
+    assert model_identity(card.model_copy(update={"media_per_prompt": MediaPerPrompt(images=16, videos=2)})) == identity
 
 
 def test_keys_change_with_everything_that_decides_the_answer(identity):

@@ -268,6 +268,18 @@ def test_a_video_over_the_card_frame_limit_is_subsampled_and_recorded(vllm_serve
     assert rec.video.fps < rec.video.requested_fps
 
 
+@pytest.mark.parametrize("which", ["server", "engine"])
+def test_contact_sheets_through_vllm(which, vllm_server, vllm_engine, sample_dataset, tmp_path):
+    """segment.input: sheets, few-shot examples and query as timestamped images (8 per prompt at most, the card's)."""
+    backend = server_backend(vllm_server) if which == "server" else {"name": "vllm"}
+    cfg = run_config(sample_dataset, tmp_path / "out", backend, episodes=[0], segment={"input": "sheets"})
+    summary = local.run(cfg, **({"backend": vllm_engine} if which == "engine" else {}))
+    rec = read_labels(cfg.output_dir / "labels.jsonl")[0]
+    assert summary.done == 1, summary.failures
+    assert rec.video.fps == 2.0 and rec.provenance["segment"].settings["segment.input"] == "sheets"
+    assert rec.usage["segment"].prompt_tokens > 0
+
+
 def test_unreachable_server_is_named(tiny_model):
     url = f"http://127.0.0.1:{free_port()}/v1"
     with pytest.raises(BackendError, match=rf"no OpenAI-compatible server answers at {url}.*tread serve --card {CARD}"):

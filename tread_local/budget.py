@@ -160,6 +160,10 @@ class BudgetCounter:
         episode, labels = _episode(shape), self._labels(shape)
         return {name: stage.requests(episode, labels) for name, stage in self._stages[card].items()}
 
+    def prompt_tokens(self, card: ModelCard, shape: EpisodeShape, stage: Stage) -> int:
+        """The longest prompt of one stage's requests for an episode of `shape`."""
+        return self._prompt_tokens(card, self.requests(card, shape)[stage])
+
     def measure(self, card: ModelCard, shapes: tuple[EpisodeShape, ...] = LIBERO_SHAPES) -> list[StageBudget]:
         return [
             StageBudget(

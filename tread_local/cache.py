@@ -36,11 +36,12 @@ CACHE_FILE = "cache.sqlite"
 
 def model_identity(card: ModelCard) -> dict[str, Any]:
     """What decides a model's answers: the card's settings (minus its name, description, default
-    backend and the engine's sizes) and, for local weights, each weight and config file's name, size and mtime."""
+    backend and the engine's sizes: tensor parallel, KV cache, media per prompt) and, for local weights, each weight
+    and config file's name, size and mtime."""
     # `adapter` only when set, so that the keys of runs without one stay as they were.
     identity: dict[str, Any] = card.model_dump(
         mode="json",
-        exclude={"name", "description", "backend", "tensor_parallel", "cpu_kv_cache_gib"}
+        exclude={"name", "description", "backend", "tensor_parallel", "cpu_kv_cache_gib", "media_per_prompt"}
         | ({"adapter"} if card.adapter is None else set()),
     )
     for field, folder in (("files", Path(card.weights_path())), ("adapter_files", card.adapter_path())):

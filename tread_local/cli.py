@@ -517,6 +517,7 @@ def _print_budgets(cards: list[ModelCard]) -> None:
     from tread_local.budget import CONTEXT_MARGIN, BudgetCounter
 
     counter = BudgetCounter()
+    sheets = BudgetCounter(RunConfig(dataset=Path("budget"), segment={"input": "sheets"}), counter.processor)
     out = Console()
     misfits = []
     for card in cards:
@@ -527,6 +528,7 @@ def _print_budgets(cards: list[ModelCard]) -> None:
             "diversify",
             "free context",
             "fits",
+            "segment, sheets",
             title=f"{card.name}: max_model_len {card.max_model_len:,}, max_tokens {card.sampling.max_tokens:,}",
             title_justify="left",
         )
@@ -544,12 +546,14 @@ def _print_budgets(cards: list[ModelCard]) -> None:
                 ),
                 f"{free:,} ({free / card.max_model_len:.0%})",
                 "yes" if fits else "[red]NO[/]",
+                f"{sheets.prompt_tokens(card, shape, 'segment'):,}",
             )
         out.print(table)
     out.print(
         "Tokens of each stage's prompt + its longest answer. A card fits when every answer the schemas allow ends "
         f"within max_tokens and every prompt with its longest answer leaves {CONTEXT_MARGIN:.0%} of max_model_len "
-        "free. Labels are the costliest the schema allows (80 tokens each); run settings are the defaults."
+        "free. Labels are the costliest the schema allows (80 tokens each); run settings are the defaults. "
+        "'segment, sheets': stage 2's prompt tokens with segment.input: sheets (contact sheets instead of video)."
     )
     if misfits:
         _say(f"[red]does not fit:[/red] {', '.join(dict.fromkeys(misfits))}")

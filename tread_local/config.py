@@ -50,10 +50,27 @@ class DecomposeSection(_Section):
     max_subtasks: int = Field(8, ge=1, le=16)
 
 
+class SheetSettings(_Section):
+    """Contact sheets (segment.input: sheets): frames tiled into grids, each with its time printed in its top-left
+    corner (lerobot-annotate's defaults: 2 fps, 5 columns, 20 frames a sheet, 224-pixel tiles)."""
+
+    fps: float = Field(2.0, gt=0.0, le=10.0)  # frames per second of the episode put on the sheets
+    columns: int = Field(5, ge=1, le=10)
+    frames_per_sheet: int = Field(20, ge=1, le=100)
+    tile: int = Field(224, ge=32, le=1024)  # tile width in pixels; its height keeps the frame's aspect
+    # sheets per episode at most (the few-shot examples' come on top): longer episodes get their frames spread
+    # over these at a lower rate, which the labels record (video.subsampled)
+    max_sheets: int = Field(4, ge=1, le=16)
+
+
 class SegmentSection(_Section):
     few_shot: Path = PROMPTS_DIR / "fewshot" / "default.yaml"  # examples shown before each query
     time_resolution_s: float = Field(0.1, gt=0.0, le=5.0)  # grid of the answer's times
     min_segment_s: float = Field(0.3, ge=0.0)  # shorter sub-tasks are dropped (recorded as a repair)
+    # What stage 2 is shown of an episode, few-shot examples alike: the card's video, or contact sheets of its frames
+    # with their times printed on them (images: the card's media_per_prompt.images must hold them)
+    input: Literal["video", "sheets"] = "video"
+    sheets: SheetSettings = SheetSettings()
 
 
 class RefineSection(_Section):

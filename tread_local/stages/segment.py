@@ -1,4 +1,5 @@
-"""Stage 2: episode video + the stage-1 plan, after few-shot examples -> start/end seconds per sub-task."""
+"""Stage 2: episode video (or contact sheets of its frames, segment.input: sheets) + the stage-1 plan, after
+few-shot examples shown the same way -> start/end seconds per sub-task."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ from pathlib import Path
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from tread_local.backends.base import Answer, Message, Request
+from tread_local.backends.base import Answer, Image, Message, Request, Video
 from tread_local.config import ConfigError, RefineSection, RunConfig
 from tread_local.episodes import Episode
 from tread_local.errors import MissingInput, first_problem
@@ -29,9 +30,12 @@ from tread_local.schemas import (
     segmentation_schema,
     segmentation_times,
 )
+from tread_local.sheets import episode_sheets, sheet_indices
 from tread_local.sources.lerobot_v3 import open_lerobot_v3
 from tread_local.stages.base import AnswerRejected, StageContext, StageRunner, validate
-from tread_local.video import episode_video, sample_indices
+from tread_local.video import VideoSampling, episode_video, sample_indices
+
+SHEETS_PROMPT = "segment_sheets"  # prompts/segment_sheets/: the templates for contact sheets
 
 
 class FewShotExample(BaseModel):
@@ -85,9 +89,10 @@ class SegmentStage(StageRunner):
 
     def __init__(self, ctx: StageContext) -> None:
         super().__init__(ctx)
-        self.prompt = load_prompt(self.name, ctx.config.prompts)
+        self.sheets = ctx.config.segment.sheets if ctx.config.segment.input == "sheets" else None
+        self.prompt = load_prompt(self.prompt_folder(ctx.config), ctx.config.prompts)
         few_shot, _ = load_few_shot(ctx.config.segment.few_shot)
-        if len(few_shot.examples) + 1 > ctx.card.media_per_prompt.videos:
+        if self.sheets is None and len(few_shot.examples) + 1 > ctx.card.media_per_prompt.videos:
             raise ConfigError(
                 f"{ctx.config.segment.few_shot}: {len(few_shot.examples)} examples and the query make "
                 f"{len(few_shot.examples) + 1} videos per prompt, but card {ctx.card.name!r} allows "
@@ -107,20 +112,55 @@ class SegmentStage(StageRunner):
                 turn = self._user_turn(ep, ex.plan, ep.cameras[0])  # cameras[0]: few_shot.camera or the first
                 prefix += (turn, Message("assistant", (segmentation_json(ex.plan, ex.segments),)))
         self.prefix = prefix
+        if self.sheets is not None:
+            self.query_images = ctx.card.media_per_prompt.images - sum(
+                isinstance(part, Image) for message in prefix for part in message.content
+            )
+            if self.query_images < self.sheets.max_sheets:
+                raise ConfigError(
+                    f"{ctx.config.segment.few_shot}: the few-shot examples' contact sheets and up to "
+                    f"{self.sheets.max_sheets} of the query (field 'segment.sheets.max_sheets') make more images per "
+                    f"prompt than card {ctx.card.name!r} allows ({ctx.card.media_per_prompt.images}, field "
+                    "'media_per_prompt.images' of the card)"
+                )
+
+    @classmethod
+    def prompt_folder(cls, config: RunConfig) -> str:
+        return SHEETS_PROMPT if config.segment.input == "sheets" else cls.name
+
+    @classmethod
+    def settings_read(cls, config: RunConfig) -> tuple[str, ...]:
+        sheets = ("segment.input", "segment.sheets") if config.segment.input == "sheets" else ()
+        return cls.settings_fields + sheets
 
     @classmethod
     def prompt_sha256(cls, config: RunConfig) -> str:
-        """Of the templates and the few-shot file (whose examples every request shows)."""
+        """Of the templates (the contact sheets' where those are shown) and the few-shot file (whose examples every
+        request shows)."""
         _, few_shot_sha = load_few_shot(config.segment.few_shot)
-        return hashlib.sha256((super().prompt_sha256(config) + few_shot_sha).encode()).hexdigest()
+        templates = load_prompt(cls.prompt_folder(config), config.prompts).sha256
+        return hashlib.sha256((templates + few_shot_sha).encode()).hexdigest()
 
     def ready(self, labels: EpisodeLabels) -> bool:
         return labels.finished("decompose")
 
     def _user_turn(self, episode: Episode, plan: list[str], camera: str) -> Message:
-        video, _ = episode_video(episode, camera, self.ctx.card.video)
+        media, _ = self._shown(episode, camera)
         text = self.prompt.render_user(duration=episode.duration, instruction=episode.instruction, plan=plan)
-        return Message("user", (video, text))
+        return Message("user", (*media, text))
+
+    def _shown(self, episode: Episode, camera: str) -> tuple[tuple[Video | Image, ...], VideoSampling]:
+        """What the model sees of an episode: the card's video of it, or its contact sheets."""
+        if self.sheets is None:
+            video, sampling = episode_video(episode, camera, self.ctx.card.video)
+            return (video,), sampling
+        return episode_sheets(episode, camera, self.sheets)
+
+    def _sampling(self, episode: Episode) -> VideoSampling:
+        """What `requests` showed of the episode, without decoding it."""
+        if self.sheets is None:
+            return sample_indices(episode.length, episode.fps, self.ctx.card.video)[1]
+        return sheet_indices(episode.length, episode.fps, self.sheets)[1]
 
     def requests(self, episode: Episode, labels: EpisodeLabels) -> list[Request]:
         assert labels.plan is not None
@@ -142,7 +182,7 @@ class SegmentStage(StageRunner):
             ranges, snapped = kinematic_refinement(ranges, episode, self.ctx.config.refine, shortest)
             repairs = repairs + snapped
         labels.answered_times = times
-        labels.video = sample_indices(episode.length, episode.fps, self.ctx.card.video)[1]  # what `requests` showed
+        labels.video = self._sampling(episode)
         labels.repairs.extend(repairs)
         labels.segments = [
             Segment(
