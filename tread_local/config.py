@@ -48,6 +48,12 @@ class SamplingOverrides(_Section):
 
 class DecomposeSection(_Section):
     max_subtasks: int = Field(8, ge=1, le=16)
+    # The task said from the episode's video instead of its instruction (stage 1 asks for both at once; the later
+    # stages and D_L's task_aug rows use it): never, where the instruction is empty, shorter than
+    # derive_min_words words or a placeholder ("debug", "todo", ...), or always. lerobot-annotate's
+    # derive_task_from_video.
+    derive_task: Literal["off", "if_short", "always"] = "off"
+    derive_min_words: int = Field(3, ge=1, le=20)
 
 
 class SheetSettings(_Section):

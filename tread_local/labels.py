@@ -79,6 +79,9 @@ class EpisodeLabels(_Record):
     status: Literal["pending", "done", "failed"] = "pending"
     failed_stage: Stage | None = None
     error: str | None = None
+    # stage 1 with decompose.derive_task: the task the video shows, which the later stages and D_L use in place of
+    # `instruction`; left out of the JSON where none was derived
+    task: str | None = Field(None, exclude_if=lambda v: v is None)
     plan: list[str] | None = None  # stage 1
     answered_times: list[tuple[float, float]] | None = None  # stage 2, as answered (seconds)
     video: VideoSampling | None = None  # what stage 2 was shown
@@ -90,6 +93,11 @@ class EpisodeLabels(_Record):
     retried: dict[Stage, str] = Field(default_factory=dict)  # why a stage's first answer was rejected
     provenance: dict[Stage, Provenance] = Field(default_factory=dict)
     usage: dict[Stage, Usage] = Field(default_factory=dict)
+
+    @property
+    def task_text(self) -> str:
+        """The task the stages work from: the one derived from the video, else the instruction."""
+        return self.task or self.instruction
 
     def finished(self, stage: Stage) -> bool:
         return stage in self.provenance
@@ -107,7 +115,7 @@ class EpisodeLabels(_Record):
             self.retried.pop(name, None)
         self.repairs = [r for r in self.repairs if r.stage not in later]
         if "decompose" in later:
-            self.plan = None
+            self.plan = self.task = None
         if "segment" in later:
             self.answered_times = self.video = self.segments = None
         for seg in self.segments or ():

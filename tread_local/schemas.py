@@ -53,6 +53,16 @@ def plan_model(max_subtasks: int) -> type[_Answer]:
     )
 
 
+def derived_plan_model(max_subtasks: int) -> type[_Answer]:
+    """Stage 1 with decompose.derive_task: the task the video shows, as one instruction, and its sub-task list."""
+    return create_model(
+        "DerivedPlan",
+        __base__=_Answer,
+        task=(Label, ...),
+        subtasks=(list[Label], Field(min_length=1, max_length=max_subtasks)),
+    )
+
+
 def time_grid(duration_s: float, resolution_s: float) -> list[float]:
     """Allowed answer times in seconds: 0, r, 2r, ... up to the episode's duration (inclusive)."""
     n = int(duration_s / resolution_s + 1e-9)

@@ -5,8 +5,9 @@ lerobot-annotate emits them (src/lerobot/annotations/steerable_pipeline/modules/
   (tread_local.repair), so exactly one sub-task is active at every frame;
 - `plan` (role assistant) at the same frames: the numbered sub-tasks still to do, the current one first (no model
   call: stage 1's plan as stage 2 placed it);
-- `task_aug` (role user) at the first frame, where stage 3 rephrased the instruction: the instruction itself
-  first, then its rephrasings (lerobot's task resolver draws among them).
+- `task_aug` (role user) at the first frame, where stage 3 rephrased the instruction or stage 1 derived the task
+  from the video: the task the stages worked from first (the instruction, or the derived task in its place), then
+  its rephrasings (lerobot's task resolver draws among them, so a placeholder instruction is not trained on).
 """
 
 from __future__ import annotations
@@ -19,8 +20,8 @@ def language_rows(rec: EpisodeLabels) -> list[FrameRow]:
     """The persistent rows of a done episode."""
     assert rec.status == "done" and rec.segments, f"episode {rec.episode_index}: not done"
     rows: list[FrameRow] = []
-    if rec.task_paraphrases:
-        tasks = dict.fromkeys(text.strip() for text in [rec.instruction, *rec.task_paraphrases])
+    if rec.task_paraphrases or rec.task:
+        tasks = dict.fromkeys(text.strip() for text in [rec.task_text, *rec.task_paraphrases])
         rows += [FrameRow(0, "task_aug", "user", text) for text in tasks if text]
     segments = rec.segments
     for i, seg in enumerate(segments):

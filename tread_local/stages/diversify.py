@@ -59,7 +59,7 @@ class DiversifyStage(StageRunner):
         requests = self.segment_requests(episode, labels, [self.k] * len(labels.segments))
         if self.rephrasings:
             (first,) = episode.frames(self.ctx.camera, [0])
-            text = self.rephrase.render_user(instruction=episode.instruction, k=self.rephrasings)
+            text = self.rephrase.render_user(instruction=labels.task_text, k=self.rephrasings)
             requests.append(
                 Request(
                     self.request_id(episode, len(requests)),
@@ -96,7 +96,7 @@ class DiversifyStage(StageRunner):
         if self.rephrasings:
             *answers, last = answers
             rephrased, dropped = self._checked(
-                self.rephrase_model, last, episode, labels.instruction, TASK, "rephrasings of the instruction"
+                self.rephrase_model, last, episode, labels.task_text, TASK, "rephrasings of the instruction"
             )
             repairs.extend(dropped)
         for i, (seg, answer) in enumerate(

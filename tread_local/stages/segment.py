@@ -109,7 +109,7 @@ class SegmentStage(StageRunner):
                         f"{ctx.config.segment.few_shot}: example episode {ex.episode} not in {few_shot.dataset}"
                     )
                 ep = by_index[ex.episode]
-                turn = self._user_turn(ep, ex.plan, ep.cameras[0])  # cameras[0]: few_shot.camera or the first
+                turn = self._user_turn(ep, ex.plan, ep.cameras[0], ep.instruction)  # cameras[0]: few_shot.camera
                 prefix += (turn, Message("assistant", (segmentation_json(ex.plan, ex.segments),)))
         self.prefix = prefix
         if self.sheets is not None:
@@ -144,9 +144,9 @@ class SegmentStage(StageRunner):
     def ready(self, labels: EpisodeLabels) -> bool:
         return labels.finished("decompose")
 
-    def _user_turn(self, episode: Episode, plan: list[str], camera: str) -> Message:
+    def _user_turn(self, episode: Episode, plan: list[str], camera: str, task: str) -> Message:
         media, _ = self._shown(episode, camera)
-        text = self.prompt.render_user(duration=episode.duration, instruction=episode.instruction, plan=plan)
+        text = self.prompt.render_user(duration=episode.duration, instruction=task, plan=plan)
         return Message("user", (*media, text))
 
     def _shown(self, episode: Episode, camera: str) -> tuple[tuple[Video | Image, ...], VideoSampling]:
@@ -165,7 +165,7 @@ class SegmentStage(StageRunner):
     def requests(self, episode: Episode, labels: EpisodeLabels) -> list[Request]:
         assert labels.plan is not None
         schema = segmentation_schema(labels.plan, episode.duration, self.ctx.config.segment.time_resolution_s)
-        turn = self._user_turn(episode, labels.plan, self.ctx.camera)
+        turn = self._user_turn(episode, labels.plan, self.ctx.camera, labels.task_text)
         return [Request(self.request_id(episode), (turn,), schema, self.ctx.sampling, self.prefix)]
 
     def apply(self, episode: Episode, labels: EpisodeLabels, answers: list[Answer]) -> None:
