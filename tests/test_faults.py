@@ -142,3 +142,22 @@ def test_sigkill_at_every_point_then_rerun_gives_the_uninterrupted_outputs(sampl
         f"kills landed {len(killed_at)}/{len(KILL_POINTS)}, answers replayed from cache {replayed}, "
         f"requests sent {sent} for {stats.entries} answers ({lost} lost in flight)"
     )
+
+
+def test_ctrl_c_stops_the_run_with_one_line_and_the_same_command_resumes(sample_dataset, tiny_model, tmp_path):
+    """Ctrl-C in a terminal: SIGINT to the whole process group, the preparation workers included."""
+    out = tmp_path / "out"
+    env = os.environ | {"COLUMNS": "200"}
+    cmd = [*_command(sample_dataset, out), "--set", "episodes=[0, 1]"]
+    process = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+    while process.poll() is None and _stored(out) == 0:
+        time.sleep(0.01)
+    assert process.poll() is None, "the run ended before its first answer was stored"
+    os.killpg(process.pid, signal.SIGINT)
+    output = process.communicate(timeout=600)[0].decode()
+    assert process.returncode == 130, output[-3000:]
+    assert "Traceback" not in output and "KeyboardInterrupt" not in output, output[-3000:]
+    lines = [line for line in output.splitlines() if line.startswith("interrupted:")]
+    assert len(lines) == 1 and "run the same command again to resume" in lines[0]
+    assert _run_until(cmd, out, None) == 0
+    assert all(r.status == "done" for r in read_labels(out / "labels.jsonl").values())

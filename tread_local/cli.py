@@ -98,6 +98,7 @@ def _user_errors(command: Callable[P, R]) -> Callable[P, R]:
 # A run that stopped because its backend stopped answering (BackendStopped: a server down for longer
 # than backend.options.server_wait_s, a dead engine): what was finished is kept, the same command resumes.
 EXIT_STOPPED = 3
+EXIT_INTERRUPTED = 130  # Ctrl-C, as a shell reports a command SIGINT stopped
 
 
 def _run(cfg: RunConfig, stages: tuple[Stage, ...], export: bool, retry_failed: bool = False) -> None:
@@ -116,6 +117,12 @@ def _run(cfg: RunConfig, stages: tuple[Stage, ...], export: bool, retry_failed: 
             f"{cfg.output_dir / CACHE_FILE}; run the same command again to resume"
         )
         raise typer.Exit(EXIT_STOPPED) from None
+    except KeyboardInterrupt:
+        _say(
+            f"interrupted: everything finished so far is kept in {labels} and the request cache "
+            f"{cfg.output_dir / CACHE_FILE}; run the same command again to resume"
+        )
+        raise typer.Exit(EXIT_INTERRUPTED) from None
     _say(f"labels: {labels}")
     if summary.failed:
         raise typer.Exit(1)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 import select
+import signal
 import threading
 import time
 from dataclasses import dataclass, replace
@@ -118,6 +119,8 @@ def start(setup: Setup) -> None:
     """A worker's initializer: the runner's environment, then the source and stages opened once."""
     global _preparer
     if os.getpid() != setup.runner_pid:  # a worker process (not a thread of the runner's)
+        # A terminal's Ctrl-C reaches the whole process group: the runner stops the run, and its workers end with it.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         _end_with(setup.runner_pid)
         if dict(os.environ) != setup.env:  # forked from the forkserver: its environment is older
             os.environ.clear()
