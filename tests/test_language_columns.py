@@ -26,7 +26,10 @@ from tread_local.formats.lerobot_v3.language import (
     LANGUAGE_EVENTS,
     LANGUAGE_PERSISTENT,
     FrameRow,
+    broadcast_column,
     episode_rows,
+    events_column,
+    for_subepisode,
     write_language_dataset,
 )
 from tread_local.labels import read_labels
@@ -253,3 +256,28 @@ def test_relabel_writes_d_l_from_the_labels_and_leaves_d_a_d_h_as_they_were(samp
         assert sorted(tasks) == sorted((t, 0.0) for t in [rec.instruction, *rec.task_paraphrases])
         assert [r.frame for r in language_rows(rec) if r.style == "subtask"] == [s.start_frame for s in rec.segments]
     assert all(p == [] for p, _ in frames[3])  # not in the run's episodes
+
+
+def test_a_subepisode_keeps_of_the_rows_landing_on_one_frame_the_latest() -> None:
+    def row(style: str, t: float, text: str) -> dict:
+        return {
+            "role": "assistant",
+            "content": text,
+            "style": style,
+            "timestamp": t,
+            "camera": None,
+            "tool_calls": None,
+        }
+
+    rows = [row("subtask", 0.0, "a"), row("subtask", 0.1, "b"), row("subtask", 0.25, "c"), row("subtask", 0.27, "d")]
+    rows += [row("memory", 0.3, "m"), row("subtask", 0.7, "after the end")]
+    timestamps = (np.arange(2, 6) / FPS).astype(np.float32)  # frames 2..5 of an episode at 10 fps
+    table = pa.table({"timestamp": timestamps})
+    table = table.append_column(LANGUAGE_PERSISTENT, broadcast_column(rows, 4))
+    table = table.append_column(LANGUAGE_EVENTS, events_column([[]] * 4))
+    persistent, _ = episode_rows(for_subepisode(table, FPS, "test"))
+    assert [(r["style"], r["content"], r["timestamp"]) for r in persistent] == [
+        ("subtask", "b", 0.0),  # active at the sub-episode's first frame (0.2 s)
+        ("memory", "m", float(np.float32(0.1))),
+        ("subtask", "d", float(np.float32(0.1))),  # 0.25 and 0.27 s both land on 0.3 s: the later
+    ]

@@ -244,18 +244,15 @@ def for_subepisode(rows: pa.Table, fps: float, where: str) -> pa.Table:
     persistent, events = episode_rows(rows)
     old = rows["timestamp"].to_numpy()
     new = (np.arange(len(old)) / fps).astype(np.float32)
-    placed: dict[tuple[str, str | None, str | None], dict[str, Any]] = {}  # the latest row at or before frame 0
-    kept: list[dict[str, Any]] = []
+    # (style, new frame) -> the row active there: of rows that land on one frame (those before the first, or two
+    # between the same frames), the latest, as active_at would take it
+    placed: dict[tuple[str, int], dict[str, Any]] = {}
     for row in sorted(persistent, key=_persistent_sort_key):
         if row["style"] == _DRAWN_STYLE or row["timestamp"] > old[-1]:
             continue
         frame = int(np.searchsorted(old, row["timestamp"], side="left"))
-        if frame == 0:
-            placed[(row["style"], row["role"], row["camera"])] = row
-        else:
-            kept.append({**row, "timestamp": float(new[frame])})
-    moved = [{**row, "timestamp": float(new[0])} for row in placed.values()]
-    persistent = sorted(moved + kept, key=_persistent_sort_key)
+        placed[(row["style"], frame)] = {**row, "timestamp": float(new[frame])}
+    persistent = sorted(placed.values(), key=_persistent_sort_key)
     check_persistent(persistent, new, where)
     return with_columns(rows, broadcast_column(persistent, len(old)), events_column(events))
 
