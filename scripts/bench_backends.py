@@ -7,7 +7,13 @@ per episode for stage 2's native video input versus the same frames tiled into t
 contact-sheet images (segment.input: sheets, the approach of LeRobot's annotation pipeline), for the
 tiny, 3B and 7B cards' pixel budgets (`--sheets-only`: that table alone, no engine started).
 
-    .venv/bin/python scripts/bench_backends.py [--episodes 8] [--concurrency 8]
+With --prefix-cache, only stage 2's prefix cache instead: for the server and for the in-process
+engine, vLLM's prefix caching off and on (its default), stage 2 alone (after stage 1, with the
+cache reset), one request at a time: prompt tokens per episode, how many the prefix cache served
+(the answers' usage), and vLLM's own prefix-cache counters over those requests (the server's
+/metrics, the engine's LLM.get_metrics()).
+
+    .venv/bin/python scripts/bench_backends.py [--episodes 8] [--concurrency 8] [--prefix-cache]
 """
 
 from __future__ import annotations
@@ -17,6 +23,7 @@ import os
 import tempfile
 import time
 import urllib.request
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -25,10 +32,10 @@ from rich.table import Table
 
 from tread_local.backends.options import VllmOptions
 from tread_local.backends.vllm_engine import VllmBackend
-from tread_local.cards import load_card
+from tread_local.cards import ModelCard, load_card
 from tread_local.config import SheetSettings, load_config
 from tread_local.executors import local
-from tread_local.labels import STAGES, EpisodeLabels, read_labels
+from tread_local.labels import STAGES, EpisodeLabels, Stage, read_labels
 from tread_local.sample_data import generate_sample_dataset
 from tread_local.serve import start_server
 from tread_local.sheets import episode_sheets
@@ -37,6 +44,8 @@ from tread_local.tiny import build_tiny
 from tread_local.video import episode_video
 
 CARD = "tiny-qwen2.5-vl"
+# vLLM's prefix-cache counters, in tokens (the server's /metrics adds _total to each name).
+PREFIX_METRICS = ("vllm:prefix_cache_queries", "vllm:prefix_cache_hits")
 
 
 def on_cpu() -> bool:
@@ -46,10 +55,15 @@ def on_cpu() -> bool:
 
 
 def relabel(
-    dataset: Path, out: Path, backend: dict, in_flight: int, engine: VllmBackend | None = None
+    dataset: Path,
+    out: Path,
+    backend: dict,
+    in_flight: int,
+    engine: VllmBackend | None = None,
+    stages: Sequence[Stage] = STAGES,
 ) -> tuple[float, dict[int, EpisodeLabels]]:
     cfg = load_config(None, {"dataset": str(dataset), "output": str(out), "in_flight": in_flight, "backend": backend})
-    summary = local.run(cfg, console=Console(stderr=True, quiet=True), backend=engine, export=False)
+    summary = local.run(cfg, stages, console=Console(stderr=True, quiet=True), backend=engine, export=False)
     return summary.total.seconds, read_labels(cfg.output_dir / "labels.jsonl")
 
 
@@ -124,20 +138,151 @@ def reset_prefix_cache(url: str) -> None:
         pass
 
 
+def server_metrics(url: str) -> dict[str, float]:
+    """PREFIX_METRICS summed over the server's /metrics lines (name{labels} value)."""
+    with urllib.request.urlopen(url.removesuffix("/v1") + "/metrics", timeout=30) as response:
+        text = response.read().decode()
+    totals = dict.fromkeys(PREFIX_METRICS, 0.0)
+    for line in text.splitlines():
+        name = line.split("{")[0].split(" ")[0].removesuffix("_total")
+        if name in totals:
+            totals[name] += float(line.rsplit(" ", 1)[1])
+    return totals
+
+
+def engine_metrics(engine: VllmBackend) -> dict[str, float]:
+    """PREFIX_METRICS from LLM.get_metrics() (the engine needs disable_log_stats=False)."""
+    totals = dict.fromkeys(PREFIX_METRICS, 0.0)
+    for metric in engine._llm.get_metrics():
+        if metric.name in totals:
+            totals[metric.name] += metric.value
+    return totals
+
+
+def stage2_alone(
+    dataset: Path,
+    out: Path,
+    backend: dict,
+    engine: VllmBackend | None,
+    reset: Callable[[], None],
+    metrics: Callable[[], dict[str, float]],
+) -> tuple[dict[int, EpisodeLabels], dict[str, float]]:
+    """Stage 1, then the prefix cache reset, then stage 2 one request at a time: its labels and the
+    PREFIX_METRICS it added."""
+    relabel(dataset, out, backend, in_flight=1, engine=engine, stages=("decompose",))
+    reset()
+    before = metrics()
+    _, labels = relabel(dataset, out, backend, in_flight=1, engine=engine, stages=("segment",))
+    time.sleep(1)  # the server records its stats after it answers
+    after = metrics()
+    return labels, {name: after[name] - before[name] for name in PREFIX_METRICS}
+
+
+def prefix_cache(dataset: Path, tmp: Path, card: ModelCard, port: int, console: Console) -> None:
+    """Stage 2's prefix cache off ("before") and on ("after", vLLM's default), per path: per episode
+    prompt tokens, cached (served by the prefix cache) and computed, then the totals with vLLM's counters."""
+    cpu_args = ["--enforce-eager", "--distributed-executor-backend", "uni"] if on_cpu() else []
+    cpu_options = {"enforce_eager": True, "distributed_executor_backend": "uni"} if on_cpu() else {}
+    os.environ["VLLM_SERVER_DEV_MODE"] = "1"  # for /reset_prefix_cache
+    runs: dict[tuple[str, str], tuple[dict[int, EpisodeLabels], dict[str, float]]] = {}
+    for condition, on in (("off", False), ("on", True)):
+        flags = [] if on else ["--no-enable-prefix-caching"]
+        server = start_server(card, port=port, extra_args=cpu_args + flags, log=tmp / f"server-{condition}.log")
+        try:
+            backend = {"name": "openai", "options": {"url": server.url, "concurrency": 1}}
+            runs["server", condition] = stage2_alone(
+                dataset,
+                tmp / f"server-{condition}",
+                backend,
+                None,
+                lambda url=server.url: reset_prefix_cache(url),
+                lambda url=server.url: server_metrics(url),
+            )
+        finally:
+            server.stop()
+        engine = VllmBackend(
+            card,
+            VllmOptions(enable_prefix_caching=on, engine_args={"disable_log_stats": False}, **cpu_options),
+        )
+        try:
+            runs["engine", condition] = stage2_alone(
+                dataset,
+                tmp / f"engine-{condition}",
+                {"name": "vllm"},
+                engine,
+                engine._llm.reset_prefix_cache,
+                lambda engine=engine: engine_metrics(engine),
+            )
+        finally:
+            engine.close()
+    for path in ("server", "engine"):
+        table = Table(title=f"stage 2 per episode, {path}: prompt tokens, cached by vLLM's prefix cache, computed")
+        for col in ("episode", "requests", "prompt tok", "off: cached", "off: computed", "on: cached", "on: computed"):
+            table.add_column(col, justify="right")
+        off, on = runs[path, "off"][0], runs[path, "on"][0]
+        for index in sorted(on):
+            a, b = off[index].usage.get("segment"), on[index].usage.get("segment")
+            if a is None or b is None:
+                table.add_row(str(index), "-", "-", "-", "-", "-", "-")
+                continue
+            prompt = "" if a.prompt_tokens == b.prompt_tokens else f" / {a.prompt_tokens}"
+            table.add_row(
+                str(index),
+                f"{b.requests}",
+                f"{b.prompt_tokens}{prompt}",
+                f"{a.cached_tokens}",
+                f"{a.prompt_tokens - a.cached_tokens}",
+                f"{b.cached_tokens}",
+                f"{b.prompt_tokens - b.cached_tokens}",
+            )
+        console.print(table)
+    table = Table(title="stage 2 totals: the answers' usage and vLLM's prefix-cache counters over stage 2's requests")
+    for col in (
+        "path",
+        "prefix caching",
+        "prompt tok",
+        "cached tok",
+        "computed tok",
+        PREFIX_METRICS[0],
+        PREFIX_METRICS[1],
+        "hit rate",
+    ):
+        table.add_column(col, justify="right" if col not in ("path", "prefix caching") else "left")
+    for (path, condition), (labels, counters) in runs.items():
+        seg = [r.usage["segment"] for r in labels.values() if "segment" in r.usage]
+        prompt, cached = sum(u.prompt_tokens for u in seg), sum(u.cached_tokens for u in seg)
+        queries, hits = counters[PREFIX_METRICS[0]], counters[PREFIX_METRICS[1]]
+        table.add_row(
+            path,
+            condition,
+            f"{prompt}",
+            f"{cached}",
+            f"{prompt - cached}",
+            f"{queries:.0f}",
+            f"{hits:.0f}",
+            f"{hits / queries:.1%}" if queries else "-",
+        )
+    console.print(table)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--episodes", type=int, default=8)
     ap.add_argument("--concurrency", type=int, default=8, help="requests in flight and per runner batch in (b)")
     ap.add_argument("--port", type=int, default=8765)
     ap.add_argument("--sheets-only", action="store_true", help="only the video vs contact sheets token table")
+    ap.add_argument("--prefix-cache", action="store_true", help="only stage 2's prefix cache: off vs on")
     args = ap.parse_args()
     console = Console(width=200)
     card = load_card(CARD)
     build_tiny(Path(card.weights_path()))
-    if args.sheets_only:
+    if args.sheets_only or args.prefix_cache:
         with tempfile.TemporaryDirectory() as tmp:
             dataset = generate_sample_dataset(Path(tmp) / "sample", episodes=args.episodes)
-            console.print(video_vs_sheets(dataset, card.weights_path()))
+            if args.sheets_only:
+                console.print(video_vs_sheets(dataset, card.weights_path()))
+            else:
+                prefix_cache(dataset, Path(tmp), card, args.port, console)
         return
     cpu_args = ["--enforce-eager", "--distributed-executor-backend", "uni"] if on_cpu() else []
     table = Table(title=f"bench_backends: {args.episodes} sample episodes, tiny model, {'CPU' if on_cpu() else 'GPU'}")
