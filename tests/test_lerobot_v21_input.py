@@ -334,7 +334,10 @@ def test_bad_missing_mp4(bad_run) -> None:
 
 def test_bad_episode_without_task(bad_run) -> None:
     root = bad_run[0]
-    assert _error(bad_run, 4) == f"{root}: episode 4: field 'task': no instruction to decompose"
+    assert _error(bad_run, 4) == (
+        f"{root}: episode 4: field 'task': no instruction to decompose "
+        "(decompose.derive_task: if_short says the task from the video)"
+    )
 
 
 def test_bad_zero_length_episode(bad_run) -> None:
