@@ -20,6 +20,7 @@ from hypothesis import given, settings
 from hypothesis.extra import numpy as npst
 
 from tread_local.episodes import EpisodeError
+from tread_local.errors import TreadError
 from tread_local.formats.lerobot_v3 import (
     DatasetError,
     LeRobotV3Dataset,
@@ -290,6 +291,40 @@ def test_write_is_atomic(source: Path, tmp_path: Path, monkeypatch: pytest.Monke
     write_subepisodes(source, out, ITEMS)  # a complete write replaces the old dataset
     assert len(LeRobotV3Dataset(out).episodes) == 4
     assert sorted(p.name for p in tmp_path.iterdir()) == ["derived"]
+
+
+def test_only_a_dataset_an_empty_folder_or_no_folder_is_replaced(
+    source: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The writers replace a folder whole: one holding other files, the working folder or one that contains it is
+    refused (one line, a TreadError) before anything is read or written, and left as it was."""
+    mine = tmp_path / "mine"
+    (mine / "sub").mkdir(parents=True)
+    (mine / "notes.txt").write_text("notes")
+    (mine / "sub" / "thesis.tex").write_text("precious")
+    before = _tree(mine)
+
+    def untouched():
+        raise AssertionError("an episode was read for a folder that is refused")
+        yield
+
+    with pytest.raises(TreadError, match=r"mine: exists and is not a LeRobot dataset; refusing to replace it"):
+        write_subepisodes(source, mine, ITEMS[:1])
+    with pytest.raises(TreadError, match=r"it holds no meta/info\.json"):
+        write_dataset(mine, fps=FPS, episodes=untouched())
+    assert _tree(mine) == before and sorted(p.name for p in tmp_path.iterdir()) == ["mine"]  # nothing staged
+
+    (tmp_path / "empty").mkdir()
+    write_subepisodes(source, tmp_path / "empty", ITEMS[:1])  # an empty folder is as good as none
+    write_subepisodes(source, tmp_path / "empty", ITEMS[:2])  # and then a dataset: replaced
+    assert len(LeRobotV3Dataset(tmp_path / "empty").episodes) == 2
+
+    monkeypatch.chdir(tmp_path / "empty")  # a dataset, but the working folder: "." and its parent are refused
+    for folder in (Path("."), Path(".."), tmp_path / "empty"):
+        with pytest.raises(TreadError, match=r"is the working folder or contains it; refusing to replace it"):
+            write_subepisodes(source, folder, ITEMS[:1])
+    assert len(LeRobotV3Dataset(tmp_path / "empty").episodes) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty", "mine"]  # no ".tmp-" / "..tmp-" folder
 
 
 # ------------------------------------------------------------------------------------ bad input

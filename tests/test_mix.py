@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import random
+import shutil
 from collections import Counter
 
 import numpy as np
@@ -13,6 +14,7 @@ import pytest
 from conftest import SchemaAnswers
 
 from tread_local.config import load_config
+from tread_local.errors import TreadError
 from tread_local.executors import local
 from tread_local.export.datasets import sub_episodes
 from tread_local.export.mix import (
@@ -182,6 +184,25 @@ def test_remix_weights_are_written_and_materialised(run, tmp_path):
     m = mixture["materialised"]
     assert m["share_error"] <= m["share_error_bound"]
     assert m["requested_share"]["D_H"] == pytest.approx(want["D_H"])
+
+
+def test_a_materialised_mixture_replaces_its_folder_and_nothing_else(run):
+    """The mixture's folder is replaced whole: a weights-only mixture with a hook's files beside it, or a
+    materialised one; a folder of other files at that name is refused (one line) and kept."""
+    cfg, records = run
+    folder = build_mixture(cfg, records, "D_A", "1:4", materialise=False).path
+    (folder / "openpi").mkdir()
+    (folder / "openpi" / "pi0_fast_mix_D_A_1-4.py").write_text("# a hook's output\n")
+    result = build_mixture(cfg, records, "D_A", "1:4")
+    assert result.mixture.materialised is not None and not (folder / "openpi").exists()
+    assert build_mixture(cfg, records, "D_A", "1:4").mixture.materialised.frames == result.mixture.materialised.frames
+    mine = cfg.output_dir / "mix_D_H_1-4"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("notes")
+    with pytest.raises(TreadError, match=r"mix_D_H_1-4: exists and is not a tread mixture; refusing to replace it"):
+        build_mixture(cfg, records, "D_H", "1:4")
+    assert [p.name for p in mine.iterdir()] == ["notes.txt"]
+    shutil.rmtree(mine)
 
 
 @pytest.fixture(scope="module")

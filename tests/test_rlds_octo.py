@@ -21,6 +21,7 @@ import pytest
 from conftest import SchemaAnswers
 from typer.testing import CliRunner
 
+from tread_local.atomic import check_replaceable
 from tread_local.cli import app
 from tread_local.config import load_config
 from tread_local.executors import local
@@ -29,6 +30,8 @@ from tread_local.export.octo import (
     CONFIG_FILE,
     OCTO_MAX_TOKENS,
     REPORT_FILE,
+    RLDS_DIR,
+    RLDS_EXPORT,
     OctoHookError,
     effective_shares,
     estimate_t5_tokens,
@@ -180,6 +183,13 @@ def hook(run):
     builders = {d["domain"]: Path(d["builder_dir"]) for d in report["datasets"]} | {"D_A": d_a.builder_dir}
     back, arrays = read_back(builders, "D_H", mix.path.parent)
     return mix, result.output, report, back, arrays, builders
+
+
+def test_a_rerun_of_the_hook_may_replace_its_rlds_folder(hook):
+    """What TFDS wrote into <mixture>/rlds/ is the kind of folder the hook replaces (RLDS_EXPORT's marks)."""
+    rlds = hook[0].path / RLDS_DIR
+    assert RLDS_EXPORT.holds(rlds)
+    check_replaceable(rlds, RLDS_EXPORT)
 
 
 def test_octos_tensorflow_reads_the_export_alike(hook, tmp_path):

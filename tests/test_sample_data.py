@@ -362,3 +362,42 @@ def test_few_shot_script_reproduces_the_yaml() -> None:
     spec.loader.exec_module(script)
     episodes = [script.pick_episode(n, task) for n, task in enumerate(script.TASKS)]
     assert script.few_shot_yaml(episodes) == FEW_SHOT_YAML.read_text()
+
+
+# --- the command on an existing folder ---------------------------------------------------------
+
+
+def test_sample_data_replaces_only_sample_data(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """`tread sample-data DIR` writes a new or empty folder, or replaces sample data (ground_truth.jsonl); a folder of
+    other files (another dataset too), the working folder or one that contains it is refused with one line (exit 2)
+    before anything is made, and left as it was."""
+    from test_bad_input import one_line_error
+    from typer.testing import CliRunner
+
+    from tread_local.cli import app
+
+    cli = CliRunner()
+    mydocs = tmp_path / "mydocs"
+    (mydocs / "drafts").mkdir(parents=True)
+    (mydocs / "notes.txt").write_text("notes")
+    (mydocs / "drafts" / "plan.txt").write_text("plan")
+    for physics in ([], ["--physics", "dev"]):  # refused before robosuite's child would start
+        line = one_line_error(cli.invoke(app, ["sample-data", str(mydocs), "--episodes", "1", *physics]))
+        assert f"{mydocs}: exists and is not a tread sample dataset; refusing to replace it" in line
+    assert (mydocs / "notes.txt").read_text() == "notes" and (mydocs / "drafts" / "plan.txt").read_text() == "plan"
+
+    monkeypatch.chdir(mydocs)
+    for folder in (".", "..", str(mydocs)):
+        line = one_line_error(cli.invoke(app, ["sample-data", folder, "--episodes", "1"]))
+        assert "is the working folder or contains it; refusing to replace it" in line
+    assert sorted(p.name for p in mydocs.iterdir()) == ["drafts", "notes.txt"]  # no "..tmp-*" left in it
+
+    sample = tmp_path / "sample"
+    for episodes in (1, 2):  # new, then sample data replaced
+        result = cli.invoke(app, ["sample-data", str(sample), "--episodes", str(episodes)])
+        assert result.exit_code == 0, result.output
+    assert len(LeRobotV3Dataset(sample).episodes) == 2 and len(load_ground_truth(sample)) == 2
+    (sample / "ground_truth.jsonl").unlink()  # a LeRobot dataset without ground truth: not sample data
+    line = one_line_error(cli.invoke(app, ["sample-data", str(sample), "--episodes", "1"]))
+    assert "it holds no ground_truth.jsonl" in line and len(LeRobotV3Dataset(sample).episodes) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mydocs", "sample"]

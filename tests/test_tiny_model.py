@@ -149,3 +149,29 @@ def test_verify_rejects_a_broken_folder(tiny_model: Path, tmp_path: Path) -> Non
             (broken / f.name).symlink_to(f)
     with pytest.raises(RuntimeError, match="chat template"):
         tiny.verify(broken)
+
+
+def test_build_tiny_replaces_only_a_build_of_its_own(tiny_model: Path, tmp_path: Path, monkeypatch) -> None:
+    """`tread model build-tiny DIR` into a folder of other files, the working folder or one that contains it: one
+    line (exit 2) before anything is built, the folder as it was; an empty folder or a build is fine."""
+    from test_bad_input import one_line_error
+    from typer.testing import CliRunner
+
+    from tread_local.cli import app
+
+    cli = CliRunner()
+    mine = tmp_path / "mine"
+    (mine / "sub").mkdir(parents=True)
+    (mine / "notes.txt").write_text("notes")
+    (mine / "sub" / "config.json").write_text("{}")
+    line = one_line_error(cli.invoke(app, ["model", "build-tiny", str(mine)]))
+    assert f"{mine}: exists and is not a tiny model built by tread-local; refusing to replace it" in line
+    assert f"it holds no {tiny.MARKER}" in line
+    monkeypatch.chdir(mine)
+    for folder in (".", ".."):
+        line = one_line_error(cli.invoke(app, ["model", "build-tiny", folder]))
+        assert "is the working folder or contains it; refusing to replace it" in line
+    assert sorted(p.relative_to(mine).as_posix() for p in mine.rglob("*")) == ["notes.txt", "sub", "sub/config.json"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine"]  # no temporary folder or lock beside it
+    result = cli.invoke(app, ["model", "build-tiny", str(tiny_model)])  # its own build, complete: kept as it is
+    assert result.exit_code == 0 and str(tiny_model) in result.output.replace("\n", ""), result.output

@@ -4,6 +4,9 @@ the old one or the new one, never a part.
 - atomic_writer / write_atomic / dump_json: one file, written to a temp file in the same folder (".<name>.<random>
   .tmp"), fsynced and renamed over the target.
 - staged_dir: a whole folder, built beside its target (".<name>.tmp-<tag>") and swapped in by two renames.
+  What it replaces is only ever what a command wrote: check_replaceable refuses (OutputFolderError) a folder
+  that holds other files than a folder of its FolderKind (a LeRobot dataset, a report, the tiny model...), and
+  the working folder or one that contains it, empty or not.
 
 tread_local.lock removes what a killed run left of either in its output folder (hidden names ending in ".tmp" or
 holding ".tmp-" / ".old-").
@@ -18,10 +21,11 @@ import shutil
 import tempfile
 import uuid
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Literal
 
-from tread_local.errors import DatasetError
+from tread_local.errors import OutputFolderError
 
 
 @contextlib.contextmanager
@@ -59,15 +63,50 @@ def dump_json(path: Path, data: object) -> None:
     write_atomic(path, json.dumps(data, indent=2) + "\n")
 
 
+@dataclass(frozen=True)
+class FolderKind:
+    """A kind of folder a command replaces whole: `what` names it in messages ("a LeRobot dataset"); `marks` are
+    glob patterns, relative to the folder, of files that a folder of the kind holds (one is enough)."""
+
+    what: str
+    marks: tuple[str, ...]
+
+    def holds(self, folder: Path) -> bool:
+        """Whether `folder` holds a file matching one of the marks."""
+        return any(p.is_file() for mark in self.marks for p in folder.glob(mark))
+
+
+def check_replaceable(folder: Path, kind: FolderKind, hint: str = "choose another folder") -> None:
+    """Refuse (OutputFolderError) to replace `folder` unless it is absent, an empty folder or a folder of `kind`,
+    and is neither the working folder nor one that contains it. `hint` ends the message: how to choose another.
+
+    staged_dir checks this itself; a command checks it first too where it has work to do before it writes.
+    """
+    folder = Path(folder)
+    if not folder.exists():
+        return
+    if not folder.is_dir():
+        raise OutputFolderError(f"{folder}: exists and is not a folder; {hint}")
+    with contextlib.suppress(OSError):  # a working folder that was deleted contains nothing
+        if Path.cwd().resolve().is_relative_to(folder.resolve()):
+            raise OutputFolderError(f"{folder}: is the working folder or contains it; refusing to replace it ({hint})")
+    if any(folder.iterdir()) and not kind.holds(folder):
+        raise OutputFolderError(
+            f"{folder}: exists and is not {kind.what}; refusing to replace it "
+            f"(it holds no {' or '.join(kind.marks)}; {hint})"
+        )
+
+
 @contextlib.contextmanager
-def staged_dir(out_root: Path) -> Iterator[Path]:
+def staged_dir(out_root: Path, kind: FolderKind) -> Iterator[Path]:
     """An empty folder beside out_root that replaces it on success and is removed on failure.
 
-    Readers see either the old dataset or the complete new one: the swap is two renames on one
+    Readers see either the old folder or the complete new one: the swap is two renames on one
     filesystem (out_root is absent only between them), and the old copy is deleted afterwards.
+    An existing out_root must be one check_replaceable allows for `kind` (checked before anything is written).
     """
-    if out_root.exists() and not out_root.is_dir():
-        raise DatasetError(f"{out_root}: exists and is not a folder")
+    check_replaceable(out_root, kind)
+    out_root = Path(os.path.abspath(out_root))  # "." and "a/.." have a name and a parent to stage beside
     out_root.parent.mkdir(parents=True, exist_ok=True)
     tag = uuid.uuid4().hex[:12]
     stage = out_root.parent / f".{out_root.name}.tmp-{tag}"

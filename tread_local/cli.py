@@ -349,7 +349,12 @@ def report_cmd(
 @app.command("sample-data")
 @_user_errors
 def sample_data_cmd(
-    root: Annotated[Path, typer.Argument(help="Folder to write the LeRobot v3.0 sample dataset into.")],
+    root: Annotated[
+        Path,
+        typer.Argument(
+            help="Folder to write the LeRobot v3.0 sample dataset into: new, empty, or sample data to replace."
+        ),
+    ],
     episodes: Annotated[int, typer.Option(help="Number of episodes.")] = 8,
     seed: Annotated[int | None, typer.Option(help="Random seed (procedural data; default 0).")] = None,
     physics: Annotated[
@@ -585,9 +590,13 @@ def doctor_cmd() -> None:
 
 
 @model_app.command("build-tiny")
+@_user_errors
 def model_build_tiny(
     out_dir: Annotated[
-        Path | None, typer.Argument(help="Folder for the checkpoint (default: the tiny card's weights path).")
+        Path | None,
+        typer.Argument(
+            help="Folder for the checkpoint (default: the tiny card's weights path); empty, or a build to replace."
+        ),
     ] = None,
     seed: Annotated[int, typer.Option(help="Random seed of the weights.")] = 0,
 ) -> None:

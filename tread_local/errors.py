@@ -24,6 +24,11 @@ class DatasetError(TreadError, ValueError):
     """A dataset-level problem (missing folder or file, not v3.0, unknown camera); one line."""
 
 
+class OutputFolderError(TreadError, ValueError):
+    """A folder a command would replace but did not write: one holding other files, the working folder or one
+    that contains it (tread_local.atomic.check_replaceable); one line naming it."""
+
+
 def field_name(loc: Sequence[int | str]) -> str:
     """A pydantic error location as a dotted field name (list positions included): "a.0.b"."""
     return ".".join(map(str, loc))

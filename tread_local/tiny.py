@@ -19,20 +19,20 @@ import fcntl
 import hashlib
 import json
 import os
-import shutil
 import subprocess
 import sys
-import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from tread_local.atomic import FolderKind, check_replaceable, staged_dir
 from tread_local.paths import MODEL_CARDS_DIR
 
 CHAT_TEMPLATE_FILE = MODEL_CARDS_DIR / "templates" / "qwen2_5_vl_chat.jinja"
 MARKER = "tread-tiny.json"  # written last: its presence with matching settings means "complete"
+TINY_MODEL = FolderKind("a tiny model built by tread-local", (MARKER,))  # what build_tiny replaces
 
 # Qwen2.5-VL's added tokens, in id order from FIRST_ADDED_ID. The first 14 are special
 # (skipped when decoding with skip_special_tokens); the last 8 are ordinary added tokens, as
@@ -115,25 +115,21 @@ def build_tiny(out_dir: Path, seed: int = 0) -> Path:
 
     Deterministic for a given seed. Does nothing when `out_dir` already holds a complete build
     with the same settings; otherwise builds into a temporary sibling folder, checks that it
-    loads offline in a fresh process, and renames it into place.
+    loads offline in a fresh process, and renames it into place (tread_local.atomic.staged_dir):
+    an existing `out_dir` must be empty or a build of its own (MARKER), else OutputFolderError.
     """
-    out_dir = Path(out_dir).expanduser().resolve()
+    given = Path(out_dir).expanduser()
+    check_replaceable(given, TINY_MODEL, "give another DIR")  # before the build, with the name as given
+    out_dir = given.resolve()
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     settings = _settings(seed)
     with _exclusive_lock(out_dir.parent / f".{out_dir.name}.lock"):
         if _is_complete(out_dir, settings):
             return out_dir
-        tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
-        tmp.chmod(0o755)  # mkdtemp makes it private; a model folder is shared like any other
-        try:
-            _write_checkpoint(tmp, seed)
-            _verify_in_fresh_process(tmp)
-            (tmp / MARKER).write_text(json.dumps(settings, indent=2, sort_keys=True) + "\n")
-            if out_dir.exists():  # stale, interrupted or built with other settings
-                shutil.rmtree(out_dir)
-            os.replace(tmp, out_dir)
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
+        with staged_dir(out_dir, TINY_MODEL) as stage:  # replaces a build of other settings
+            _write_checkpoint(stage, seed)
+            _verify_in_fresh_process(stage)
+            (stage / MARKER).write_text(json.dumps(settings, indent=2, sort_keys=True) + "\n")
     return out_dir
 
 

@@ -52,16 +52,18 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator
 
-from tread_local.atomic import dump_json
+from tread_local.atomic import FolderKind, dump_json
 from tread_local.config import RunConfig
 from tread_local.errors import TreadError, first_problem
 from tread_local.export.datasets import VARIANTS, ensure_d, sub_episodes
 from tread_local.export.settings import REMIX_SMOOTHING, REMIX_STEP_SIZE
-from tread_local.formats.lerobot_v3 import LeRobotV3Dataset, SubEpisode, write_subepisodes
+from tread_local.formats.lerobot_v3 import INFO_PATH, LeRobotV3Dataset, SubEpisode, write_subepisodes
 from tread_local.labels import EpisodeLabels
 from tread_local.sources import config_episodes
 
 MIXTURE_FILE = "mixture.json"
+# What a materialised mixture replaces: a mixture's folder (mixture.json, the hooks' files beside it), or a dataset
+MIXTURE = FolderKind("a tread mixture", (MIXTURE_FILE, INFO_PATH))
 
 
 class MixError(TreadError, ValueError):
@@ -508,7 +510,7 @@ def write_materialised(
     root: Path, folder: Path, plan: MixturePlan, video_mode: Literal["hardlink", "symlink", "copy"]
 ) -> Materialised:
     """The plan's episodes of source `root` as one LeRobot v3.0 dataset at `folder` (atomically)."""
-    report = write_subepisodes(root, folder, plan.items, video_mode=video_mode)
+    report = write_subepisodes(root, folder, plan.items, video_mode=video_mode, kind=MIXTURE)
     return Materialised(
         path=folder.absolute(),
         episodes=report.episodes,

@@ -41,7 +41,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict
 
-from tread_local.atomic import dump_json, staged_dir, write_atomic
+from tread_local.atomic import FolderKind, dump_json, staged_dir, write_atomic
 from tread_local.export.mix import MIXTURE_FILE, Mixture
 from tread_local.export.render import render
 from tread_local.export.rlds import (
@@ -58,6 +58,7 @@ OCTO_MAX_TOKENS = 16  # octo's text_processor: HFTokenizer("t5-base", max_length
 CONFIG_FILE = "octo_finetune_config.py"
 REPORT_FILE = "octo_report.json"
 RLDS_DIR = "rlds"
+RLDS_EXPORT = FolderKind("an RLDS export", ("*/*/dataset_info.json",))  # <name>/<version>/, as TFDS writes them
 
 
 # --------------------------------------------------------------------------------------------
@@ -280,7 +281,7 @@ def write_octo_hook(
 
     t0 = time.monotonic()
     target = mixdir / RLDS_DIR
-    with staged_dir(target) as stage:  # the whole rlds/ folder is replaced, or kept as it was
+    with staged_dir(target, RLDS_EXPORT) as stage:  # the whole rlds/ folder is replaced, or kept as it was
         try:
             built = build_rlds(list(jobs.values()), stage, val)
         except RldsError as e:

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import jinja2
 
-from tread_local.atomic import staged_dir
+from tread_local.atomic import FolderKind, check_replaceable, staged_dir
 from tread_local.config import RunConfig
 from tread_local.episodes import Episode, EpisodeError
 from tread_local.errors import TreadError
@@ -45,6 +45,7 @@ from tread_local.report.media import (
 from tread_local.sources import run_camera
 
 REPORT_MARK = "report.json"
+REPORT = FolderKind("a tread report", (REPORT_MARK,))  # what `tread report` replaces
 TEMPLATES = Path(__file__).parent / "templates"
 
 
@@ -73,11 +74,6 @@ def _environment() -> jinja2.Environment:
     )
     env.filters["num"] = num
     return env
-
-
-def _check_destination(out: Path) -> None:
-    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / REPORT_MARK).is_file())):
-        raise ReportError(f"{out}: exists and is not a tread report (no {REPORT_MARK}); give another --report-dir")
 
 
 def _track(ranges: Sequence[Sequence[int]], length: int, labels: Sequence[str]) -> list[dict]:
@@ -191,13 +187,13 @@ def build_report(
     record of the two) into `out`."""
     t0 = time.perf_counter()
     out = Path(out)
-    _check_destination(out)
+    check_replaceable(out, REPORT, "give another --report-dir")
     env = _environment()
     per_episode = {e["episode_index"]: e for e in record["per_episode"]}
     order = sorted(records)
     pages = {i: f"episodes/{episodes[i].key}.html" for i in order}
     rows, media_errors = [], {}
-    with staged_dir(out) as stage:
+    with staged_dir(out, REPORT) as stage:
         (stage / "episodes").mkdir()
         (stage / "plots").mkdir()
         episode_tpl = env.get_template("episode.html")
@@ -292,11 +288,12 @@ def report_run(
     labels_path = cfg.output_dir / "labels.jsonl"
     if not labels_path.is_file():
         raise ReportError(f"{labels_path}: no labels.jsonl (relabel first, or give the run's --output)")
+    out = Path(report_dir) if report_dir is not None else cfg.output_dir / "report"
+    check_replaceable(out, REPORT, "give another --report-dir")  # before the metrics' embedding model loads
     truth = _truth(cfg.dataset, ground_truth)
     run = evaluate_run(cfg, truth, paraphrases=paraphrases)
     records, episodes, record = run.records, run.episodes, run.record
     camera = run_camera(cfg, episodes.values())
-    out = Path(report_dir) if report_dir is not None else cfg.output_dir / "report"
     return build_report(
         records,
         episodes,

@@ -12,6 +12,7 @@ from typing import Protocol, TextIO
 
 import numpy as np
 
+from tread_local.atomic import FolderKind, check_replaceable
 from tread_local.eval.ground_truth import GROUND_TRUTH_FILE, GroundTruthEpisode, GroundTruthError, GroundTruthSegment
 from tread_local.formats.lerobot_v3 import NewEpisode, write_dataset
 from tread_local.formats.lerobot_v3.writer import first_and_all
@@ -20,6 +21,8 @@ from tread_local.sample_data.render import AGENT_CAMERA, WRIST_CAMERA, render
 from tread_local.sample_data.scene import TASKS, Scene, build_scene
 
 ROBOT_TYPE = "tread_sample_gripper"
+# What the sample data replaces: sample data (a dataset with its ground truth), never another dataset or other files
+SAMPLE_DATASET = FolderKind("a tread sample dataset", (GROUND_TRUTH_FILE,))
 
 
 class WritableEpisode(Protocol):
@@ -101,9 +104,11 @@ def write_sample_dataset(root: Path, episodes: Iterable[WritableEpisode], *, rob
     """Write episodes as a LeRobot v3.0 dataset at root plus root/ground_truth.jsonl; returns root.
 
     Episodes are written one at a time as `episodes` yields them (a generator's are released once
-    written), their ground-truth lines to a file beside root that moves into it at the end.
+    written), their ground-truth lines to a file beside root that moves into it at the end. An existing
+    root must be empty or a sample dataset (ground_truth.jsonl), checked before the first episode is made.
     """
     root = Path(root)
+    check_replaceable(root, SAMPLE_DATASET, "give another folder")
     first, stream = first_and_all(episodes)
     if first is None:
         raise GroundTruthError(f"{root}: no episodes to write")

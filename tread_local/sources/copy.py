@@ -14,8 +14,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from tread_local.atomic import write_atomic
+from tread_local.atomic import check_replaceable, write_atomic
 from tread_local.formats.lerobot_v3 import INFO_PATH, DatasetError
+from tread_local.formats.lerobot_v3.layout import LEROBOT_DATASET
 
 SOURCE_MAP_PATH = "meta/tread_source.json"
 
@@ -86,10 +87,7 @@ def check_output(source: Path, out: Path) -> None:
     src, dst = source.resolve(), out.resolve()
     if dst == src or src.is_relative_to(dst):
         raise DatasetError(f"{out}: the output folder must not be the source {source} or contain it")
-    if dst.is_dir() and any(dst.iterdir()) and not (dst / INFO_PATH).is_file():
-        raise DatasetError(
-            f"{out}: exists and is not a LeRobot dataset; refusing to replace it (choose another --output)"
-        )
+    check_replaceable(out, LEROBOT_DATASET, "choose another --output")
 
 
 def _read_json(path: Path) -> dict[str, Any]:

@@ -46,7 +46,7 @@ import pyarrow.parquet as pq
 from tread_local.atomic import staged_dir
 from tread_local.episodes import EpisodeError
 from tread_local.formats.lerobot_v3 import CHUNK_SIZE, DatasetError, LeRobotV3Dataset
-from tread_local.formats.lerobot_v3.layout import _parent_made, _place_file, _write_json
+from tread_local.formats.lerobot_v3.layout import LEROBOT_DATASET, _parent_made, _place_file, _write_json
 from tread_local.formats.lerobot_v21.layout import (
     CODEBASE_VERSION,
     DATA_PATH,
@@ -123,7 +123,7 @@ def write_v21(source_root: str | Path, out_root: str | Path, *, video: VideoMode
     features = _features(source, encoding)
     task_of = dict(enumerate(source.tasks))
 
-    with staged_dir(out_root) as stage:
+    with staged_dir(out_root, LEROBOT_DATASET) as stage:
         encoded: dict[tuple[str, str, int, int], Path] = {}  # (camera, source mp4, first frame, length) -> staged mp4
         episodes_lines, stats_lines = [], []
         frames = linked = 0

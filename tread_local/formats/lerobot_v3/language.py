@@ -36,7 +36,7 @@ import pyarrow.parquet as pq
 from tread_local.atomic import staged_dir
 from tread_local.episodes import EpisodeError
 from tread_local.errors import DatasetError
-from tread_local.formats.lerobot_v3.layout import INFO_PATH, _parent_made, _place_file, _write_json
+from tread_local.formats.lerobot_v3.layout import INFO_PATH, LEROBOT_DATASET, _parent_made, _place_file, _write_json
 from tread_local.formats.lerobot_v3.reader import LeRobotV3Dataset
 
 LANGUAGE_PERSISTENT = "language_persistent"
@@ -297,7 +297,7 @@ def write_language_dataset(
         raise EpisodeError(f"{source.root}: episodes {unknown[:5]}: field 'episode_index': no such episode in D")
     frames = 0
     linked: set[Path] = set()  # staged files that share their bytes with the source
-    with staged_dir(out_root) as stage:
+    with staged_dir(out_root, LEROBOT_DATASET) as stage:
         for path in dict.fromkeys(source.data_path(meta) for meta in source.episodes):
             rel = path.relative_to(source.root)
             metas = [meta for meta in source.episodes if source.data_path(meta) == path]

@@ -24,6 +24,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from tread_local.atomic import FolderKind
+
 CODEBASE_VERSION = "v3.0"
 CHUNK_SIZE = 1000  # files per chunk folder, lerobot's default
 INFO_PATH = "meta/info.json"
@@ -33,6 +35,8 @@ EPISODES_DIR = "meta/episodes"
 EPISODES_FILE = "meta/episodes/chunk-000/file-000.parquet"
 DEFAULT_DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 DEFAULT_VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+# What the dataset writers replace: a LeRobot dataset (any version has meta/info.json), never a folder of other files.
+LEROBOT_DATASET = FolderKind("a LeRobot dataset", (INFO_PATH,))
 
 # Per-frame columns every v3.0 dataset has; the writers renumber them, read_arrays leaves them out.
 BOOKKEEPING_FEATURES: dict[str, dict[str, Any]] = {

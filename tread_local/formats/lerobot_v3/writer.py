@@ -42,7 +42,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from tread_local.atomic import staged_dir
+from tread_local.atomic import FolderKind, check_replaceable, staged_dir
 from tread_local.episodes import EpisodeError
 from tread_local.errors import DatasetError
 from tread_local.formats.lerobot_v3.language import LANGUAGE_PERSISTENT, for_subepisode
@@ -54,6 +54,7 @@ from tread_local.formats.lerobot_v3.layout import (
     DEFAULT_VIDEO_PATH,
     EPISODES_FILE,
     INFO_PATH,
+    LEROBOT_DATASET,
     STATS_PATH,
     TASKS_PATH,
     _parent_made,
@@ -298,7 +299,8 @@ def write_dataset(
     robot_type: str = "unknown",
     vcodec: str = "h264",
 ) -> None:
-    """Write a new v3.0 dataset at `root` (replacing any previous one only once complete).
+    """Write a new v3.0 dataset at `root` (replacing a previous dataset only once complete; a folder of other
+    files is refused before the first episode is read: tread_local.atomic.check_replaceable).
 
     Features come from the first episode: each camera becomes a "video" feature, each array a
     numeric feature of shape (S,) for (T, S) input or (1,) for (T,) input, with names
@@ -306,6 +308,7 @@ def write_dataset(
     `vcodec`: "h264" (libx264), "hevc", "libsvtav1" or "av1" (both libsvtav1).
     """
     root = Path(root)
+    check_replaceable(root, LEROBOT_DATASET)
     encoder = _VIDEO_ENCODERS.get(vcodec)
     if encoder is None:
         raise DatasetError(f"{root}: unsupported vcodec {vcodec!r} (use one of {', '.join(_VIDEO_ENCODERS)})")
@@ -317,7 +320,7 @@ def write_dataset(
     features = _new_features(root, first, fps, encoder)
     video_path = DEFAULT_VIDEO_PATH if first.frames else None
     del first  # `stream` yields it again and then lets it go
-    with staged_dir(root) as stage:
+    with staged_dir(root, LEROBOT_DATASET) as stage:
         builder = _DatasetBuilder(stage, fps, features)
         try:
             for e, episode in enumerate(stream):
@@ -458,6 +461,7 @@ def write_subepisodes(
     items: Sequence[SubEpisode],
     *,
     video_mode: Literal["hardlink", "symlink", "copy"] = "hardlink",
+    kind: FolderKind = LEROBOT_DATASET,
 ) -> WriteReport:
     """Write a v3.0 dataset with one episode per item, in order, at out_root (atomically).
 
@@ -466,7 +470,8 @@ def write_subepisodes(
     relative path) at from_timestamp = source from_timestamp + start / fps. "hardlink" falls back to
     copying where the filesystem cannot link; "symlink" writes relative links. `source_root` may be an opened
     dataset: a formats.lerobot_v21 one (a v2.x dataset seen as v3.0) gets its per-episode mp4 files linked
-    under the v3.0 paths its view gives them.
+    under the v3.0 paths its view gives them. An existing out_root is replaced only if it is a folder of `kind`
+    (default: a LeRobot dataset) or empty (tread_local.atomic.check_replaceable).
     """
     if video_mode not in ("hardlink", "symlink", "copy"):
         raise DatasetError(f"{out_root}: video_mode must be 'hardlink', 'symlink' or 'copy', not {video_mode!r}")
@@ -489,7 +494,7 @@ def write_subepisodes(
     episode_table = functools.lru_cache(maxsize=1)(source.episode_table)
     video_stats_of = functools.lru_cache(maxsize=1)(functools.partial(source.episode_stats, features=source.video_keys))
 
-    with staged_dir(out_root) as stage:
+    with staged_dir(out_root, kind) as stage:
         builder = _DatasetBuilder(stage, source.fps, source.features)
         placed: set[str] = set()  # video relpaths already in the stage
         linked: set[Path] = set()  # staged files that share their bytes with the source
