@@ -341,6 +341,39 @@ def test_pi0_block_and_the_checker_catches_unknown_names(tmp_path):
     }
 
 
+# A mixture folder whose path no line can hold: spaces, both quotes, wide characters (two columns each)
+AWKWARD = Path('/data/my robot\'s "demos"/ロボット データ') / ("a long folder name " * 4).strip() / "mix_D_A_1-2"
+
+
+def test_the_config_block_keeps_the_projects_style(lossless, tmp_path):
+    """The block `tread hooks openpi` writes passes ruff check and ruff format --check with the project's
+    settings (pyproject.toml): the one written for the mixture, and pi0 / pi0-FAST blocks for a mixture at a path
+    no line can hold, with instructions that name it."""
+    from test_style import ruff_problems
+
+    result = lossless[0]
+    assert ruff_problems(result.config_file) == ""
+    cams = {"image": "observation.images.image", "wrist_image": "observation.images.wrist_image"}
+    for policy in ("pi0", "pi0_fast"):
+        text = config_block(
+            f"{policy}_mix_D_A_1-2",
+            "tread/mix_D_A_1-2",
+            policy,
+            7,
+            cams,
+            AWKWARD / "openpi" / "assets",
+            TrainSettings(steps=123_456, lr=1.5e-5),
+            AWKWARD,
+            result.instructions.replace(str(result.home), str(AWKWARD / "openpi")),
+        )
+        block = tmp_path / f"{policy}.py"
+        block.write_text(text)
+        assert ruff_problems(block) == "", text
+        tree = ast.parse(text)
+        assert ast.literal_eval(_call_kwargs(tree, "TrainConfig")["assets_base_dir"]) == str(AWKWARD / "openpi/assets")
+        assert _free_names(tree) <= set(OPENPI_NAMES)
+
+
 @pytest.mark.parametrize(
     ("cameras", "image", "wrist"),
     [

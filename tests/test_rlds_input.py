@@ -222,9 +222,13 @@ def test_an_episode_level_language_key(tmp_path) -> None:
 
 
 def _octo_kwargs(config_file: Path) -> list[dict]:
-    """DATASET_KWARGS_LIST of the Octo config (a Python literal line; the file imports Octo, absent here)."""
-    line = next(ln for ln in config_file.read_text().splitlines() if ln.startswith("DATASET_KWARGS_LIST = "))
-    return ast.literal_eval(line.split(" = ", 1)[1])
+    """DATASET_KWARGS_LIST of the Octo config (a Python literal; the file imports Octo, absent here)."""
+    assign = next(
+        node
+        for node in ast.parse(config_file.read_text()).body
+        if isinstance(node, ast.Assign) and [ast.unparse(t) for t in node.targets] == ["DATASET_KWARGS_LIST"]
+    )
+    return ast.literal_eval(assign.value)
 
 
 # ---- bad input ----------------------------------------------------------------------------------

@@ -25,7 +25,7 @@ from tread_local.atomic import check_replaceable
 from tread_local.cli import app
 from tread_local.config import load_config
 from tread_local.executors import local
-from tread_local.export.mix import MIXTURE_FILE, build_mixture
+from tread_local.export.mix import MIXTURE_FILE, Mixture, build_mixture
 from tread_local.export.octo import (
     CONFIG_FILE,
     OCTO_MAX_TOKENS,
@@ -33,6 +33,7 @@ from tread_local.export.octo import (
     RLDS_DIR,
     RLDS_EXPORT,
     OctoHookError,
+    config_source,
     effective_shares,
     estimate_t5_tokens,
     t5_counter,
@@ -408,6 +409,28 @@ def test_config_has_the_papers_settings_and_the_mixture(run, hook):
     assert shares == pytest.approx([1 / 3, 2 / 3])
     if train_frames[0] != train_frames[1]:  # balancing would count the frames twice
         assert effective_shares(inter["sample_weights"], train_frames, balance_weights=True) != pytest.approx(shares)
+
+
+def test_the_octo_config_keeps_the_projects_style(hook, tmp_path):
+    """octo_finetune_config.py passes ruff check and ruff format --check with the project's settings
+    (pyproject.toml): the one the hook wrote, and one for a mixture at a path no line can hold (spaces, both
+    quotes, wide characters), whose long values are Python literals as ruff writes them."""
+    from test_style import ruff_problems
+
+    mix = hook[0]
+    assert ruff_problems(mix.path / CONFIG_FILE) == ""
+    mixture = Mixture.load(mix.path / MIXTURE_FILE)
+    kwargs_list = _load_config(mix.path / CONFIG_FILE)["interleaved_dataset_kwargs"]["dataset_kwargs_list"]
+    awkward = Path('/data/my robot\'s "demos"/ロボット データ') / ("a long folder name " * 4).strip() / "mix_D_H_1-2"
+    kwargs_list = [{**kw, "data_dir": str(awkward / RLDS_DIR)} for kw in kwargs_list]
+    for pretrained in ("hf://rail-berkeley/octo-small-1.5", "/models/" + "octo-base " * 12):
+        text = config_source(awkward, mixture, kwargs_list, [0.25, 0.75], OctoSettings(pretrained=pretrained))
+        config = tmp_path / CONFIG_FILE
+        config.write_text(text)
+        assert ruff_problems(config) == "", text
+        loaded = _load_config(config)
+        assert loaded["pretrained_path"] == pretrained
+        assert loaded["interleaved_dataset_kwargs"]["dataset_kwargs_list"] == kwargs_list
 
 
 def test_long_instructions_are_warned_about(run, hook):
