@@ -149,7 +149,16 @@ def test_ctrl_c_stops_the_run_with_one_line_and_the_same_command_resumes(sample_
     out = tmp_path / "out"
     env = os.environ | {"COLUMNS": "200"}
     cmd = [*_command(sample_dataset, out), "--set", "episodes=[0, 1]"]
-    process = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+    process = subprocess.Popen(
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        env=env,
+        start_new_session=True,
+        # as from a terminal: a shell that started this suite in the background left SIGINT ignored, which children
+        # inherit (Python then never raises KeyboardInterrupt)
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     while process.poll() is None and _stored(out) == 0:
         time.sleep(0.01)
     assert process.poll() is None, "the run ended before its first answer was stored"

@@ -106,9 +106,10 @@ def test_datasets_hold_exactly_the_source_ranges(run, config):
                 got = sub.frames(cam, idx)
                 want = src.frames(cam, [seg.start_frame + i for i in idx])
                 assert np.array_equal(got, want), f"{name} {cam}: frames differ from the source"
-    assert {x.name for x in summary.exports} == {"D_A", "D_H"}
-    for x in summary.exports:
-        assert x.episodes == len(segments) and 0 < x.size_ratio < 1.0
+    assert {x.name for x in summary.exports} == {"D_A", "D_H", "D_L"}
+    for x in summary.exports:  # D_A / D_H: an episode per segment; D_L: D's episodes
+        want = len(open_lerobot_v3(config.dataset)) if x.name == "D_L" else len(segments)
+        assert x.episodes == want and 0 < x.size_ratio < 1.0
     written = json.loads((config.output_dir / "summary.json").read_text())
     assert written["done"] == summary.done and written["segments"] == len(segments)
 

@@ -163,7 +163,7 @@ def test_relabel_end_to_end(which, server_run, engine_run, sample_dataset):
         assert rec.status == "done" and rec.segments and rec.plan
         assert {p.backend for p in rec.provenance.values()} == {"openai" if which == "server" else "vllm"}
         assert all(rec.usage[s].prompt_tokens > 0 and rec.usage[s].completion_tokens > 0 for s in rec.usage)
-    assert {x.name for x in summary.exports} == {"D_A", "D_H"}
+    assert {x.name for x in summary.exports} == {"D_A", "D_H", "D_L"}
     # Prefix caching: the system prompt and the few-shot turns come first in every stage-2 prompt,
     # so episodes after the first batch are served partly from vLLM's cache.
     cached = sum(r.usage["segment"].cached_tokens for r in labels.values())
@@ -660,7 +660,7 @@ def test_tread_serve_then_a_server_killed_mid_run_and_restarted(tiny_model, samp
     stats = cache.stats()
     cache.close()
     assert stats.entries == len(sent) and stats.resent == 0  # every answer stored once
-    assert {x.name for x in summary.exports} == {"D_A", "D_H"}
+    assert {x.name for x in summary.exports} == {"D_A", "D_H", "D_L"}
     assert all((cfg.output_dir / name / "meta" / "info.json").exists() for name in ("D_A", "D_H"))
     messages = [r.getMessage() for r in caplog.records]
     assert sum(f"the server at {url} does not answer" in m for m in messages) == 1, messages

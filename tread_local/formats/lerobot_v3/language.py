@@ -24,7 +24,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -297,14 +297,13 @@ def write_language_dataset(
         raise EpisodeError(f"{source.root}: episodes {unknown[:5]}: field 'episode_index': no such episode in D")
     frames = 0
     linked: set[Path] = set()  # staged files that share their bytes with the source
+    data_files = sorted((source.root / "data").rglob("*.parquet"))
     with staged_dir(out_root, LEROBOT_DATASET) as stage:
-        for path in dict.fromkeys(source.data_path(meta) for meta in source.episodes):
-            rel = path.relative_to(source.root)
-            metas = [meta for meta in source.episodes if source.data_path(meta) == path]
-            frames += _write_data_file(source, metas, rows, stage / rel)
+        for path in data_files:
+            frames += _write_data_file(path, rows, stage / path.relative_to(source.root))
         for path in sorted(source.root.rglob("*")):
             rel = path.relative_to(source.root)
-            if path.is_dir() or rel.parts[0] == "data" or rel.as_posix() == INFO_PATH:
+            if path.is_dir() or path in data_files or rel.as_posix() == INFO_PATH:
                 continue
             if rel.parts[0] == "videos":
                 if not _place_file(path.resolve(), stage / rel, out_root / rel, video_mode):
@@ -319,44 +318,64 @@ def write_language_dataset(
     return LanguageReport(out_root, len(source.episodes), len(rows), frames, output_bytes, source_bytes)
 
 
-def _write_data_file(
-    source: LeRobotV3Dataset, metas: Iterable[Any], rows: Mapping[int, Sequence[FrameRow]], path: Path
-) -> int:
-    """One data file of the source, episode by episode, with the language columns; returns its frames."""
+def _write_data_file(source: Path, rows: Mapping[int, Sequence[FrameRow]], path: Path) -> int:
+    """One data file of D with the language columns, its rows as they are and in their order, read in batches and
+    handled episode by episode (an episode's rows are contiguous in a v3.0 data file); returns its rows."""
+    parquet = pq.ParquetFile(source)
     writer: pq.ParquetWriter | None = None
-    buffered: list[pa.Table] = []
+    buffered: list[pa.Table] = []  # episodes with their columns, not yet written
+    episode: list[pa.Table] = []  # the rows of the episode being read
     frames = 0
+
+    def done_with_episode() -> None:
+        nonlocal writer
+        table = _with_language(pa.concat_tables(episode), rows, source)
+        episode.clear()
+        if writer is None:
+            writer = pq.ParquetWriter(_parent_made(path), table.schema)
+        buffered.append(table.cast(writer.schema))
+        if sum(t.num_rows for t in buffered) >= 1 << 12:  # row groups as the writers make them
+            writer.write_table(pa.concat_tables(buffered))
+            buffered.clear()
+
     try:
-        for meta in metas:
-            table = source.episode_table(meta.index)
-            where = f"{source.data_path(meta)}: episode {meta.index}"
-            persistent, events = episode_rows(table)
-            timestamps = table["timestamp"].to_numpy()
-            new = rows.get(meta.index)
-            if new is not None:
-                styles = {row.style for row in new}
-                persistent = [row for row in persistent if row["style"] not in styles] + [
-                    _stamped(row, timestamps, where) for row in new
-                ]
-            persistent.sort(key=_persistent_sort_key)
-            check_persistent(persistent, timestamps, where)
-            for frame, frame_events in enumerate(events):
-                for j, row in enumerate(frame_events):
-                    check_event(row, f"{where}: frame {frame}: field '{LANGUAGE_EVENTS}[{j}]")
-            table = with_columns(table, broadcast_column(persistent, table.num_rows), events_column(events))
-            if writer is None:
-                writer = pq.ParquetWriter(_parent_made(path), table.schema)
-            buffered.append(table.cast(writer.schema))
+        for batch in parquet.iter_batches(batch_size=1 << 12):
+            table = pa.Table.from_batches([batch])
+            index = table["episode_index"].to_numpy()
+            starts = [0, *(np.flatnonzero(np.diff(index)) + 1)]
+            for start, stop in zip(starts, [*starts[1:], len(index)], strict=True):
+                if episode and episode[0]["episode_index"][0].as_py() != index[start]:
+                    done_with_episode()
+                episode.append(table.slice(start, stop - start))
             frames += table.num_rows
-            if sum(t.num_rows for t in buffered) >= 1 << 12:  # row groups as the writers make them
-                writer.write_table(pa.concat_tables(buffered))
-                buffered = []
+        if episode:
+            done_with_episode()
         if buffered:
             writer.write_table(pa.concat_tables(buffered))
     finally:
         if writer is not None:
             writer.close()
     return frames
+
+
+def _with_language(table: pa.Table, rows: Mapping[int, Sequence[FrameRow]], source: Path) -> pa.Table:
+    """One episode's data rows with its language columns: its new rows in place of its rows of their styles."""
+    index = table["episode_index"][0].as_py()
+    where = f"{source}: episode {index}"
+    persistent, events = episode_rows(table)
+    timestamps = table["timestamp"].to_numpy()
+    new = rows.get(index)
+    if new is not None:
+        styles = {row.style for row in new}
+        persistent = [row for row in persistent if row["style"] not in styles] + [
+            _stamped(row, timestamps, where) for row in new
+        ]
+    persistent.sort(key=_persistent_sort_key)
+    check_persistent(persistent, timestamps, where)
+    for frame, frame_events in enumerate(events):
+        for j, row in enumerate(frame_events):
+            check_event(row, f"{where}: frame {frame}: field '{LANGUAGE_EVENTS}[{j}]")
+    return with_columns(table, broadcast_column(persistent, table.num_rows), events_column(events))
 
 
 def _stamped(row: FrameRow, timestamps: np.ndarray, where: str) -> dict[str, Any]:
