@@ -16,7 +16,8 @@ from tread_local.config import RunConfig, dotted_parent
 from tread_local.episodes import Episode
 from tread_local.errors import TreadError, field_name
 from tread_local.labels import EpisodeLabels, Stage
-from tread_local.prompts import load_prompt
+from tread_local.prompts import PromptTemplate, load_prompt
+from tread_local.schemas import json_schema
 
 
 class StageError(TreadError, ValueError):
@@ -74,6 +75,27 @@ class StageRunner(ABC):
     def prompt_sha256(cls, config: RunConfig) -> str:
         """Of the stage's prompt templates (and whatever else the stage shows the model every time)."""
         return load_prompt(cls.name, config.prompts).sha256
+
+
+@dataclass(frozen=True)
+class Ask:
+    """One more kind of request a stage sends where a setting turns it on: its templates (prompts/<folder>/), the
+    pydantic model of its answer and the JSON schema made from it, and its fixed opening (the system prompt)."""
+
+    prompt: PromptTemplate
+    model: type[BaseModel]
+    schema: dict[str, Any]
+    prefix: tuple[Message, ...]
+
+    @classmethod
+    def of(cls, folder: str, model: type[BaseModel], config: RunConfig) -> Ask:
+        prompt = load_prompt(folder, config.prompts)
+        return cls(prompt, model, json_schema(model), (Message("system", (prompt.render_system(),)),))
+
+
+def with_templates(sha256: str, folder: str, config: RunConfig) -> str:
+    """A stage's prompt hash combined with that of prompts/<folder>/ (the templates of an Ask it sends)."""
+    return hashlib.sha256((sha256 + load_prompt(folder, config.prompts).sha256).encode()).hexdigest()
 
 
 @dataclass(frozen=True)

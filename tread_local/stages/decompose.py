@@ -4,8 +4,6 @@ sub-task labels, in one answer."""
 
 from __future__ import annotations
 
-import hashlib
-
 from tread_local.backends.base import Answer, Image, Message, Request
 from tread_local.config import RunConfig
 from tread_local.episodes import Episode, EpisodeError
@@ -13,7 +11,7 @@ from tread_local.labels import EpisodeLabels
 from tread_local.prompts import load_prompt
 from tread_local.repair import RepairRejected, max_subtasks, min_frames, repair_plan
 from tread_local.schemas import derived_plan_model, json_schema, plan_model
-from tread_local.stages.base import AnswerRejected, StageContext, StageRunner, validate
+from tread_local.stages.base import AnswerRejected, Ask, StageContext, StageRunner, validate, with_templates
 from tread_local.video import episode_video
 
 DERIVE_PROMPT = "decompose_derive"  # prompts/decompose_derive/: the task said from the video
@@ -33,10 +31,7 @@ class DecomposeStage(StageRunner):
         self.schema = json_schema(self.model)
         self.prefix = (Message("system", (self.prompt.render_system(),)),)
         if cfg.derive_task != "off":
-            self.derive = load_prompt(DERIVE_PROMPT, ctx.config.prompts)
-            self.derive_model = derived_plan_model(cfg.max_subtasks)
-            self.derive_schema = json_schema(self.derive_model)
-            self.derive_prefix = (Message("system", (self.derive.render_system(),)),)
+            self.derive = Ask.of(DERIVE_PROMPT, derived_plan_model(cfg.max_subtasks), ctx.config)
 
     @classmethod
     def settings_read(cls, config: RunConfig) -> tuple[str, ...]:
@@ -49,9 +44,7 @@ class DecomposeStage(StageRunner):
     def prompt_sha256(cls, config: RunConfig) -> str:
         """Of the plan templates, and of the derivation ones where tasks may be derived."""
         own = super().prompt_sha256(config)
-        if config.decompose.derive_task == "off":
-            return own
-        return hashlib.sha256((own + load_prompt(DERIVE_PROMPT, config.prompts).sha256).encode()).hexdigest()
+        return own if config.decompose.derive_task == "off" else with_templates(own, DERIVE_PROMPT, config)
 
     def derives(self, instruction: str) -> bool:
         """Whether stage 1 says the episode's task from its video rather than take its instruction."""
@@ -77,12 +70,12 @@ class DecomposeStage(StageRunner):
         cfg = self.ctx.config.decompose
         if derive:
             video, _ = episode_video(episode, self.ctx.camera, self.ctx.card.video)
-            text = self.derive.render_user(
+            text = self.derive.prompt.render_user(
                 instruction=episode.instruction.strip(), duration=episode.duration, max_subtasks=cfg.max_subtasks
             )
             messages = (Message("user", (video, text)),)
             return [
-                Request(self.request_id(episode), messages, self.derive_schema, self.ctx.sampling, self.derive_prefix)
+                Request(self.request_id(episode), messages, self.derive.schema, self.ctx.sampling, self.derive.prefix)
             ]
         text = self.prompt.render_user(instruction=episode.instruction, max_subtasks=cfg.max_subtasks)
         messages = (Message("user", (Image(firsts[self.ctx.camera]), text)),)
@@ -90,7 +83,7 @@ class DecomposeStage(StageRunner):
 
     def apply(self, episode: Episode, labels: EpisodeLabels, answers: list[Answer]) -> None:
         derive = self.derives(episode.instruction)
-        answer = validate(self.derive_model if derive else self.model, answers[0], episode, self.name)
+        answer = validate(self.derive.model if derive else self.model, answers[0], episode, self.name)
         capacity = max_subtasks(episode.length, min_frames(self.ctx.config.segment.min_segment_s, episode.fps))
         try:
             plan, repairs = repair_plan(list(answer.subtasks), capacity=capacity)

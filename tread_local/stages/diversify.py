@@ -4,7 +4,6 @@ instruction (D_L's task_aug rows)."""
 
 from __future__ import annotations
 
-import hashlib
 import random
 
 from tread_local.backends.base import Answer, Image, Message, Request
@@ -14,7 +13,7 @@ from tread_local.labels import EpisodeLabels
 from tread_local.prompts import load_prompt
 from tread_local.repair import Repair, RepairRejected, repair_paraphrases
 from tread_local.schemas import json_schema, paraphrases_model
-from tread_local.stages.base import AnswerRejected, StageContext, StageRunner, validate
+from tread_local.stages.base import AnswerRejected, Ask, StageContext, StageRunner, validate, with_templates
 
 REPHRASE_PROMPT = "rephrase"  # prompts/rephrase/: the whole instruction's rephrasings
 TASK = -1  # a Repair's `subtask` for the whole instruction's rephrasings
@@ -33,10 +32,7 @@ class DiversifyStage(StageRunner):
         self.prefix = (Message("system", (self.prompt.render_system(),)),)
         self.rephrasings = ctx.config.diversify.task_rephrasings
         if self.rephrasings:
-            self.rephrase = load_prompt(REPHRASE_PROMPT, ctx.config.prompts)
-            self.rephrase_model = paraphrases_model(self.rephrasings)
-            self.rephrase_schema = json_schema(self.rephrase_model)
-            self.rephrase_prefix = (Message("system", (self.rephrase.render_system(),)),)
+            self.rephrase = Ask.of(REPHRASE_PROMPT, paraphrases_model(self.rephrasings), ctx.config)
 
     @classmethod
     def settings_read(cls, config: RunConfig) -> tuple[str, ...]:
@@ -47,9 +43,7 @@ class DiversifyStage(StageRunner):
     def prompt_sha256(cls, config: RunConfig) -> str:
         """Of the paraphrase templates, and of the rephrasing ones where they are asked."""
         own = super().prompt_sha256(config)
-        if not config.diversify.task_rephrasings:
-            return own
-        return hashlib.sha256((own + load_prompt(REPHRASE_PROMPT, config.prompts).sha256).encode()).hexdigest()
+        return with_templates(own, REPHRASE_PROMPT, config) if config.diversify.task_rephrasings else own
 
     def ready(self, labels: EpisodeLabels) -> bool:
         return labels.finished("segment")
@@ -59,14 +53,14 @@ class DiversifyStage(StageRunner):
         requests = self.segment_requests(episode, labels, [self.k] * len(labels.segments))
         if self.rephrasings:
             (first,) = episode.frames(self.ctx.camera, [0])
-            text = self.rephrase.render_user(instruction=labels.task_text, k=self.rephrasings)
+            text = self.rephrase.prompt.render_user(instruction=labels.task_text, k=self.rephrasings)
             requests.append(
                 Request(
                     self.request_id(episode, len(requests)),
                     (Message("user", (Image(first), text)),),
-                    self.rephrase_schema,
+                    self.rephrase.schema,
                     self.ctx.sampling,
-                    self.rephrase_prefix,
+                    self.rephrase.prefix,
                 )
             )
         return requests
@@ -96,7 +90,7 @@ class DiversifyStage(StageRunner):
         if self.rephrasings:
             *answers, last = answers
             rephrased, dropped = self._checked(
-                self.rephrase_model, last, episode, labels.task_text, TASK, "rephrasings of the instruction"
+                self.rephrase.model, last, episode, labels.task_text, TASK, "rephrasings of the instruction"
             )
             repairs.extend(dropped)
         for i, (seg, answer) in enumerate(
