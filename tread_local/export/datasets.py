@@ -108,7 +108,9 @@ def export_datasets(config: RunConfig, records: Iterable[EpisodeLabels], out: Pa
         )
     if rows:
         lang = write_language_dataset(source, out / "D_L", rows, video_mode=config.export.video_mode)
-        results.append(ExportResult("D_L", lang.root, lang.episodes, lang.frames, lang.output_bytes, lang.source_bytes))
+        results.append(
+            ExportResult("D_L", out / "D_L", lang.episodes, lang.frames, lang.output_bytes, lang.source_bytes)
+        )
     return results
 
 
