@@ -113,10 +113,10 @@ class SegmentStage(StageRunner):
                 prefix += (turn, Message("assistant", (segmentation_json(ex.plan, ex.segments),)))
         self.prefix = prefix
         if self.sheets is not None:
-            self.query_images = ctx.card.media_per_prompt.images - sum(
+            left = ctx.card.media_per_prompt.images - sum(
                 isinstance(part, Image) for message in prefix for part in message.content
             )
-            if self.query_images < self.sheets.max_sheets:
+            if left < self.sheets.max_sheets:  # the images a query may still add
                 raise ConfigError(
                     f"{ctx.config.segment.few_shot}: the few-shot examples' contact sheets and up to "
                     f"{self.sheets.max_sheets} of the query (field 'segment.sheets.max_sheets') make more images per "
