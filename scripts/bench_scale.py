@@ -153,7 +153,8 @@ def _child(spec: dict) -> dict:
         export = summary.export_seconds
     else:
         from tread_local import runner as old_runner
-        from tread_local.backends.base import Answer, Backend
+        from tread_local.backends.base import Backend
+        from tread_local.query import Answer
 
         schemas = _load_new_schemas()
         write_labels = old_runner.write_labels

@@ -89,11 +89,11 @@ def relabel(work: Path, card: Path, device: str, episodes: int, batch_size: int)
 
 
 def grammar_stress(card_path: Path, device: str) -> bool:
-    from tread_local.backends.base import Message, Request, SamplingSettings
     from tread_local.backends.hf import TransformersBackend
     from tread_local.backends.options import TransformersOptions
     from tread_local.budget import WORST_LABEL
     from tread_local.cards import load_card
+    from tread_local.query import Message, Request, SamplingSettings
     from tread_local.schemas import (
         json_schema,
         paraphrases_model,

@@ -8,8 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from tread_local.backends.base import Answer, Backend, Request, answered
+from tread_local.backends.base import Backend, answered
 from tread_local.backends.dryrun import answer_text
+from tread_local.query import Answer, Request
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # tests must never reach a hub
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")

@@ -10,10 +10,11 @@ from concurrent.futures import Future
 import pytest
 from conftest import CountingBackend, SchemaAnswers
 
-from tread_local.backends.base import Answer, Backend, Request, answered
+from tread_local.backends.base import Backend, answered
 from tread_local.config import load_config
 from tread_local.executors import local
 from tread_local.labels import read_labels
+from tread_local.query import Answer, Request
 from tread_local.repair import RepairRejected, repair_paraphrases, repair_plan
 
 PLAN = ["grasp the red block", "place it on the plate"]

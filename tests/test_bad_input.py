@@ -13,13 +13,14 @@ from conftest import free_port
 from test_lerobot_v3 import _set_episode_column
 from typer.testing import CliRunner
 
-from tread_local.backends.base import Answer, Backend, BackendError, Request
+from tread_local.backends.base import Backend, BackendError
 from tread_local.backends.registry import create_backend
 from tread_local.cli import app
 from tread_local.config import load_config
 from tread_local.engine import engine_spec
 from tread_local.executors import local
 from tread_local.labels import read_labels
+from tread_local.query import Answer, Request
 
 cli = CliRunner()
 

@@ -10,13 +10,13 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from tread_local.backends.base import SamplingSettings
 from tread_local.backends.hf import TransformersBackend
 from tread_local.backends.options import TransformersOptions
 from tread_local.budget import LIBERO_SHAPES, WORST_LABEL, BudgetCounter, EpisodeShape
 from tread_local.cards import TINY_CARD, all_cards, load_card
 from tread_local.cli import app
 from tread_local.config import DecomposeSection, DiversifySection, RunConfig
+from tread_local.query import SamplingSettings
 from tread_local.schemas import LABEL_PATTERN
 
 

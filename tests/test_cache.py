@@ -10,7 +10,6 @@ import pytest
 from conftest import CountingBackend
 from typer.testing import CliRunner
 
-from tread_local.backends.base import Image, Message, Request, SamplingSettings, Video
 from tread_local.backends.registry import create_backend
 from tread_local.cache import CACHE_FILE, RequestCache, model_identity, request_key
 from tread_local.cards import MediaPerPrompt, load_card
@@ -19,6 +18,7 @@ from tread_local.config import load_config
 from tread_local.engine import EngineSpec
 from tread_local.executors import local
 from tread_local.labels import read_labels
+from tread_local.query import Image, Message, Request, SamplingSettings, Video
 
 FRAMES = np.random.default_rng(0).integers(0, 255, (4, 32, 32, 3), dtype=np.uint8)
 VIDEO = Video(FRAMES, (0, 5, 10, 15), fps=2.0, source_fps=10.0, total_frames=20)

@@ -13,7 +13,6 @@ from conftest import SchemaAnswers
 from rich.console import Console
 from test_lerobot_v3 import FPS, coded_episode
 
-from tread_local.backends.base import Image, Video
 from tread_local.cards import load_card
 from tread_local.config import RunConfig, load_config
 from tread_local.engine import run_sampling
@@ -21,6 +20,7 @@ from tread_local.executors import local
 from tread_local.formats.lerobot_v3 import write_dataset
 from tread_local.formats.lerobot_v3.language import LANGUAGE_PERSISTENT
 from tread_local.labels import read_labels
+from tread_local.query import Image, Video
 from tread_local.stages import StageContext
 from tread_local.stages.decompose import DecomposeStage
 

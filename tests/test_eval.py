@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from tread_local.backends.base import Answer, Backend, Request, answered
+from tread_local.backends.base import Backend, answered
 from tread_local.cli import app
 from tread_local.config import load_config
 from tread_local.eval.ground_truth import GroundTruthError, load_ground_truth, load_truth
@@ -29,6 +29,7 @@ from tread_local.eval.paraphrase import (
 )
 from tread_local.executors import local
 from tread_local.labels import read_labels
+from tread_local.query import Answer, Request
 
 # --- metrics: hand-made cases -----------------------------------------------------------------
 

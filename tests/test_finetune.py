@@ -14,7 +14,7 @@ import torch
 from safetensors import safe_open
 from typer.testing import CliRunner
 
-from tread_local.backends.base import Answer, Backend, BackendError, Request, answered
+from tread_local.backends.base import Backend, BackendError, answered
 from tread_local.backends.hf import TransformersBackend
 from tread_local.backends.qwen_inputs import conversation
 from tread_local.backends.registry import create_backend
@@ -43,6 +43,7 @@ from tread_local.finetune.train import (
     train,
 )
 from tread_local.labels import read_labels, write_labels
+from tread_local.query import Answer, Request
 
 SMOKE = Path(__file__).resolve().parent.parent / "finetune" / "tiny-smoke.yaml"
 CARD = "tiny-qwen2.5-vl"

@@ -15,7 +15,6 @@ import yaml
 from PIL import Image as PILImage
 from typer.testing import CliRunner
 
-from tread_local.backends.base import Image, Video
 from tread_local.cards import CardError, card_files, load_card
 from tread_local.cli import app
 from tread_local.config import load_config
@@ -37,6 +36,7 @@ from tread_local.finetune.train import (
 from tread_local.formats.lerobot_v3 import LeRobotV3Dataset
 from tread_local.labels import write_labels
 from tread_local.prompts import load_prompt
+from tread_local.query import Image, Video
 from tread_local.schemas import Caption, json_schema
 from tread_local.video import sample_indices
 

@@ -15,18 +15,12 @@ import torch
 from lmformatenforcer import JsonSchemaParser, TokenEnforcer
 from pydantic import BaseModel, ConfigDict, Field
 
-from tread_local.backends.base import (
-    BackendError,
-    Image,
-    Message,
-    Request,
-    SamplingSettings,
-    Video,
-)
+from tread_local.backends.base import BackendError
 from tread_local.backends.grammar import MAX_FRACTION_DIGITS, NumberRange, _CompactJson
 from tread_local.backends.hf import TransformersBackend
 from tread_local.backends.options import TransformersOptions
 from tread_local.cards import load_card
+from tread_local.query import Image, Message, Request, SamplingSettings, Video
 
 MAX_TOKENS = 256
 

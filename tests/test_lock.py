@@ -12,11 +12,12 @@ from concurrent.futures import Future
 import pytest
 from typer.testing import CliRunner
 
-from tread_local.backends.base import Answer, Backend, Request
+from tread_local.backends.base import Backend
 from tread_local.cli import app
 from tread_local.config import load_config
 from tread_local.executors import local
 from tread_local.lock import LOCK_FILE, OutputLocked, output_lock
+from tread_local.query import Answer, Request
 
 
 class Untouchable(Backend):

@@ -27,7 +27,7 @@ from conftest import SchemaAnswers
 from rich.console import Console
 from typer.testing import CliRunner
 
-from tread_local.backends.base import Answer, Backend, BackendStopped, Request
+from tread_local.backends.base import Backend, BackendStopped
 from tread_local.cache import CACHE_FILE, RequestCache
 from tread_local.cli import app
 from tread_local.config import ConfigError, RunConfig, load_config
@@ -47,6 +47,7 @@ from tread_local.executors.shards import (
     plan_shards,
 )
 from tread_local.labels import read_labels
+from tread_local.query import Answer, Request
 from tread_local.runner import StagesReport
 from tread_local.schemas import simplest_answer
 

@@ -10,7 +10,6 @@ import pytest
 from conftest import SchemaAnswers
 from typer.testing import CliRunner
 
-from tread_local.backends.base import Answer, Message, Request, SamplingSettings
 from tread_local.backends.dryrun import DryRunBackend
 from tread_local.backends.options import DryRunOptions
 from tread_local.cache import CACHE_FILE, RequestCache
@@ -25,6 +24,7 @@ from tread_local.formats.lerobot_v3 import (
 )
 from tread_local.labels import read_labels
 from tread_local.prepare import Preparer
+from tread_local.query import Answer, Message, Request, SamplingSettings
 from tread_local.schemas import plan_model
 
 WAIT_S = 60  # only a runner that does not overlap the two waits this long (then the test fails)

@@ -13,7 +13,6 @@ import pytest
 from conftest import SchemaAnswers
 from rich.console import Console
 
-from tread_local.backends.base import Image, Video
 from tread_local.cards import MediaPerPrompt, load_card
 from tread_local.config import ConfigError, RunConfig, SheetSettings, load_config
 from tread_local.engine import run_sampling
@@ -21,6 +20,7 @@ from tread_local.episodes import Episode
 from tread_local.executors import local
 from tread_local.labels import EpisodeLabels, read_labels
 from tread_local.prompts import load_prompt
+from tread_local.query import Image, Video
 from tread_local.sheets import render_sheets, sheet_indices, time_label
 from tread_local.stages import StageContext
 from tread_local.stages.segment import SegmentStage, load_few_shot

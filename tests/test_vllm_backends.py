@@ -25,16 +25,7 @@ import yaml
 from conftest import VLLM_TEST_ARGS, free_port
 from typer.testing import CliRunner
 
-from tread_local.backends.base import (
-    Answer,
-    BackendError,
-    BackendStopped,
-    Image,
-    Message,
-    Request,
-    SamplingSettings,
-    answered,
-)
+from tread_local.backends.base import BackendError, BackendStopped, answered
 from tread_local.backends.hf import TransformersBackend
 from tread_local.backends.openai_server import OpenAIServerBackend, chat_messages
 from tread_local.backends.options import OpenAIOptions
@@ -44,6 +35,7 @@ from tread_local.cli import app
 from tread_local.config import load_config
 from tread_local.executors import local
 from tread_local.labels import read_labels
+from tread_local.query import Answer, Image, Message, Request, SamplingSettings
 from tread_local.schemas import plan_model
 from tread_local.serve import _failure, _Relay, server_command
 from tread_local.sources.lerobot_v3 import open_lerobot_v3

@@ -21,13 +21,13 @@ from typing import Any
 
 import numpy as np
 
-from tread_local.backends.base import Request
 from tread_local.backends.qwen_inputs import conversation, model_inputs, prompt_text
 from tread_local.cards import ModelCard
 from tread_local.config import RunConfig
 from tread_local.engine import run_sampling
 from tread_local.episodes import Episode
 from tread_local.labels import EpisodeLabels, Segment, Stage
+from tread_local.query import Request
 from tread_local.schemas import time_grid
 from tread_local.stages import STAGE_CLASSES, StageContext, StageRunner
 

@@ -27,9 +27,9 @@ from typing import Any
 
 import numpy as np
 
-from tread_local.backends.base import Answer, Image, Message, Request, Video
 from tread_local.backends.qwen_inputs import conversation
 from tread_local.cards import ModelCard
+from tread_local.query import Answer, Image, Message, Request, Video
 
 CACHE_FILE = "cache.sqlite"
 

@@ -9,9 +9,9 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from tread_local.backends.base import SamplingSettings
 from tread_local.errors import TreadError
 from tread_local.paths import MODEL_CARDS_DIR, home
+from tread_local.query import SamplingSettings
 
 
 class PixelBudget(BaseModel):

@@ -11,12 +11,13 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from tread_local.backends.base import Backend, SamplingSettings
+from tread_local.backends.base import Backend
 from tread_local.backends.options import OPTIONS, BackendName, BackendOptions
 from tread_local.backends.registry import create_backend
 from tread_local.cache import model_identity
 from tread_local.cards import CardError, ModelCard, load_card
 from tread_local.config import ConfigError, RunConfig, validation_lines
+from tread_local.query import SamplingSettings
 
 
 @dataclass(frozen=True)

@@ -22,8 +22,8 @@ from typing import IO, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from tread_local.atomic import atomic_writer, write_atomic
-from tread_local.backends.base import SamplingSettings
 from tread_local.errors import TreadError, first_problem
+from tread_local.query import SamplingSettings
 from tread_local.repair import Repair
 from tread_local.video import VideoSampling
 

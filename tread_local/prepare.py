@@ -19,7 +19,6 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from tread_local.backends.base import Answer, Request, SamplingSettings
 from tread_local.backends.options import BackendName
 from tread_local.backends.registry import request_encoder
 from tread_local.cache import RequestCache, digests_of, request_key
@@ -27,6 +26,7 @@ from tread_local.cards import ModelCard
 from tread_local.config import RunConfig
 from tread_local.episodes import EpisodeError
 from tread_local.labels import EpisodeLabels, Stage
+from tread_local.query import Answer, Request, SamplingSettings
 from tread_local.sources import config_episodes
 from tread_local.stages import make_stages
 from tread_local.stages.base import StageContext

@@ -35,7 +35,7 @@ from rich.progress import (
 )
 
 from tread_local import __version__
-from tread_local.backends.base import Answer, BackendError, SamplingSettings
+from tread_local.backends.base import BackendError
 from tread_local.cache import CACHE_FILE, RequestCache
 from tread_local.config import RunConfig
 from tread_local.engine import Engine, EngineSpec
@@ -50,6 +50,7 @@ from tread_local.labels import (
     Usage,
 )
 from tread_local.prepare import Item, Prepared, Setup, Task, prepare, start
+from tread_local.query import Answer, SamplingSettings
 from tread_local.sources import config_episodes, run_camera
 from tread_local.stages import make_stages, run_settings
 from tread_local.stages.base import (

@@ -16,9 +16,9 @@ import numpy as np
 from PIL import Image as PILImage
 from PIL import ImageDraw, ImageFont
 
-from tread_local.backends.base import Image
 from tread_local.config import SheetSettings
 from tread_local.episodes import Episode
+from tread_local.query import Image
 from tread_local.video import VideoSampling
 
 

@@ -7,9 +7,9 @@ import math
 import numpy as np
 from pydantic import BaseModel, ConfigDict
 
-from tread_local.backends.base import Video
 from tread_local.cards import VideoSettings
 from tread_local.episodes import Episode, EpisodeError
+from tread_local.query import Video
 
 FRAME_FACTOR = 2  # Qwen2.5-VL's temporal patch: frames go in pairs
 

@@ -20,9 +20,10 @@ import time
 from collections import deque
 from concurrent.futures import Future
 
-from tread_local.backends.base import Answer, Backend, BackendStopped, Request, answered
+from tread_local.backends.base import Backend, BackendStopped, answered
 from tread_local.backends.options import DryRunOptions
 from tread_local.cards import ModelCard
+from tread_local.query import Answer, Request
 from tread_local.schemas import simplest_answer
 
 

@@ -23,17 +23,12 @@ from transformers import (
     Qwen2_5_VLForConditionalGeneration,
 )
 
-from tread_local.backends.base import (
-    Answer,
-    Backend,
-    BackendError,
-    Request,
-    take_queued,
-)
+from tread_local.backends.base import Backend, BackendError, take_queued
 from tread_local.backends.grammar import AllowedTokens, GrammarError, JsonGrammar
 from tread_local.backends.options import TransformersOptions
 from tread_local.backends.qwen_inputs import conversation, model_inputs, prompt_text
 from tread_local.cards import CardError, ModelCard, weights_error
+from tread_local.query import Answer, Request
 
 log = logging.getLogger(__name__)
 

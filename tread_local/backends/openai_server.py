@@ -39,22 +39,12 @@ import openai
 from openai.types.chat import ChatCompletion
 from PIL import Image as PILImage
 
-from tread_local.backends.base import (
-    Answer,
-    Backend,
-    BackendError,
-    BackendStopped,
-    DataURL,
-    Image,
-    Message,
-    Part,
-    Request,
-    Video,
-)
+from tread_local.backends.base import Backend, BackendError, BackendStopped
 from tread_local.backends.options import OpenAIOptions
 from tread_local.backends.qwen_inputs import check_image, check_video
 from tread_local.backends.vllm_engine import lora_name
 from tread_local.cards import ModelCard
+from tread_local.query import Answer, DataURL, Image, Message, Part, Request, Video
 
 log = logging.getLogger(__name__)
 

@@ -8,8 +8,9 @@ from typing import Any
 
 import numpy as np
 
-from tread_local.backends.base import BackendError, Image, Request, Video
+from tread_local.backends.base import BackendError
 from tread_local.cards import ModelCard, PixelBudget
+from tread_local.query import Image, Request, Video
 
 FPS_TOLERANCE = 1e-3  # relative; Video.fps may be rounded (to 6 decimals by tread_local.video)
 

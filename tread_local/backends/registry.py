@@ -6,10 +6,11 @@ from collections.abc import Callable
 from importlib import import_module
 from typing import Any
 
-from tread_local.backends.base import Backend, Request
+from tread_local.backends.base import Backend
 from tread_local.backends.options import OPTIONS, BackendOptions
 from tread_local.cards import ModelCard
 from tread_local.config import ConfigError
+from tread_local.query import Request
 
 BACKENDS: dict[str, str] = {
     "transformers": "tread_local.backends.hf:TransformersBackend",

@@ -24,16 +24,7 @@ from collections.abc import Iterable
 from concurrent.futures import Future
 from typing import Any
 
-from tread_local.backends.base import (
-    Answer,
-    Backend,
-    BackendError,
-    BackendStopped,
-    Request,
-    SamplingSettings,
-    Video,
-    take_queued,
-)
+from tread_local.backends.base import Backend, BackendError, BackendStopped, take_queued
 from tread_local.backends.options import VllmOptions
 from tread_local.backends.qwen_inputs import (
     conversation,
@@ -41,6 +32,7 @@ from tread_local.backends.qwen_inputs import (
     video_metadata,
 )
 from tread_local.cards import CardError, ModelCard, weights_error
+from tread_local.query import Answer, Request, SamplingSettings, Video
 
 log = logging.getLogger(__name__)
 

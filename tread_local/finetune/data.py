@@ -25,15 +25,7 @@ import torch
 from PIL import Image as PILImage
 from pydantic import BaseModel, ConfigDict, ValidationError
 
-from tread_local.backends.base import (
-    Answer,
-    BackendError,
-    Image,
-    Message,
-    Part,
-    Request,
-    Video,
-)
+from tread_local.backends.base import BackendError
 from tread_local.backends.qwen_inputs import conversation, model_inputs, prompt_text
 from tread_local.cards import ModelCard
 from tread_local.config import RunConfig
@@ -52,6 +44,7 @@ from tread_local.labels import (
     read_labels,
 )
 from tread_local.prompts import PromptTemplate, load_prompt
+from tread_local.query import Answer, Image, Message, Part, Request, Video
 from tread_local.repair import RepairRejected, repair_paraphrases
 from tread_local.schemas import (
     Caption,

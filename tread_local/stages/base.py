@@ -10,13 +10,13 @@ from typing import Any, ClassVar
 
 from pydantic import BaseModel, ValidationError
 
-from tread_local.backends.base import Answer, Message, Request, SamplingSettings
 from tread_local.cards import ModelCard
 from tread_local.config import RunConfig, dotted_parent
 from tread_local.episodes import Episode
 from tread_local.errors import TreadError, field_name
 from tread_local.labels import EpisodeLabels, Stage
 from tread_local.prompts import PromptTemplate, load_prompt
+from tread_local.query import Answer, Message, Request, SamplingSettings
 from tread_local.schemas import json_schema
 
 

@@ -4,11 +4,11 @@ sub-task labels, in one answer."""
 
 from __future__ import annotations
 
-from tread_local.backends.base import Answer, Image, Message, Request
 from tread_local.config import RunConfig
 from tread_local.episodes import Episode, EpisodeError
 from tread_local.labels import EpisodeLabels
 from tread_local.prompts import load_prompt
+from tread_local.query import Answer, Image, Message, Request
 from tread_local.repair import RepairRejected, max_subtasks, min_frames, repair_plan
 from tread_local.schemas import derived_plan_model, json_schema, plan_model
 from tread_local.stages.base import AnswerRejected, Ask, StageContext, StageRunner, validate, with_templates

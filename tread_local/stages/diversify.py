@@ -6,11 +6,11 @@ from __future__ import annotations
 
 import random
 
-from tread_local.backends.base import Answer, Image, Message, Request
 from tread_local.config import RunConfig
 from tread_local.episodes import Episode
 from tread_local.labels import EpisodeLabels
 from tread_local.prompts import load_prompt
+from tread_local.query import Answer, Image, Message, Request
 from tread_local.repair import Repair, RepairRejected, repair_paraphrases
 from tread_local.schemas import json_schema, paraphrases_model
 from tread_local.stages.base import AnswerRejected, Ask, StageContext, StageRunner, validate, with_templates
