@@ -6,8 +6,9 @@ from typer.testing import CliRunner
 from tread_local.backends.options import VllmOptions
 from tread_local.cards import CardError, all_cards, load_card
 from tread_local.cli import app
-from tread_local.config import ConfigError, load_config, parse_override
+from tread_local.config import load_config, parse_override
 from tread_local.engine import engine_spec
+from tread_local.errors import ConfigError
 from tread_local.prompts import load_prompt
 
 

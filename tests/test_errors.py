@@ -85,7 +85,7 @@ def test_the_cli_prints_a_tread_error_as_one_line_and_lets_a_bug_show_its_traceb
     from typer.testing import CliRunner
 
     import tread_local.cli as cli
-    from tread_local.config import ConfigError
+    from tread_local.errors import ConfigError
 
     def config_error(*args, **kwargs):
         raise ConfigError("run.yaml: field 'in_flight': Input should be greater than or equal to 1")

@@ -21,8 +21,9 @@ from tread_local.backends.registry import create_backend
 from tread_local.cache import model_identity
 from tread_local.cards import load_card
 from tread_local.cli import app
-from tread_local.config import ConfigError, load_config
+from tread_local.config import load_config
 from tread_local.engine import engine_spec
+from tread_local.errors import ConfigError
 from tread_local.executors import local
 from tread_local.finetune.data import (
     IGNORE,

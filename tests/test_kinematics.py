@@ -12,7 +12,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tread_local.config import ConfigError, load_config
+from tread_local.config import load_config
+from tread_local.errors import ConfigError
 from tread_local.eval.metrics import RefineEffect, refinement_effect
 from tread_local.kinematics import (
     LIBERO_LAYOUT,

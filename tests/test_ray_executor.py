@@ -30,7 +30,8 @@ from typer.testing import CliRunner
 from tread_local.backends.base import Backend, BackendStopped
 from tread_local.cache import CACHE_FILE, RequestCache
 from tread_local.cli import app
-from tread_local.config import ConfigError, RunConfig, load_config
+from tread_local.config import RunConfig, load_config
+from tread_local.errors import ConfigError
 from tread_local.executors import local as local_executor
 from tread_local.executors.ray_executor import (
     LostShard,

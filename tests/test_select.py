@@ -8,8 +8,9 @@ import json
 import pytest
 from conftest import SchemaAnswers
 
-from tread_local.config import ConfigError, SelectSection, load_config
+from tread_local.config import SelectSection, load_config
 from tread_local.episodes import Episode
+from tread_local.errors import ConfigError
 from tread_local.executors import local
 from tread_local.export.mix import build_mixture
 from tread_local.labels import read_labels

@@ -14,9 +14,10 @@ from conftest import SchemaAnswers
 from rich.console import Console
 
 from tread_local.cards import MediaPerPrompt, load_card
-from tread_local.config import ConfigError, RunConfig, SheetSettings, load_config
+from tread_local.config import RunConfig, SheetSettings, load_config
 from tread_local.engine import run_sampling
 from tread_local.episodes import Episode
+from tread_local.errors import ConfigError
 from tread_local.executors import local
 from tread_local.labels import EpisodeLabels, read_labels
 from tread_local.prompts import load_prompt

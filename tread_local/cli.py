@@ -14,8 +14,8 @@ from rich.table import Table
 
 from tread_local.backends.base import BackendStopped
 from tread_local.cards import TINY_CARD, ModelCard, all_cards, card_rows, load_card
-from tread_local.config import ConfigError, RunConfig, load_config, parse_override
-from tread_local.errors import MissingInput, TreadError
+from tread_local.config import RunConfig, load_config, parse_override
+from tread_local.errors import ConfigError, MissingInput, TreadError
 from tread_local.export.settings import REMIX_SMOOTHING, REMIX_STEP_SIZE, OctoSettings, TrainSettings
 from tread_local.labels import LABELS_FILE, STAGES, LabelStore, Stage
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import re
 import typing
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal, TypeVar
 
@@ -12,7 +11,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from tread_local.cards import TINY_CARD
-from tread_local.errors import TreadError, field_name
+from tread_local.errors import ConfigError, validation_lines
 from tread_local.kinematics.signals import StateLayout
 from tread_local.paths import PROMPTS_DIR
 
@@ -209,17 +208,8 @@ class RunConfig(_Section):
         return self.output or self.dataset.with_name(self.dataset.name + ".tread")
 
 
-class ConfigError(TreadError, ValueError):
-    pass
-
-
 # Settings that were renamed: an old config gets the new name, not "extra inputs are not permitted".
 RENAMED = {"batch_size": "in_flight", "executor.in_flight": "in_flight"}
-
-
-def validation_lines(error: ValidationError, where: str, prefix: Sequence[str] = ()) -> list[str]:
-    """A pydantic error as one line per problem: "<where>: field '<dotted.path>': <message>"."""
-    return [f"{where}: field '{field_name((*prefix, *err['loc']))}': {err['msg']}" for err in error.errors()]
 
 
 def _set_dotted(data: dict[str, Any], key: str, value: Any) -> None:

@@ -16,7 +16,8 @@ from tread_local.backends.options import OPTIONS, BackendName, BackendOptions
 from tread_local.backends.registry import create_backend
 from tread_local.cache import model_identity
 from tread_local.cards import CardError, ModelCard, load_card
-from tread_local.config import ConfigError, RunConfig, validation_lines
+from tread_local.config import RunConfig
+from tread_local.errors import ConfigError, validation_lines
 from tread_local.query import SamplingSettings
 
 

@@ -29,6 +29,10 @@ class OutputFolderError(TreadError, ValueError):
     that contains it (tread_local.atomic.check_replaceable); one line naming it."""
 
 
+class ConfigError(TreadError, ValueError):
+    """A run, card or training config that does not validate; one line per problem, naming the file and the field."""
+
+
 def field_name(loc: Sequence[int | str]) -> str:
     """A pydantic error location as a dotted field name (list positions included): "a.0.b"."""
     return ".".join(map(str, loc))
@@ -43,3 +47,8 @@ def field_problem(error: ErrorDetails, empty: str = "") -> str:
 def first_problem(error: ValidationError, where: str, empty: str = "") -> str:
     """The first problem of a validation error, after `where` (a file, a line, a setting)."""
     return f"{where}: {field_problem(error.errors()[0], empty)}"
+
+
+def validation_lines(error: ValidationError, where: str, prefix: Sequence[str] = ()) -> list[str]:
+    """A pydantic error as one line per problem: "<where>: field '<dotted.path>': <message>"."""
+    return [f"{where}: field '{field_name((*prefix, *err['loc']))}': {err['msg']}" for err in error.errors()]

@@ -9,7 +9,7 @@ from typing import Any
 from tread_local.backends.base import Backend
 from tread_local.backends.options import OPTIONS, BackendOptions
 from tread_local.cards import ModelCard
-from tread_local.config import ConfigError
+from tread_local.errors import ConfigError
 from tread_local.query import Request
 
 BACKENDS: dict[str, str] = {

@@ -35,8 +35,9 @@ from typing import Any
 from rich.console import Console
 
 from tread_local.backends.base import Backend, BackendStopped
-from tread_local.config import ConfigError, RunConfig, absolute_paths
+from tread_local.config import RunConfig, absolute_paths
 from tread_local.engine import Engine, EngineSpec, engine_spec
+from tread_local.errors import ConfigError
 from tread_local.executors.shards import (
     Shard,
     finished,

@@ -25,8 +25,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from tread_local.atomic import dump_json
 from tread_local.cards import CardError, ModelCard, load_card, weights_error
-from tread_local.config import ConfigError, RunConfig, load_config, load_settings
-from tread_local.errors import MissingInput
+from tread_local.config import RunConfig, load_config, load_settings
+from tread_local.errors import ConfigError, MissingInput
 from tread_local.finetune.data import (
     IGNORE,
     Encoded,

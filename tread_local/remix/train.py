@@ -33,7 +33,8 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from tread_local.atomic import atomic_writer, write_atomic
-from tread_local.config import ConfigError, load_settings
+from tread_local.config import load_settings
+from tread_local.errors import ConfigError
 from tread_local.export.mix import (
     MIXTURE_FILE,
     Mixture,

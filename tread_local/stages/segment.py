@@ -9,9 +9,9 @@ from pathlib import Path
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from tread_local.config import ConfigError, RefineSection, RunConfig
+from tread_local.config import RefineSection, RunConfig
 from tread_local.episodes import Episode
-from tread_local.errors import MissingInput, first_problem
+from tread_local.errors import ConfigError, MissingInput, first_problem
 from tread_local.kinematics import REFINE_RULE, events, refine_starts, signals
 from tread_local.labels import EpisodeLabels, Segment
 from tread_local.prompts import load_prompt
