@@ -71,6 +71,12 @@ def test_bad_config_value_names_the_field(sample_dataset, tmp_path):
     cfg.write_text(f"dataset: {sample_dataset}\ndiversify:\n  k: 0\n")
     line = one_line_error(relabel("--config", str(cfg)))
     assert str(cfg) in line and "diversify.k" in line
+    cfg.write_text(
+        f"dataset: {sample_dataset}\nbackend: {{options: {{thread: 1}}}}\n"
+    )  # checked as the run resolves its engine
+    line = one_line_error(relabel("--config", str(cfg), "--output", str(tmp_path / "o")))
+    assert str(cfg) in line and "backend.options.thread" in line
+    assert not (tmp_path / "o").exists()
 
 
 @pytest.mark.parametrize(

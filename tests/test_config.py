@@ -67,10 +67,11 @@ def test_overrides_use_dotted_keys_and_yaml_values(tmp_path):
     ],
 )
 def test_config_errors_name_the_file_and_field(tmp_path, text, message):
+    """The settings are checked as the file loads, its engine (card, backend options) as a run resolves it."""
     f = tmp_path / "run.yaml"
     f.write_text(text)
     with pytest.raises(ConfigError, match=message) as e:
-        load_config(f)
+        engine_spec(load_config(f), str(f))
     assert str(f) in str(e.value)
 
 

@@ -31,13 +31,14 @@ from tread_local.backends.base import Backend, BackendStopped
 from tread_local.cache import CACHE_FILE, RequestCache
 from tread_local.cli import app
 from tread_local.config import RunConfig, load_config
+from tread_local.engine import engine_spec
 from tread_local.errors import ConfigError
 from tread_local.executors import local as local_executor
 from tread_local.executors.ray_executor import (
     LostShard,
     ShardPool,
     ShardResult,
-    worker_config,
+    worker_spec,
 )
 from tread_local.executors.ray_executor import run as run_on_ray
 from tread_local.executors.shards import (
@@ -433,24 +434,17 @@ def _openai(url: str | list[str]) -> dict:
 
 
 def test_worker_n_gets_the_nth_server_of_a_pool_and_a_local_run_refuses_a_pool(tmp_path):
-    pool = _config(
-        tmp_path, tmp_path / "out", backend=_openai(["http://a/v1", "http://b/v1"]), executor={"kind": "ray"}
+    pool = engine_spec(
+        _config(tmp_path, tmp_path / "out", backend=_openai(["http://a/v1", "http://b/v1"]), executor={"kind": "ray"})
     )
-    assert [worker_config(pool, n).backend.options["url"] for n in range(3)] == [
-        "http://a/v1",
-        "http://b/v1",
-        "http://a/v1",
-    ]
-    assert worker_config(pool, 1).backend.options["concurrency"] == 2 and pool.backend.options["url"] == [
-        "http://a/v1",
-        "http://b/v1",
-    ]
-    one = _config(tmp_path, tmp_path / "out", backend=_openai("http://a/v1"))
-    assert [worker_config(one, n).backend.options["url"] for n in range(2)] == ["http://a/v1"] * 2
+    assert [worker_spec(pool, n).options.url for n in range(3)] == ["http://a/v1", "http://b/v1", "http://a/v1"]
+    assert worker_spec(pool, 1).options.concurrency == 2 and pool.options.url == ["http://a/v1", "http://b/v1"]
+    one = engine_spec(_config(tmp_path, tmp_path / "out", backend=_openai("http://a/v1")))
+    assert [worker_spec(one, n).options.url for n in range(2)] == ["http://a/v1"] * 2
     with pytest.raises(ConfigError, match=r"field 'backend.options.url': an empty list of servers"):
-        _config(tmp_path, tmp_path / "out", backend=_openai([]), executor={"kind": "ray"})
+        engine_spec(_config(tmp_path, tmp_path / "out", backend=_openai([]), executor={"kind": "ray"}))
     with pytest.raises(ConfigError, match=r"field 'backend.options.url': a list of servers .* is for the ray executor"):
-        _config(tmp_path, tmp_path / "out", backend=_openai(["http://a/v1", "http://b/v1"]))
+        engine_spec(_config(tmp_path, tmp_path / "out", backend=_openai(["http://a/v1", "http://b/v1"])))
 
 
 def test_a_pool_of_servers_is_spread_over_the_workers_and_equals_a_local_run(

@@ -128,3 +128,29 @@ def test_a_stage_run_before_the_one_it_needs_says_so(sample_dataset, tmp_path):
     assert "2 episodes lack an earlier stage the requested ones need" in result.output
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["throughput"]["total"]["waiting"] == 2 and summary["throughput"]["total"]["episodes"] == 0
+
+
+def test_a_run_resolves_its_engine_once(sample_dataset, tmp_path, monkeypatch):
+    """The run's engine spec (card, backend, options, sampling) is resolved once, where the run starts, and
+    handed down: every module that imported engine_spec is counted, a Ray worker is handed its spec."""
+    import sys
+
+    from tread_local import engine
+    from tread_local.executors.ray_executor import ShardWorker
+
+    calls = []
+
+    def counted(*args, **kwargs):
+        calls.append(args)
+        return original(*args, **kwargs)
+
+    original = engine.engine_spec
+    for module in [m for m in sys.modules.values() if getattr(m, "engine_spec", None) is original]:
+        monkeypatch.setattr(module, "engine_spec", counted)
+    backend = SchemaAnswers()
+    config = load_config(None, {"dataset": str(sample_dataset), "output": str(tmp_path / "out"), "episodes": [0]})
+    assert calls == []  # loading a config resolves no engine
+    assert local.run(config, backend=backend, console=Console(file=io.StringIO())).done == 1
+    assert len(calls) == 1
+    worker = ShardWorker(config, original(config), 0, lambda spec: backend)
+    assert len(calls) == 1 and worker.engine.backend is backend

@@ -101,7 +101,9 @@ EXIT_STOPPED = 3
 EXIT_INTERRUPTED = 130  # Ctrl-C, as a shell reports a command SIGINT stopped
 
 
-def _run(cfg: RunConfig, stages: tuple[Stage, ...], export: bool, retry_failed: bool = False) -> None:
+def _run(
+    cfg: RunConfig, stages: tuple[Stage, ...], export: bool, retry_failed: bool = False, where: str = "config"
+) -> None:
     from tread_local.cache import CACHE_FILE
     from tread_local.executors import (
         relabel,  # heavy imports only for commands that run stages
@@ -109,7 +111,7 @@ def _run(cfg: RunConfig, stages: tuple[Stage, ...], export: bool, retry_failed: 
 
     labels = cfg.output_dir / LABELS_FILE
     try:  # executor.kind picks where the stages run (tread_local/executors)
-        summary = relabel(cfg, stages, export=export, retry_failed=retry_failed, console=console)
+        summary = relabel(cfg, stages, where=where, export=export, retry_failed=retry_failed, console=console)
     except BackendStopped as e:  # other BackendErrors (no weights, wrong model...) are bad configuration: exit 2
         _say(f"[red]error:[/red] {e}")
         _say(
@@ -138,7 +140,7 @@ def _stage_command(stages: tuple[Stage, ...], export: bool, doc: str):  # typer 
         set_: SetOpt = None,
         retry_failed: RetryOpt = False,
     ) -> None:
-        _run(_config(config, dataset, output, card, set_), stages, export, retry_failed)
+        _run(_config(config, dataset, output, card, set_), stages, export, retry_failed, str(config or "config"))
 
     command.__doc__ = doc
     return command

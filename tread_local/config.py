@@ -303,10 +303,6 @@ def load_settings(
 
 
 def load_config(path: Path | None = None, overrides: dict[str, Any] | None = None) -> RunConfig:
-    """Read a run config YAML (its paths resolve against its folder), apply
-    overrides, validate, and check its engine (card, backend options: tread_local/engine.py)."""
-    from tread_local.engine import engine_spec  # the engine layer imports this module
-
-    config = load_settings(RunConfig, path, overrides, renamed=RENAMED)
-    engine_spec(config, str(path) if path else "config")
-    return config
+    """Read a run config YAML (its paths resolve against its folder), apply overrides, validate. Its
+    engine (card, backend options) is checked once, where a run resolves it (tread_local/engine.py)."""
+    return load_settings(RunConfig, path, overrides, renamed=RENAMED)

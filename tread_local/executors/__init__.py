@@ -1,7 +1,9 @@
-"""Executors: where a run's stages run. Each is one module with a `run(config, stages, *, export,
-retry_failed, console)` that calls tread_local.runner.run_stages (in this process, or in workers
-on parts of the episode list) and then tread_local.finish.finish_run once; the stages never know
-which one runs them. `config.executor.kind` picks one."""
+"""Executors: where a run's stages run. Each is one module with a `run(config, stages, *, where,
+export, retry_failed, console)` that resolves the run's engine once (tread_local.engine.engine_spec;
+`where` names the config file in its errors), calls tread_local.runner.run_stages (in this process,
+or in workers on parts of the episode list, each handed that engine) and then
+tread_local.finish.finish_run once; the stages never know which one runs them.
+`config.executor.kind` picks one."""
 
 from __future__ import annotations
 
@@ -24,10 +26,11 @@ def relabel(
     config: RunConfig,
     stages: Sequence[Stage] = STAGES,
     *,
+    where: str = "config",
     export: bool = True,
     retry_failed: bool = False,
     console: Console | None = None,
 ) -> RunSummary:
     """Run the stages with the config's executor, then finish the run (labels, exports, summary)."""
     executor = import_module(EXECUTORS[config.executor.kind])
-    return executor.run(config, stages, export=export, retry_failed=retry_failed, console=console)
+    return executor.run(config, stages, where=where, export=export, retry_failed=retry_failed, console=console)

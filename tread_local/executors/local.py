@@ -19,14 +19,16 @@ def run(
     config: RunConfig,
     stages: Sequence[Stage] = STAGES,
     *,
+    where: str = "config",
     export: bool = True,
     retry_failed: bool = False,
     console: Console | None = None,
     backend: Backend | None = None,
 ) -> RunSummary:
     """Relabel holding the output folder's lock (a second run on it is refused). `backend`: an
-    engine to use instead of the config's (tests); it is not closed here."""
-    engine = Engine(engine_spec(config), None if backend is None else lambda _: backend)
+    engine to use instead of the config's (tests); it is not closed here. `where`: the config file,
+    as errors in its engine settings name it."""
+    engine = Engine(engine_spec(config, where), None if backend is None else lambda _: backend)
     console = console or Console(stderr=True)
     with run_lock(config):
         try:

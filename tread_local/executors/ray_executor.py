@@ -28,7 +28,7 @@ import os
 import socket
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -71,10 +71,9 @@ class ShardWorker:
     """A Ray actor's body: one engine, started at the first request any shard sends (a shard whose
     answers are all stored starts nothing), and `run_stages` for each shard it is handed."""
 
-    def __init__(self, config: RunConfig, worker: int, make_backend: BackendFactory | None) -> None:
+    def __init__(self, config: RunConfig, spec: EngineSpec, worker: int, make_backend: BackendFactory | None) -> None:
         self.config, self.worker = config, worker
-        spec = engine_spec(config)
-        self.engine = Engine(spec) if make_backend is None else Engine(spec, make_backend)
+        self.engine = Engine(spec, make_backend)
 
     def run_shard(self, shard: Shard, out: str, fingerprints: dict[Stage, str], retry_failed: bool) -> ShardResult:
         """Run the stages (fingerprints' keys, in order) over the shard; its done marker records the fingerprints."""
@@ -118,20 +117,16 @@ def _gpus(config: RunConfig, spec: EngineSpec, ray: Any) -> int:
     return spec.card.tensor_parallel if ray.cluster_resources().get("GPU", 0) > 0 else 0
 
 
-def _with_options(config: RunConfig, **options: Any) -> RunConfig:
-    backend = config.backend.model_copy(update={"options": {**config.backend.options, **options}})
-    return config.model_copy(update={"backend": backend})
+def _with_options(spec: EngineSpec, **options: Any) -> EngineSpec:
+    return replace(spec, options=spec.options.model_copy(update=options))
 
 
-def worker_config(config: RunConfig, worker: int) -> RunConfig:
-    """The config worker n builds its engine from: of a list of servers in backend.options.url (the
-    openai backend's pool) the n-th, round robin; a single URL is every worker's."""
-    urls = config.backend.options.get("url")
-    if not isinstance(urls, list):
-        return config
-    if not urls or not all(isinstance(url, str) for url in urls):
-        raise ConfigError(f"field 'backend.options.url': a server URL or a non-empty list of them, got {urls!r}")
-    return _with_options(config, url=urls[worker % len(urls)])
+def worker_spec(spec: EngineSpec, worker: int) -> EngineSpec:
+    """The engine worker n builds: of a list of servers in backend.options.url (the openai backend's
+    pool, checked non-empty where the spec was resolved) the n-th, round robin; a single URL is every
+    worker's."""
+    urls = getattr(spec.options, "url", None)
+    return _with_options(spec, url=urls[worker % len(urls)]) if isinstance(urls, list) else spec
 
 
 def _init_ray(config: RunConfig) -> tuple[Any, bool]:
@@ -261,6 +256,7 @@ class ShardPool:
 
 def _run_shards(
     config: RunConfig,
+    spec: EngineSpec,
     todo: list[Shard],
     fingerprints: dict[Stage, str],
     retry_failed: bool,
@@ -269,10 +265,9 @@ def _run_shards(
 ) -> tuple[list[ShardResult], list[LostShard], float]:
     ray, started = _init_ray(config)
     ex = config.executor
-    spec = engine_spec(config)
     gpus = _gpus(config, spec, ray)
     if gpus > 1 and spec.backend == "vllm" and "tensor_parallel_size" not in config.backend.options:
-        config = _with_options(config, tensor_parallel_size=gpus)
+        spec = _with_options(spec, tensor_parallel_size=gpus)
     env = {k: os.environ[k] for k in PASSED_ENV if k in os.environ}
     actor_class = ray.remote(ShardWorker).options(  # a dead actor is restarted, its call not retried in place
         num_cpus=ex.cpus_per_worker,
@@ -292,8 +287,7 @@ def _run_shards(
             f"({resources.get('CPU', 0):g} CPUs, {resources.get('GPU', 0):g} GPUs); running {max(fit, 1)}"
         )
     count = max(1, min(ex.workers, len(todo), fit))
-    configs = [worker_config(config, n) for n in range(count)]  # a bad server list fails here, before any actor starts
-    actors = [actor_class.remote(c, n, make_backend) for n, c in enumerate(configs)]
+    actors = [actor_class.remote(config, worker_spec(spec, n), n, make_backend) for n in range(count)]
     out = str(config.output_dir)
     try:
         t0 = time.perf_counter()
@@ -326,6 +320,7 @@ def run(
     config: RunConfig,
     stages: Sequence[Stage] = STAGES,
     *,
+    where: str = "config",
     export: bool = True,
     retry_failed: bool = False,
     console: Console | None = None,
@@ -333,10 +328,10 @@ def run(
 ) -> RunSummary:
     """Relabel on Ray (config.executor), then merge and finish the run; returns its summary.
     `make_backend(spec)` builds each worker's engine (default: the registry, like a local run;
-    it is pickled to the workers)."""
+    it is pickled to the workers). The engine is resolved here, once, and handed to the workers."""
     config = absolute_paths(config)  # the workers' working folder is not this one
     out, console = config.output_dir, console or Console(stderr=True)
-    spec = engine_spec(config)  # the config's engine checked before any actor starts
+    spec = engine_spec(config, where)  # the config's engine checked before any actor starts
     with run_lock(config):  # held to the end, the merge included
         LabelStore(out / LABELS_FILE).compact()  # what a killed local run left in the journal
         episodes = config_episodes(config)
@@ -345,7 +340,9 @@ def run(
         todo = [s for s in shards if not finished(s, out, fingerprints, retry_failed)]
         seed_shards(todo, out)
         results, lost, wall = (
-            _run_shards(config, todo, fingerprints, retry_failed, make_backend, console) if todo else ([], [], 0.0)
+            _run_shards(config, spec, todo, fingerprints, retry_failed, make_backend, console)
+            if todo
+            else ([], [], 0.0)
         )
         merge_labels(shards, out)
         merge_caches(todo, out)
