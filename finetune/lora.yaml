@@ -6,7 +6,7 @@ model:
   card: qwen2.5-vl-7b-instruct
 data:
   run_config: null      # the relabel run's YAML, for its stage settings (few-shot set, k, camera); null: defaults
-  captions: null        # a captions JSONL ({"media", "frames", "text"} per line; README), with or instead of --labels
+  captions: null        # a captions JSONL ({"media", "frames", "text"} per line; docs/finetune-vlm.md), with or instead of --labels
   stages: [decompose, segment, diversify]
   eval_fraction: 0.1
 lora:
