@@ -32,12 +32,12 @@ from rich.table import Table
 
 from tread_local.backends.options import VllmOptions
 from tread_local.backends.vllm_engine import VllmBackend
+from tread_local.backends.vllm_server import start_server
 from tread_local.cards import ModelCard, load_card
 from tread_local.config import SheetSettings, load_config
 from tread_local.executors import local
 from tread_local.labels import STAGES, EpisodeLabels, Stage, read_labels
 from tread_local.sample_data import generate_sample_dataset
-from tread_local.serve import start_server
 from tread_local.sheets import episode_sheets
 from tread_local.sources.lerobot_v3 import open_lerobot_v3
 from tread_local.tiny import build_tiny

@@ -68,8 +68,8 @@ VLLM_TEST_ARGS = ["--enforce-eager", "--distributed-executor-backend", "uni"]
 @pytest.fixture(scope="session")
 def vllm_server(tiny_model: Path, tmp_path_factory: pytest.TempPathFactory):
     """A real vLLM OpenAI server for the tiny card, started once per session, stopped by PID."""
+    from tread_local.backends.vllm_server import start_server
     from tread_local.cards import load_card
-    from tread_local.serve import start_server
 
     log = tmp_path_factory.mktemp("vllm_server") / "server.log"
     server = start_server(load_card("tiny-qwen2.5-vl"), port=free_port(), extra_args=VLLM_TEST_ARGS, log=log)
@@ -94,8 +94,6 @@ def vllm_engine(tiny_model: Path):
 class CountingBackend(Backend):
     """Wraps a real backend and records every request it is asked to answer."""
 
-    name = "counting"
-
     def __init__(self, inner: Backend) -> None:
         self.inner, self.requests = inner, []
         self.capacity = inner.capacity
@@ -111,8 +109,6 @@ class CountingBackend(Backend):
 class SchemaAnswers(Backend):
     """Answers every request at once with the dry run's answer (a simple one its JSON schema allows,
     tread_local/backends/dryrun.py): for tests about data and runs, not about a model."""
-
-    name = "schema-answers"
 
     def __init__(self) -> None:
         self.requests: list[Request] = []

@@ -51,8 +51,6 @@ class Scripted(Backend):
     """Answers the requests named in `script` (request id -> answer text) itself, the rest with the simplest
     valid answer."""
 
-    name = "scripted"
-
     def __init__(self, inner: Backend, script: dict[str, str]) -> None:
         self.inner, self.script = inner, script
 

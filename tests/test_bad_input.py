@@ -138,8 +138,6 @@ def test_broken_episodes_fail_alone_and_the_exit_code_says_so(damaged, tiny_mode
 
 
 class DiesOnSecondCall(Backend):
-    name = "dies"
-
     def __init__(self, inner: Backend) -> None:
         self.inner, self.calls = inner, 0
 

@@ -107,8 +107,6 @@ class ShiftedTruth(Backend):
     """Answers with the ground truth's plan, its boundaries SHIFT_S late, and paraphrases made by
     rewording the label: a stand-in VLM whose errors are known."""
 
-    name = "shifted-truth"
-
     def __init__(self, dataset: Path) -> None:
         self.truth = load_ground_truth(dataset)
 

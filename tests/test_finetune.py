@@ -68,8 +68,6 @@ def smoke(sample_dataset: Path, **overrides: object):
 class Replay(Backend):
     """Answers each request with the text stored for its id; records the requests."""
 
-    name = "replay"
-
     def __init__(self, answers: dict[str, str]) -> None:
         self.answers, self.requests = answers, []
 
@@ -416,10 +414,10 @@ def test_vllm_engine_and_server_apply_the_adapter_like_the_merged_checkpoint(
     Both answer as the merged checkpoint does in the vLLM engine, and not as the base model."""
     from conftest import VLLM_TEST_ARGS, free_port
 
-    from tread_local.backends.openai_server import OpenAIServerBackend
+    from tread_local.backends.openai_client import OpenAIClientBackend
     from tread_local.backends.options import OpenAIOptions, VllmOptions
     from tread_local.backends.vllm_engine import VllmBackend, lora_name
-    from tread_local.serve import start_server
+    from tread_local.backends.vllm_server import start_server
 
     _, result = trained
     run = load_config(None, {"dataset": str(sample_dataset)})
@@ -448,11 +446,11 @@ def test_vllm_engine_and_server_apply_the_adapter_like_the_merged_checkpoint(
 
     server = start_server(adapted, port=free_port(), extra_args=VLLM_TEST_ARGS, log=tmp_path / "server.log")
     try:
-        client = OpenAIServerBackend(adapted, OpenAIOptions(url=server.url))
+        client = OpenAIClientBackend(adapted, OpenAIOptions(url=server.url))
         assert client.model == lora_name(adapted)
         assert [a.text for a in client.generate(requests)] == answers
         with pytest.raises(BackendError, match="--adapter"):  # a server without this adapter is refused
-            OpenAIServerBackend(
+            OpenAIClientBackend(
                 adapted.model_copy(update={"adapter": str(tmp_path / "another-adapter")}), OpenAIOptions(url=server.url)
             )
     finally:

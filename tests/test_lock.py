@@ -21,8 +21,6 @@ from tread_local.query import Answer, Request
 
 
 class Untouchable(Backend):
-    name = "untouchable"
-
     def submit(self, request: Request) -> Future[Answer]:
         raise AssertionError("a refused run must not ask the model anything")
 

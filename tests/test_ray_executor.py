@@ -112,8 +112,6 @@ class KillOnce(SchemaAnswers):
 
 
 class Refuse(Backend):
-    name = "refuse"
-
     def submit(self, request: Request) -> Future[Answer]:
         raise AssertionError(f"a finished shard asked {request.id} again")
 

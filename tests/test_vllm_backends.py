@@ -27,8 +27,9 @@ from typer.testing import CliRunner
 
 from tread_local.backends.base import BackendError, BackendStopped, answered
 from tread_local.backends.hf import TransformersBackend
-from tread_local.backends.openai_server import OpenAIServerBackend, chat_messages
+from tread_local.backends.openai_client import OpenAIClientBackend, chat_messages
 from tread_local.backends.options import OpenAIOptions
+from tread_local.backends.vllm_server import _failure, _Relay, server_command
 from tread_local.cache import CACHE_FILE, RequestCache
 from tread_local.cards import card_files, load_card
 from tread_local.cli import app
@@ -37,7 +38,6 @@ from tread_local.executors import local
 from tread_local.labels import read_labels
 from tread_local.query import Answer, Image, Message, Request, SamplingSettings
 from tread_local.schemas import plan_model
-from tread_local.serve import _failure, _Relay, server_command
 from tread_local.sources.lerobot_v3 import open_lerobot_v3
 from tread_local.stages.base import StageContext
 from tread_local.stages.decompose import DecomposeStage
@@ -187,7 +187,7 @@ def test_three_backends_answer_the_same_requests_validly(vllm_server, vllm_engin
         answers = {
             "transformers": hf.generate(requests),
             "vllm": vllm_engine.generate(requests),
-            "openai": OpenAIServerBackend(card, OpenAIOptions(url=vllm_server.url)).generate(requests),
+            "openai": OpenAIClientBackend(card, OpenAIOptions(url=vllm_server.url)).generate(requests),
         }
     finally:
         hf.close()
@@ -223,7 +223,7 @@ def _short_request(pixels: np.ndarray) -> Request:
 def test_a_prompt_longer_than_the_context_fails_alone(which, vllm_server, vllm_engine, sample_dataset):
     ep = open_lerobot_v3(sample_dataset)[0]
     backend = (
-        OpenAIServerBackend(load_card(CARD), OpenAIOptions(url=vllm_server.url)) if which == "server" else vllm_engine
+        OpenAIClientBackend(load_card(CARD), OpenAIOptions(url=vllm_server.url)) if which == "server" else vllm_engine
     )
     long, short = backend.generate([_long_request(), _short_request(ep.frames(ep.cameras[0], [0])[0])])
     assert long.error and ("context length" in long.error or "maximum model length" in long.error), long.error
@@ -231,7 +231,7 @@ def test_a_prompt_longer_than_the_context_fails_alone(which, vllm_server, vllm_e
 
 
 def test_the_runner_fails_only_the_episode_whose_prompt_is_too_long(vllm_server, sample_dataset, tmp_path):
-    class Overflowing(OpenAIServerBackend):
+    class Overflowing(OpenAIClientBackend):
         def submit(self, request):
             return (
                 answered(Answer.refused(request.id, "too long"))
@@ -275,15 +275,15 @@ def test_contact_sheets_through_vllm(which, vllm_server, vllm_engine, sample_dat
 def test_unreachable_server_is_named(tiny_model):
     url = f"http://127.0.0.1:{free_port()}/v1"
     with pytest.raises(BackendError, match=rf"no OpenAI-compatible server answers at {url}.*tread serve --card {CARD}"):
-        OpenAIServerBackend(load_card(CARD), OpenAIOptions(url=url, retries=0))
+        OpenAIClientBackend(load_card(CARD), OpenAIOptions(url=url, retries=0))
 
 
 def test_a_server_serving_another_model_is_refused(vllm_server):
     other = load_card("qwen2.5-vl-7b-instruct")
     with pytest.raises(BackendError, match=r"serves \['tiny-qwen2.5-vl'.*not 'qwen2.5-vl-7b-instruct'"):
-        OpenAIServerBackend(other, OpenAIOptions(url=vllm_server.url))
+        OpenAIClientBackend(other, OpenAIOptions(url=vllm_server.url))
     assert (
-        OpenAIServerBackend(other, OpenAIOptions(url=vllm_server.url, model=CARD)).model == CARD
+        OpenAIClientBackend(other, OpenAIOptions(url=vllm_server.url, model=CARD)).model == CARD
     )  # named explicitly: allowed
 
 
@@ -338,7 +338,7 @@ def test_5xx_answers_and_timeouts_are_retried_with_backoff():
     http = ThreadingHTTPServer(("127.0.0.1", 0), FlakyServer)
     threading.Thread(target=http.serve_forever, daemon=True).start()
     try:
-        backend = OpenAIServerBackend(
+        backend = OpenAIClientBackend(
             load_card(CARD), OpenAIOptions(url=f"http://127.0.0.1:{http.server_port}/v1", retries=3)
         )
         (answer,) = backend.generate([_long_request()])
@@ -346,13 +346,13 @@ def test_5xx_answers_and_timeouts_are_retried_with_backoff():
         assert FlakyServer.posts == 3  # two retries, then the answer
         FlakyServer.posts, FlakyServer.failures = 0, 10
         with pytest.raises(BackendError, match="HTTP 503"):  # server_wait_s=0: no waiting after the client's retries
-            OpenAIServerBackend(
+            OpenAIClientBackend(
                 load_card(CARD),
                 OpenAIOptions(url=f"http://127.0.0.1:{http.server_port}/v1", retries=1, server_wait_s=0),
             ).generate([_long_request()])
         assert FlakyServer.posts == 2
         FlakyServer.posts, FlakyServer.failures, FlakyServer.delay_s = 0, 0, 3.0
-        slow = OpenAIServerBackend(
+        slow = OpenAIClientBackend(
             load_card(CARD),
             OpenAIOptions(url=f"http://127.0.0.1:{http.server_port}/v1", retries=1, timeout_s=0.5, server_wait_s=0),
         )
@@ -503,10 +503,10 @@ def test_a_server_restarted_mid_call_is_waited_for(caplog):
     fake = FakeServer(answers=2, down_s=3.0)
     requests = [_plan_request(i) for i in range(8)]
     try:
-        backend = OpenAIServerBackend(
+        backend = OpenAIClientBackend(
             load_card(CARD), OpenAIOptions(url=fake.url, concurrency=2, retries=1, server_wait_s=60)
         )
-        with caplog.at_level(logging.WARNING, logger="tread_local.backends.openai_server"):
+        with caplog.at_level(logging.WARNING, logger="tread_local.backends.openai_client"):
             answers = backend.generate(requests)
         assert [a.request_id for a in answers] == [r.id for r in requests] and all(a.error is None for a in answers)
         # Each request answered once, two of them by the first server (which two depends on thread scheduling).
@@ -521,7 +521,7 @@ def test_a_server_restarted_mid_call_is_waited_for(caplog):
 def test_a_server_that_stays_down_stops_the_call_naming_it(caplog):
     fake = FakeServer(answers=1)
     try:
-        backend = OpenAIServerBackend(
+        backend = OpenAIClientBackend(
             load_card(CARD), OpenAIOptions(url=fake.url, concurrency=1, retries=0, server_wait_s=2)
         )
         with pytest.raises(
@@ -537,7 +537,7 @@ def test_a_server_that_stays_down_stops_the_call_naming_it(caplog):
 def test_4xx_stops_at_once_and_400_fails_its_request_alone():
     fake = FakeServer(fail=("task 1", 404, 0))
     try:
-        backend = OpenAIServerBackend(
+        backend = OpenAIClientBackend(
             load_card(CARD), OpenAIOptions(url=fake.url, concurrency=1, retries=2, server_wait_s=60)
         )
         with pytest.raises(BackendError, match=r"decompose/1/0.*HTTP 404") as stopped:
@@ -627,7 +627,7 @@ def test_tread_serve_then_a_server_killed_mid_run_and_restarted(tiny_model, samp
             victim=(serve, logs[0]),
             restart=lambda: _tread_serve(port, logs[1]),
         )
-        with caplog.at_level(logging.WARNING, logger="tread_local.backends.openai_server"):
+        with caplog.at_level(logging.WARNING, logger="tread_local.backends.openai_client"):
             summary = local.run(cfg, backend=backend)
         assert serve.returncode == -signal.SIGKILL and backend.replacement.poll() is None
         backend.replacement.send_signal(signal.SIGTERM)
@@ -695,7 +695,7 @@ def test_tread_serve_stopped_while_its_server_starts_leaves_nothing(tiny_model, 
         _kill_group(serve)
 
 
-class RestartsServer(OpenAIServerBackend):
+class RestartsServer(OpenAIClientBackend):
     """Records every request sent; as the request of episode 2's decomposition is about to be sent,
     SIGKILLs the whole server (its engine process too) and starts another on the same port."""
 

@@ -9,6 +9,7 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from tread_local.backends.options import CardBackend
 from tread_local.errors import TreadError
 from tread_local.paths import MODEL_CARDS_DIR, home
 from tread_local.query import SamplingSettings
@@ -75,7 +76,7 @@ class ModelCard(BaseModel):
     image: PixelBudget
     video: VideoSettings
     media_per_prompt: MediaPerPrompt = MediaPerPrompt()
-    backend: Literal["transformers", "vllm", "openai"] = "vllm"
+    backend: CardBackend = "vllm"
     structured_outputs: StructuredOutputs = StructuredOutputs()
     sampling: SamplingSettings = SamplingSettings()
     # GPUs one engine spans (vLLM tensor parallel): the Ray executor's default gpus_per_worker. It

@@ -420,7 +420,7 @@ def serve_cmd(
     """Start vLLM's OpenAI-compatible server with the card's settings; arguments after `--` go to vLLM."""
     import signal
 
-    from tread_local.serve import server_command, start_server
+    from tread_local.backends.vllm_server import server_command, start_server
 
     def interrupt(*_: object) -> None:  # SIGTERM (systemd, Kubernetes, kill) stops it as Ctrl-C does
         signal.signal(signal.SIGTERM, signal.SIG_IGN)  # once: stopping is under way

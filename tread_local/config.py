@@ -10,6 +10,7 @@ from typing import Any, Literal, TypeVar
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from tread_local.backends.options import BackendName
 from tread_local.cards import TINY_CARD
 from tread_local.errors import ConfigError, validation_lines
 from tread_local.kinematics.signals import StateLayout
@@ -30,9 +31,9 @@ class ModelSection(_Section):
 
 class BackendSection(_Section):
     # None: the card's backend. dryrun: no model, the simplest schema-valid answers (pipeline timing).
-    name: Literal["transformers", "vllm", "openai", "dryrun"] | None = None
+    name: BackendName | None = None
     # The engine's settings: checked against its options model (tread_local/backends/options.py)
-    # when the config loads (tread_local/engine.py resolves them).
+    # where a run resolves its engine (tread_local/engine.py).
     options: dict[str, Any] = Field(default_factory=dict)
 
 

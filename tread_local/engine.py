@@ -35,7 +35,7 @@ class EngineSpec:
         """What decides the answers besides the request (request cache keys, stage fingerprints):
         the model's identity. The dry run's answers are no model's: they are kept apart."""
         identity = model_identity(self.card)
-        return {**identity, "answered_by": "dryrun"} if self.backend == "dryrun" else identity
+        return identity if OPTIONS[self.backend].answers_from_model else {**identity, "answered_by": self.backend}
 
 
 def engine_spec(config: RunConfig, where: str = "config") -> EngineSpec:

@@ -31,7 +31,6 @@ class Backend(ABC):
     """An engine that answers requests. Subclasses take the model card and their typed options
     (tread_local/backends/options.py)."""
 
-    name: str
     # How many requests the engine works on at once (the openai backend: its concurrency; the
     # transformers engine: 1, its batches share the time); None: as many as it is handed. Engine
     # utilisation is the answers' `seconds` over this many slots for the run's time.

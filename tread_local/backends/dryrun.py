@@ -35,8 +35,6 @@ def answer_text(request: Request) -> str:
 
 
 class DryRunBackend(Backend):
-    name = "dryrun"
-
     def __init__(self, card: ModelCard, options: DryRunOptions) -> None:
         self.card, self.options = card, options
         self.capacity = options.slots if options.latency_s > 0 else None

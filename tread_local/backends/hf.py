@@ -37,7 +37,6 @@ class TransformersBackend(Backend):
     """Qwen2.5-VL through `transformers`, in one thread of this process: the requests submitted are
     generated in order, up to `batch_size` of the same sampling settings together."""
 
-    name = "transformers"
     capacity = 1  # one model: a batch's time is shared out among its requests
 
     def __init__(self, card: ModelCard, options: TransformersOptions | None = None) -> None:

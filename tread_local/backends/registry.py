@@ -12,19 +12,6 @@ from tread_local.cards import ModelCard
 from tread_local.errors import ConfigError
 from tread_local.query import Request
 
-BACKENDS: dict[str, str] = {
-    "transformers": "tread_local.backends.hf:TransformersBackend",
-    "vllm": "tread_local.backends.vllm_engine:VllmBackend",
-    "openai": "tread_local.backends.openai_server:OpenAIServerBackend",
-    "dryrun": "tread_local.backends.dryrun:DryRunBackend",
-}
-assert BACKENDS.keys() == OPTIONS.keys()
-# What a backend's requests are turned into where they are prepared (the runner's worker processes),
-# so that its own process only sends them: media as data URLs for a server. Others take them as they are.
-ENCODERS: dict[str, str] = {
-    "openai": "tread_local.backends.openai_server:encode",
-}
-
 
 def _load(target: str) -> Any:
     module, name = target.split(":")
@@ -32,14 +19,15 @@ def _load(target: str) -> Any:
 
 
 def backend_class(name: str) -> type[Backend]:
-    if name not in BACKENDS:
-        raise ConfigError(f"unknown backend {name!r} (field 'backend.name'); known: {', '.join(BACKENDS)}")
-    return _load(BACKENDS[name])
+    if name not in OPTIONS:
+        raise ConfigError(f"unknown backend {name!r} (field 'backend.name'); known: {', '.join(OPTIONS)}")
+    return _load(OPTIONS[name].engine)
 
 
 def request_encoder(name: str) -> Callable[[Request], Request] | None:
     """The backend's request encoder, without importing its engine (torch, vLLM); None: none needed."""
-    return _load(ENCODERS[name]) if name in ENCODERS else None
+    encoder = OPTIONS[name].encoder
+    return None if encoder is None else _load(encoder)
 
 
 def create_backend(name: str, card: ModelCard, options: BackendOptions | None = None) -> Backend:

@@ -131,8 +131,6 @@ class VllmBackend(Backend):
     """Qwen2.5-VL on `vllm.LLM`; the options' vllm.LLM arguments go to it as they are (e.g.
     tensor_parallel_size, gpu_memory_utilization, enforce_eager), except those the card sets."""
 
-    name = "vllm"
-
     def __init__(self, card: ModelCard, options: VllmOptions | None = None) -> None:
         options = options or VllmOptions()
         settings = engine_settings(card)

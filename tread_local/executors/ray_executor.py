@@ -112,7 +112,7 @@ class ShardWorker:
 def _gpus(config: RunConfig, spec: EngineSpec, ray: Any) -> int:
     if config.executor.gpus_per_worker is not None:
         return config.executor.gpus_per_worker
-    if spec.backend in ("openai", "dryrun"):  # a client of a server pool computes nothing itself
+    if not type(spec.options).runs_model:  # a client of a server pool computes nothing itself
         return 0
     return spec.card.tensor_parallel if ray.cluster_resources().get("GPU", 0) > 0 else 0
 
@@ -266,7 +266,7 @@ def _run_shards(
     ray, started = _init_ray(config)
     ex = config.executor
     gpus = _gpus(config, spec, ray)
-    if gpus > 1 and spec.backend == "vllm" and "tensor_parallel_size" not in config.backend.options:
+    if gpus > 1 and getattr(spec.options, "tensor_parallel_size", 0) is None:  # vLLM's, when not set
         spec = _with_options(spec, tensor_parallel_size=gpus)
     env = {k: os.environ[k] for k in PASSED_ENV if k in os.environ}
     actor_class = ray.remote(ShardWorker).options(  # a dead actor is restarted, its call not retried in place

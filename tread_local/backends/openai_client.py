@@ -1,4 +1,4 @@
-"""An OpenAI-compatible server (vLLM's first; `tread serve` starts one): every submitted request
+"""The client of an OpenAI-compatible server (vLLM's first; `tread serve` starts one): every submitted request
 goes out on one of `concurrency` connections as soon as one is free, whatever episode or stage it
 belongs to, and the server batches what it holds.
 
@@ -49,8 +49,7 @@ from tread_local.query import Answer, DataURL, Image, Message, Part, Request, Vi
 log = logging.getLogger(__name__)
 
 
-class OpenAIServerBackend(Backend):
-    name = "openai"
+class OpenAIClientBackend(Backend):
     # Waiting for a server that stopped answering: the first pause, doubled after each try up to the last.
     backoff_first_s = 1.0
     backoff_max_s = 30.0
