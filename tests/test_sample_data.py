@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 
 from tread_local.eval.ground_truth import GroundTruthEpisode, GroundTruthError, load_ground_truth
 from tread_local.formats.lerobot_v3 import LeRobotV3Dataset
-from tread_local.paths import PROMPTS_DIR, REPO_ROOT
+from tread_local.paths import PROMPTS_DIR
 from tread_local.sample_data import (
     AGENT_CAMERA,
     IMAGE_SIZE,
@@ -355,7 +355,7 @@ def test_few_shot_set_matches_its_dataset() -> None:
 
 
 def test_few_shot_script_reproduces_the_yaml() -> None:
-    path = REPO_ROOT / "scripts" / "make_fewshot_examples.py"
+    path = Path(__file__).resolve().parents[1] / "scripts" / "make_fewshot_examples.py"
     spec = importlib.util.spec_from_file_location("make_fewshot_examples", path)
     assert spec is not None and spec.loader is not None
     script = importlib.util.module_from_spec(spec)

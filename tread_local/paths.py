@@ -5,9 +5,12 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
-MODEL_CARDS_DIR = REPO_ROOT / "model_cards"
-PROMPTS_DIR = REPO_ROOT / "prompts"
+# The repository's top-level model_cards/ and prompts/, as the package sees them: tread_local/_model_cards and
+# tread_local/_prompts are symlinks to them in the checkout (an editable install or PYTHONPATH reads them there) and
+# their files, as package data, in a wheel (pyproject.toml; tests/test_packaging.py). Resolved, so a checkout names
+# the top-level folders.
+MODEL_CARDS_DIR = (Path(__file__).parent / "_model_cards").resolve()
+PROMPTS_DIR = (Path(__file__).parent / "_prompts").resolve()
 
 
 def home() -> Path:

@@ -7,6 +7,7 @@ import itertools
 import json
 import os
 import subprocess
+import sys
 import tempfile
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -16,12 +17,13 @@ import numpy as np
 
 from tread_local.errors import TreadError
 from tread_local.eval.ground_truth import GroundTruthSegment
-from tread_local.paths import REPO_ROOT
 from tread_local.physics_data.simulate import TASKS  # the child's module imports only numpy at its top
 from tread_local.sample_data.render import AGENT_CAMERA, IMAGE_SIZE, WRIST_CAMERA
 
 SIMULATE = Path(__file__).with_name("simulate.py")
-PHYSICS_VENV = REPO_ROOT / ".venv" / "robosuite"  # scripts/setup.sh builds it from requirements-physics.txt
+# inside the venv that runs tread-local (scripts/setup.sh builds .venv/robosuite from requirements-physics.txt); an
+# install without one names another interpreter in $TREAD_PHYSICS_PYTHON
+PHYSICS_VENV = Path(sys.prefix) / "robosuite"
 PYTHON_ENV = "TREAD_PHYSICS_PYTHON"  # another interpreter with requirements-physics.txt installed
 # robosuite's cameras, written under the sample data's (and lerobot/libero's) keys
 CAMERAS = {"agentview": AGENT_CAMERA, "robot0_eye_in_hand": WRIST_CAMERA}
