@@ -2,7 +2,8 @@
 # Write requirements-gpu.txt (the GPU box's exact pins: tread-local with vLLM's CUDA build, Ray and the
 # rlds extra) from pyproject.toml, then check that pyproject.toml resolves within those pins on
 # Python 3.11 and 3.12, linux x86_64. Only package metadata is read from PyPI; no wheel is installed.
-# Needs uv (`pip install uv`, or UV=/path/to/uv). `--check` only checks the lock that is there.
+# Needs uv (`pip install uv`, or UV=/path/to/uv). `--check` only checks the lock that is there. The pins already
+# in the lock are kept where pyproject.toml still admits them (uv's preferences); `--upgrade` takes the newest.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 UV=${UV:-uv}
@@ -12,10 +13,12 @@ LOCK=requirements-gpu.txt
 
 if [ "${1:-}" != --check ]; then
   body=$(mktemp)
+  upgrade=()
+  if [ "${1:-}" = --upgrade ]; then upgrade=(--upgrade); else grep -v '^#' "$LOCK" > "$body" || true; fi
   # One lock for every Python that requires-python admits: a package whose newest release dropped 3.11
   # gets two pins, each with its python_full_version marker.
   "$UV" pip compile pyproject.toml "${EXTRAS[@]}" --universal --python-version 3.11 \
-    --no-header --no-annotate --quiet -o "$body"
+    --no-header --no-annotate --quiet "${upgrade[@]}" -o "$body"
   deps=$(python3 tests/test_gpu_lock.py)  # the digest tests/test_gpu_lock.py checks
   {
     echo "# The GPU box's exact pins (scripts/setup.sh installs them where nvidia-smi lists a GPU, or with TREAD_SETUP=gpu):"
