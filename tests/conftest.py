@@ -63,6 +63,19 @@ def free_port() -> int:
 # vLLM on this CPU: eager mode, the worker in the server process; its KV cache is the card's
 # (cpu_kv_cache_gib), as a user's is: no VLLM_* variable is set.
 VLLM_TEST_ARGS = ["--enforce-eager", "--distributed-executor-backend", "uni"]
+# The pytest-xdist group of every test that starts vLLM (pyproject.toml runs two workers): they run one after
+# another on one worker, which starts the session's server and engine once, and no two vLLM engines (each binds
+# its threads to the first core) share the CPU.
+VLLM_GROUP = "vllm"
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Each test without a group is in its file's: a file runs whole on one worker. The vLLM group goes first, so
+    the longest chain of tests starts at once and the other worker takes the files meanwhile."""
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::")[0]))
+    items.sort(key=lambda item: item.get_closest_marker("xdist_group").args[0] != VLLM_GROUP)  # stable
 
 
 @pytest.fixture(scope="session")

@@ -49,7 +49,7 @@ def _largest(section: type, field: str) -> int:
 
 
 @pytest.mark.parametrize("card", [c for c in all_cards()], ids=lambda c: c.name)
-def test_every_card_fits_the_largest_settings_a_run_allows(card):
+def test_every_card_fits_the_largest_settings_a_run_allows(counter: BudgetCounter, card):
     """The most sub-tasks and paraphrases the config accepts, on a millisecond time grid."""
     config = RunConfig(
         dataset=Path("budget"),
@@ -58,7 +58,7 @@ def test_every_card_fits_the_largest_settings_a_run_allows(card):
         segment={"time_resolution_s": 0.001},
     )
     longest = EpisodeShape(256, 256, 20.0, 60.0)
-    budgets = BudgetCounter(config).measure(card, (longest,))
+    budgets = BudgetCounter(config, counter.processor).measure(card, (longest,))
     misfits = [f"{b.stage}: prompt {b.prompt_tokens} + answer {b.answer_tokens}" for b in budgets if not b.fits]
     assert not misfits, (
         f"{card.name} (max_model_len {card.max_model_len}, max_tokens {card.sampling.max_tokens}): {misfits}"

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import VLLM_GROUP
 from safetensors import safe_open
 from typer.testing import CliRunner
 
@@ -406,6 +407,7 @@ def _greedy(llm, prompt: dict, lora=None) -> tuple[list[int], list[float]]:
     ]
 
 
+@pytest.mark.xdist_group(VLLM_GROUP)
 def test_vllm_engine_and_server_apply_the_adapter_like_the_merged_checkpoint(
     trained, probe, sample_dataset, labels, tmp_path
 ):

@@ -145,7 +145,7 @@ def test_a_run_resolves_its_engine_once(sample_dataset, tmp_path, monkeypatch):
         return original(*args, **kwargs)
 
     original = engine.engine_spec
-    for module in [m for m in sys.modules.values() if getattr(m, "engine_spec", None) is original]:
+    for module in [m for m in list(sys.modules.values()) if getattr(m, "engine_spec", None) is original]:
         monkeypatch.setattr(module, "engine_spec", counted)
     backend = SchemaAnswers()
     config = load_config(None, {"dataset": str(sample_dataset), "output": str(tmp_path / "out"), "episodes": [0]})

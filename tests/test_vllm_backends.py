@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from conftest import VLLM_TEST_ARGS, free_port
+from conftest import VLLM_GROUP, VLLM_TEST_ARGS, free_port
 from typer.testing import CliRunner
 
 from tread_local.backends.base import BackendError, BackendStopped, answered
@@ -45,6 +45,8 @@ from tread_local.stages.decompose import DecomposeStage
 CARD = "tiny-qwen2.5-vl"
 # Seeded sampling, as in test_pipeline: plans of several sub-tasks exercise more of the pipeline.
 SAMPLED = {"temperature": 1.0, "seed": 0}
+
+pytestmark = pytest.mark.xdist_group(VLLM_GROUP)
 
 
 def run_config(dataset: Path, out: Path, backend: dict, **extra) -> object:

@@ -464,10 +464,12 @@ def cache_stats(
     stats = cache.stats()
     cache.close()
     title = f"{path}: {stats.entries} stored answers ({stats.resent} sent more than once), {path.stat().st_size} B"
-    table = Table("run started", "hits", "misses", title=title)
+    table = Table("run started", "hits", "misses")
     for started, hits, misses in stats.runs:
         table.add_row(started, str(hits), str(misses))
-    Console().print(table)
+    out = Console()
+    out.print(title, highlight=False, soft_wrap=True)  # a path stays one line, whatever the terminal's width
+    out.print(table)
 
 
 @convert_app.command("libero")
@@ -628,11 +630,13 @@ def stats_cmd(
     sources = ", ".join(
         f"{k} = {v}" for k, v in (openpi_features(LeRobotV3Dataset(dataset).numeric_keys) or {}).items()
     )
-    table = Table("key", "dim", "mean", "std", "q01", "q99", title=f"{path} ({stats['state'].count} frames; {sources})")
+    table = Table("key", "dim", "mean", "std", "q01", "q99")
     for key, s in stats.items():
         for i in range(len(s.mean)):
             table.add_row(key, str(i), *(f"{float(getattr(s, n)[i]):.6g}" for n in ("mean", "std", "q01", "q99")))
-    Console().print(table)
+    out = Console()
+    out.print(f"{path} ({stats['state'].count} frames; {sources})", highlight=False, soft_wrap=True)
+    out.print(table)
 
 
 hooks_app = typer.Typer(help="Training commands for a materialised mixture.", no_args_is_help=True)
