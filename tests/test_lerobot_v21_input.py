@@ -28,8 +28,6 @@ from tread_local.cli import app
 from tread_local.config import load_config
 from tread_local.episodes import EpisodeError
 from tread_local.executors import local
-from tread_local.export.convert import SOURCE_MAP_PATH
-from tread_local.export.lerobot_v2 import ensure_v3_dataset
 from tread_local.export.mix import MIXTURE_FILE, Mixture
 from tread_local.export.openpi import export_openpi
 from tread_local.export.rlds import prepare_rlds
@@ -40,6 +38,8 @@ from tread_local.kinematics import LIBERO_LAYOUT, signals
 from tread_local.labels import read_labels
 from tread_local.remix.data import DataSettings, load_mixture_data
 from tread_local.sources import open_source, source_kind
+from tread_local.sources.copy import SOURCE_MAP_PATH
+from tread_local.sources.lerobot_v21 import ensure_v3_dataset
 
 cli = CliRunner()
 FPS = 20

@@ -24,12 +24,12 @@ from typer.testing import CliRunner
 
 from tread_local.cli import app
 from tread_local.episodes import EpisodeError
-from tread_local.export.convert import SOURCE_MAP_PATH, ensure_converted
 from tread_local.formats.lerobot_v3 import DatasetError, write_dataset
 from tread_local.labels import read_labels
 from tread_local.sources import open_source, source_kind
+from tread_local.sources.copy import SOURCE_MAP_PATH
 from tread_local.sources.lerobot_v3 import open_lerobot_v3
-from tread_local.sources.libero_hdf5 import AGENT_CAMERA, WRIST_CAMERA, open_libero_hdf5
+from tread_local.sources.libero_hdf5 import AGENT_CAMERA, WRIST_CAMERA, ensure_converted, open_libero_hdf5
 
 cli = CliRunner()
 

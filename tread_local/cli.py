@@ -483,7 +483,8 @@ def convert_libero_cmd(
     ] = True,
 ) -> None:
     """Write LIBERO HDF5 demos as a LeRobot v3.0 dataset (two cameras, state, action; task = instruction)."""
-    from tread_local.export.convert import SOURCE_MAP_PATH, convert_libero
+    from tread_local.sources.copy import SOURCE_MAP_PATH
+    from tread_local.sources.libero_hdf5 import convert_libero
 
     result = convert_libero(source, output, fps=fps, unflip=unflip)
     for _, error in result.skipped:

@@ -8,14 +8,14 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from tread_local.config import RunConfig
-from tread_local.export.convert import Conversion, ensure_converted
 from tread_local.export.language import language_rows
-from tread_local.export.lerobot_v2 import ensure_v3_dataset
 from tread_local.formats.lerobot_v3 import SubEpisode, write_subepisodes
 from tread_local.formats.lerobot_v3.language import FrameRow, write_language_dataset
 from tread_local.labels import EpisodeLabels, Segment
 from tread_local.sources import source_kind
-from tread_local.sources.libero_hdf5 import libero_files
+from tread_local.sources.copy import Conversion
+from tread_local.sources.lerobot_v21 import ensure_v3_dataset
+from tread_local.sources.libero_hdf5 import ensure_converted, libero_files
 from tread_local.sources.rlds import ensure_rlds_copy
 
 # name -> which text of a segment becomes the sub-episode's task
@@ -117,7 +117,7 @@ def export_datasets(config: RunConfig, records: Iterable[EpisodeLabels], out: Pa
 def ensure_d(config: RunConfig, out: Path) -> Conversion | None:
     """D as a LeRobot v3.0 dataset at `out` where the source is not one (kept while complete and current): LIBERO
     HDF5 converted once (video encoded), LeRobot v2.1 / v2.0 as a v3.0 view linking its mp4 files
-    (export.lerobot_v2; converted where a camera is an image feature), RLDS converted once in a TensorFlow child
+    (sources.lerobot_v21; converted where a camera is an image feature), RLDS converted once in a TensorFlow child
     process (sources.rlds; a run makes it before its first stage); None for a v3.0 source, which is D itself."""
     kind = source_kind(config.dataset)
     if kind == "libero_hdf5":

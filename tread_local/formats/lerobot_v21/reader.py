@@ -13,7 +13,7 @@ v2.x files through the same code, one data file per episode.
 
 Cameras stored as ``image`` features (PNG or JPEG bytes in each row, as openpi's LIBERO copy keeps them) are
 read from the episode's rows (``image_keys``; ``camera_keys`` holds both kinds); no v3.0 episode can point
-into them, so a dataset derived from such a source has to encode them (export.lerobot_v2).
+into them, so a dataset derived from such a source has to encode them (sources.lerobot_v21).
 
 ``info`` is the info.json of that v3.0 view (the v2.x one less ``total_chunks`` / ``total_videos``,
 with v3.0's version and path patterns: what a derived dataset copies); ``source_info`` the file's own.
