@@ -146,7 +146,7 @@ def relabel_segment(
     for rec in records.values():  # stage 3 is not run: count the segmented episodes as done for the evaluation
         if rec.status == "pending" and rec.segments:
             rec.status = "done"
-    episodes = {ep.index: ep for ep in open_source(dataset, None)}
+    episodes = {ep.index: ep for ep in open_source(dataset).episodes(None, out)}
     record = evaluate(
         records,
         load_truth(dataset),

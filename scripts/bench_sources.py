@@ -10,7 +10,7 @@ Sources of N episodes (20-30 frames each, 64 x 64 coded frames) are built with t
 v2.1 with lerobot 0.3.3 (AV1 mp4s), LIBERO HDF5 as h5py writes LIBERO's layout (one file per 50 demos, as
 LIBERO holds a task's demos). Building them is not measured; a built source is kept under --work and reused.
 
-Measured, each N in a fresh process (`--child`), through export.datasets.ensure_d (what a run and `tread
+Measured, each N in a fresh process (`--child`), through the source's Source.d_copy (what a run and `tread
 export` call): the first copy into <output>/D (seconds; ms per episode, wall and CPU: the process's and its
 children's user + system time, which another job on a shared machine disturbs less); the check on the
 unchanged source that keeps it (seconds, the fastest of 3); the bytes D adds per episode (files hard-linked to
@@ -100,20 +100,22 @@ def _cpu_s() -> float:
 
 def _child(spec: dict) -> dict:
     from tread_local.config import load_config
-    from tread_local.export.datasets import _own_bytes, _source_files, ensure_d
+    from tread_local.export.datasets import _own_bytes
+    from tread_local.sources import open_source
 
     config = load_config(None, {"dataset": spec["dataset"], "output": spec["out"]})
+    source = open_source(config.dataset)
     out = config.output_dir / "D"
-    files = _source_files(config.dataset)
+    files = source.files()
     before = _max_rss_mb(resource.RUSAGE_SELF), _max_rss_mb(resource.RUSAGE_CHILDREN)
     t0, cpu0 = time.perf_counter(), _cpu_s()
-    copy = ensure_d(config, out)
+    copy = source.d_copy(config.output_dir, config.export.video_mode)
     first, first_cpu = time.perf_counter() - t0, _cpu_s() - cpu0
     main_peak, child_peak = _max_rss_mb(resource.RUSAGE_SELF), _max_rss_mb(resource.RUSAGE_CHILDREN)
     reuses = []
     for _ in range(REUSE_TRIES):
         t0 = time.perf_counter()
-        again = ensure_d(config, out)
+        again = source.d_copy(config.output_dir, config.export.video_mode)
         reuses.append(time.perf_counter() - t0)
     return {
         "episodes": len(copy.source_episodes),

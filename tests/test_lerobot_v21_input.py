@@ -37,9 +37,8 @@ from tread_local.formats.openpi_norm import NORM_STATS_FILE
 from tread_local.kinematics import LIBERO_LAYOUT, signals
 from tread_local.labels import read_labels
 from tread_local.remix.data import DataSettings, load_mixture_data
-from tread_local.sources import open_source, source_kind
+from tread_local.sources import open_source
 from tread_local.sources.copy import SOURCE_MAP_PATH
-from tread_local.sources.lerobot_v21 import ensure_v3_dataset
 
 cli = CliRunner()
 FPS = 20
@@ -99,9 +98,10 @@ def video_file(root: Path, camera: str, e: int) -> Path:
 # ------------------------------------------------------------------------------------ reader
 
 
-def test_reads_what_lerobot_033_wrote(v21_dataset: Path) -> None:
-    assert source_kind(v21_dataset) == "lerobot_v21"
-    episodes = open_source(v21_dataset)
+def test_reads_what_lerobot_033_wrote(v21_dataset: Path, tmp_path: Path) -> None:
+    source = open_source(v21_dataset)
+    assert source.format == "lerobot_v21"
+    episodes = source.episodes(None, tmp_path)
     assert [(ep.index, ep.length, ep.instruction, ep.fps) for ep in episodes] == [
         (e, n, TASKS[e], FPS) for e, n in enumerate(LENGTHS)
     ]
@@ -111,7 +111,7 @@ def test_reads_what_lerobot_033_wrote(v21_dataset: Path) -> None:
             np.testing.assert_array_equal(ep.arrays()[key], values.astype(np.float32))
         for c, cam in enumerate(CAMERAS):
             assert read_codes(ep.frames(cam, range(ep.length))) == expected_codes(c, ep.index, range(ep.length))
-    assert open_source(v21_dataset, CAMERAS[1])[0].cameras == CAMERAS[::-1]
+    assert source.episodes(CAMERAS[1], tmp_path)[0].cameras == CAMERAS[::-1]
     dataset = LeRobotV21Dataset(v21_dataset)
     assert dataset.version == "v2.1" and dataset.tasks[:2] == TASKS[:2]
     stats = dataset.episode_stats(2, CAMERAS)
@@ -130,12 +130,13 @@ def test_a_v20_dataset_reads_too_without_episode_stats(v21_dataset: Path, tmp_pa
     (root / "meta/info.json").write_text(json.dumps(info | {"codebase_version": "v2.0"}))
     (root / "meta/episodes_stats.jsonl").unlink()
     (root / "meta/stats.json").write_text(json.dumps({"action": {"mean": [0.0] * 7}}))
-    assert source_kind(root) == "lerobot_v21"
+    source = open_source(root)
+    assert source.format == "lerobot_v21"
     dataset = LeRobotV21Dataset(root)
     assert dataset.version == "v2.0" and dataset.episode_stats(0) == {}
-    ep = open_source(root)[4]
+    ep = source.episodes(None, tmp_path)[4]
     assert read_codes(ep.frames(CAMERAS[0], [0, 12])) == expected_codes(0, 4, range(0, 13, 12))
-    d = ensure_v3_dataset(root, tmp_path / "D")
+    d = source.d_copy(tmp_path, "hardlink")
     view = LeRobotV3Dataset(d.root)
     assert [m.length for m in view.episodes] == list(LENGTHS)
     assert read_codes(view.decode_frames(4, CAMERAS[1], [3])) == [frame_code(1, 4, 3)]
@@ -163,7 +164,7 @@ def test_timestamps_that_are_not_frame_index_over_fps_fail_their_episode(v21_dat
     shifted = table["timestamp"].to_numpy().copy()
     shifted[5:] += 0.01  # a dropped or late frame: lerobot 0.3.3's check_timestamps_sync refuses it too
     pq.write_table(table.set_column(table.column_names.index("timestamp"), "timestamp", [shifted]), path)
-    episodes = open_source(root)
+    episodes = open_source(root).episodes(None, tmp_path)
     with pytest.raises(EpisodeError) as info:
         episodes[2].arrays()
     assert str(info.value) == (
@@ -360,7 +361,7 @@ def test_bad_episodes_fail_alone_and_d_leaves_them_out(bad_run) -> None:
     )
     d = LeRobotV3Dataset(out / "D")
     assert [(m.length, m.tasks) for m in d.episodes] == [(LENGTHS[0], (TASKS[0],)), (LENGTHS[6], (TASKS[6],))]
-    d_a = open_source(out / "D_A")
+    d_a = open_source(out / "D_A").episodes(None, out)
     segments = [(r.episode_index, s) for r in labels.values() if r.status == "done" for s in r.segments]
     assert len(d_a) == len(segments)
     for sub, (e, seg) in zip(d_a, segments, strict=True):  # D's episode 1 is the source's 6
@@ -389,8 +390,9 @@ def test_octos_export_numbers_d_as_the_source_so_val_holds_the_same_demos(bad_ru
 # ------------------------------------------------------------------------------------ image features
 
 
-def test_image_features_are_read_from_the_parquet(v21_image_dataset: Path) -> None:
-    episodes = open_source(v21_image_dataset)
+def test_image_features_are_read_from_the_parquet(v21_image_dataset: Path, tmp_path: Path) -> None:
+    source = open_source(v21_image_dataset)
+    episodes = source.episodes(None, tmp_path)
     assert [(ep.index, ep.length, ep.fps, ep.cameras) for ep in episodes] == [
         (e, n, 10, IMAGE_KEYS) for e, n in enumerate(LENGTHS[:3])
     ]
@@ -405,7 +407,7 @@ def test_image_features_are_read_from_the_parquet(v21_image_dataset: Path) -> No
     with pytest.raises(
         DatasetError, match=r"unknown camera key 'top' \(field 'features'; cameras: image, wrist_image\)"
     ):
-        open_source(v21_image_dataset, "top")
+        source.episodes("top", tmp_path)
 
 
 def test_image_features_are_converted_once_into_d(v21_image_dataset: Path, tmp_path: Path) -> None:
@@ -417,7 +419,7 @@ def test_image_features_are_converted_once_into_d(v21_image_dataset: Path, tmp_p
     assert summary.failed == 0
     record = json.loads((out / "D" / SOURCE_MAP_PATH).read_text())
     assert record["options"] == {"video": "encoded"} and len(record["episodes"]) == 3
-    assert ensure_v3_dataset(v21_image_dataset, out / "D").reused
+    assert open_source(v21_image_dataset).d_copy(out, "hardlink").reused
     labels = read_labels(out / "labels.jsonl")
     plan = [(r.episode_index, s.start_frame, s.end_frame, s.label) for r in labels.values() for s in r.segments]
     dataset = _load_lerobot(out / "D_A")
@@ -446,7 +448,7 @@ def test_an_image_that_does_not_decode_fails_its_episode(v21_image_dataset: Path
     cells[4] = {"bytes": cells[4]["bytes"][:40], "path": cells[4]["path"]}  # a truncated PNG
     column = pa.array(cells, table.schema.field("wrist_image").type)
     pq.write_table(table.set_column(table.column_names.index("wrist_image"), "wrist_image", column), path)
-    episodes = open_source(root)
+    episodes = open_source(root).episodes(None, tmp_path)
     with pytest.raises(EpisodeError) as info:
         episodes[1].frames("wrist_image", [3, 4])
     assert str(info.value).startswith(f"{path}: episode 1: field 'wrist_image': frame 4: cannot decode the image: ")
@@ -504,7 +506,7 @@ def test_a_d_without_any_episode_is_one_line(v21_dataset: Path, tmp_path: Path) 
     for e in range(len(LENGTHS)):
         edit_jsonl(root / "meta/episodes.jsonl", e, tasks=[])
     with pytest.raises(DatasetError) as info:
-        ensure_v3_dataset(root, tmp_path / "D")
+        open_source(root).d_copy(tmp_path, "hardlink")
     assert str(info.value) == (
         f"{root}: no episode can be in D (7 left out; first: {root / 'meta/episodes.jsonl'}: episode 0: "
         "field 'tasks': no task, so it cannot be in D)"

@@ -26,10 +26,10 @@ from tread_local.cli import app
 from tread_local.episodes import EpisodeError
 from tread_local.formats.lerobot_v3 import DatasetError, write_dataset
 from tread_local.labels import read_labels
-from tread_local.sources import open_source, source_kind
+from tread_local.sources import open_source
 from tread_local.sources.copy import SOURCE_MAP_PATH
 from tread_local.sources.lerobot_v3 import open_lerobot_v3
-from tread_local.sources.libero_hdf5 import AGENT_CAMERA, WRIST_CAMERA, ensure_converted, open_libero_hdf5
+from tread_local.sources.libero_hdf5 import AGENT_CAMERA, WRIST_CAMERA, open_libero_hdf5
 
 cli = CliRunner()
 
@@ -101,8 +101,9 @@ def test_a_folder_of_files_continues_the_indices(tmp_path: Path) -> None:
     write_libero(folder / "b_open_drawer_demo.hdf5", {0: 5, 1: 6}, instruction="open the drawer", tag0=8)
     write_libero(folder / "a_put_bowl_demo.hdf5", {0: 7, 1: 8, 2: 9})
     (folder / "notes.txt").write_text("not a demo file")
-    assert source_kind(folder) == "libero_hdf5"
-    episodes = open_source(folder)
+    source = open_source(folder)
+    assert source.format == "libero_hdf5"
+    episodes = source.episodes(None, tmp_path)
     assert [(ep.index, ep.length, ep.instruction) for ep in episodes] == [
         (0, 7, INSTRUCTION), (1, 8, INSTRUCTION), (2, 9, INSTRUCTION),
         (3, 5, "open the drawer"), (4, 6, "open the drawer"),
@@ -115,13 +116,14 @@ def test_fps_is_the_control_rate_unless_given(tmp_path: Path) -> None:
     assert open_libero_hdf5(write_libero(tmp_path / "a.hdf5", {0: 4}, control_freq=10))[0].fps == 10
     assert open_libero_hdf5(write_libero(tmp_path / "b.hdf5", {0: 4}, control_freq=None))[0].fps == 20
     assert open_libero_hdf5(tmp_path / "a.hdf5", fps=15)[0].fps == 15
+    assert open_source(tmp_path / "a.hdf5", {"fps": 15}).episodes(None, tmp_path)[0].fps == 15  # source.options
 
 
 def test_dispatch_picks_the_reader(libero_file: Path, tmp_path: Path) -> None:
     lerobot = tmp_path / "lerobot"
     write_dataset(lerobot, fps=10, episodes=[coded_episode(0, 5, "wipe the table")])
-    assert source_kind(lerobot) == "lerobot_v3" and source_kind(libero_file) == "libero_hdf5"
-    assert [ep.instruction for ep in open_source(lerobot)] == ["wipe the table"]
+    assert open_source(lerobot).format == "lerobot_v3" and open_source(libero_file).format == "libero_hdf5"
+    assert [ep.instruction for ep in open_source(lerobot).episodes(None, tmp_path)] == ["wipe the table"]
     (tmp_path / "photos").mkdir()
     with pytest.raises(
         DatasetError, match=r"not a LeRobot v3\.0 dataset \(no meta/info\.json\) nor a folder of LIBERO HDF5"
@@ -136,15 +138,15 @@ def test_not_a_libero_file(tmp_path: Path) -> None:
     junk = tmp_path / "junk.hdf5"
     junk.write_bytes(b"this is not HDF5\n")
     with pytest.raises(DatasetError, match=f"^{junk}: not an HDF5 file"):
-        open_source(junk)
+        open_source(junk).episodes(None, tmp_path)
     with h5py.File(tmp_path / "other.h5", "w") as f:
         f["x"] = np.zeros(3)
     with pytest.raises(DatasetError, match=r"other\.h5: not a LIBERO/robomimic demo file \(no group 'data'\)"):
-        open_source(tmp_path / "other.h5")
+        open_source(tmp_path / "other.h5").episodes(None, tmp_path)
     with h5py.File(tmp_path / "empty.hdf5", "w") as f:
         f.create_group("data")
     with pytest.raises(DatasetError, match=r"holds no demos \(data/demo_<i>\)"):
-        open_source(tmp_path / "empty.hdf5")
+        open_source(tmp_path / "empty.hdf5").episodes(None, tmp_path)
 
 
 @pytest.fixture(scope="module")
@@ -238,16 +240,16 @@ def test_no_unflip_and_fps_options(libero_file: Path, tmp_path: Path) -> None:
 
 def test_an_existing_complete_copy_is_kept_until_the_source_changes(tmp_path: Path) -> None:
     path = write_libero(tmp_path / "a.hdf5", {0: 6, 1: 7})
-    first = ensure_converted(path, tmp_path / "D")
+    first = open_source(path).d_copy(tmp_path, "hardlink")
     assert not first.reused and first.source_episodes == (0, 1) and first.frames == 13
-    again = ensure_converted(path, tmp_path / "D")
+    again = open_source(path).d_copy(tmp_path, "hardlink")
     assert again.reused and again.source_episodes == (0, 1) and again.frames == 13
-    assert not ensure_converted(path, tmp_path / "D", unflip=False).reused  # other options, another copy
+    assert not open_source(path, {"unflip": False}).d_copy(tmp_path, "hardlink").reused  # other options, another copy
     write_libero(path, {0: 6, 1: 7, 2: 8})
-    changed = ensure_converted(path, tmp_path / "D")
+    changed = open_source(path).d_copy(tmp_path, "hardlink")
     assert not changed.reused and changed.source_episodes == (0, 1, 2)
     (tmp_path / "D" / SOURCE_MAP_PATH).unlink()  # as a conversion killed before its end leaves it
-    assert not ensure_converted(path, tmp_path / "D").reused
+    assert not open_source(path).d_copy(tmp_path, "hardlink").reused
 
 
 def test_convert_skips_bad_demos_and_says_so(bad_file: Path, tmp_path: Path) -> None:

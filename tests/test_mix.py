@@ -30,6 +30,7 @@ from tread_local.export.mix import (
 )
 from tread_local.formats.lerobot_v3 import LeRobotV3Dataset, SubEpisode
 from tread_local.labels import read_labels
+from tread_local.sources import open_source
 from tread_local.sources.lerobot_v3 import open_lerobot_v3
 
 RATIOS = ("1:2", "1:1.5", "1:1.1")
@@ -132,7 +133,7 @@ def run(sample_dataset, tmp_path_factory):
 @pytest.mark.parametrize("variant", ["D_A", "D_H"])
 def test_weights_only_mixture_file(run, variant):
     cfg, records = run
-    result = build_mixture(cfg, records, variant, "1:2", materialise=False)
+    result = build_mixture(cfg, open_source(cfg.dataset), records, variant, "1:2", materialise=False)
     mixture = json.loads(result.mixture_file.read_text())
     assert result.path == cfg.output_dir / f"mix_{variant}_1-2" and not (result.path / "meta").exists()
     assert mixture["unit"] == "frames" and mixture["ratio"] == "1:2" and mixture["materialised"] is None
@@ -159,15 +160,15 @@ def test_bad_input_writes_nothing(run, tmp_path):
     with pytest.raises(
         MixError, match=r"losses.json: field 'domains': unknown domain\(s\) D_X; missing domain\(s\) D_A"
     ):
-        build_mixture(cfg, records, "D_A", "1:2", losses=losses)
+        build_mixture(cfg, open_source(cfg.dataset), records, "D_A", "1:2", losses=losses)
     losses.write_text(
         json.dumps({"domains": {"D": {"reference": 1, "proxy": -2}, "D_A": {"reference": 1, "proxy": 1}}})
     )
     with pytest.raises(MixError, match=r"field 'domains.D.proxy'"):
-        build_mixture(cfg, records, "D_A", "1:2", losses=losses)
+        build_mixture(cfg, open_source(cfg.dataset), records, "D_A", "1:2", losses=losses)
     for ratio in ("0:1", "1:-1.5"):
         with pytest.raises(MixError, match=r"field 'ratio\.D"):
-            build_mixture(cfg, records, "D_A", ratio)
+            build_mixture(cfg, open_source(cfg.dataset), records, "D_A", ratio)
     assert sorted(p.name for p in cfg.output_dir.iterdir()) == before
 
 
@@ -176,7 +177,7 @@ def test_remix_weights_are_written_and_materialised(run, tmp_path):
     losses = tmp_path / "losses.json"
     domains = {"D": {"reference": 1.2, "proxy": 1.4}, "D_H": {"reference": 0.9, "proxy": 0.95}}
     losses.write_text(json.dumps({"domains": domains}))
-    result = build_mixture(cfg, records, "D_H", "1:2", losses=losses, step=0.5, smoothing=0.1)
+    result = build_mixture(cfg, open_source(cfg.dataset), records, "D_H", "1:2", losses=losses, step=0.5, smoothing=0.1)
     mixture = json.loads(result.mixture_file.read_text())
     want = remix_weights({"D": 1 / 3, "D_H": 2 / 3}, {"D": 1.2, "D_H": 0.9}, {"D": 1.4, "D_H": 0.95}, 0.5, 0.1)
     assert result.path.name == "mix_D_H_1-2_remix"
@@ -190,17 +191,20 @@ def test_a_materialised_mixture_replaces_its_folder_and_nothing_else(run):
     """The mixture's folder is replaced whole: a weights-only mixture with a hook's files beside it, or a
     materialised one; a folder of other files at that name is refused (one line) and kept."""
     cfg, records = run
-    folder = build_mixture(cfg, records, "D_A", "1:4", materialise=False).path
+    folder = build_mixture(cfg, open_source(cfg.dataset), records, "D_A", "1:4", materialise=False).path
     (folder / "openpi").mkdir()
     (folder / "openpi" / "pi0_fast_mix_D_A_1-4.py").write_text("# a hook's output\n")
-    result = build_mixture(cfg, records, "D_A", "1:4")
+    result = build_mixture(cfg, open_source(cfg.dataset), records, "D_A", "1:4")
     assert result.mixture.materialised is not None and not (folder / "openpi").exists()
-    assert build_mixture(cfg, records, "D_A", "1:4").mixture.materialised.frames == result.mixture.materialised.frames
+    assert (
+        build_mixture(cfg, open_source(cfg.dataset), records, "D_A", "1:4").mixture.materialised.frames
+        == result.mixture.materialised.frames
+    )
     mine = cfg.output_dir / "mix_D_H_1-4"
     mine.mkdir()
     (mine / "notes.txt").write_text("notes")
     with pytest.raises(TreadError, match=r"mix_D_H_1-4: exists and is not a tread mixture; refusing to replace it"):
-        build_mixture(cfg, records, "D_H", "1:4")
+        build_mixture(cfg, open_source(cfg.dataset), records, "D_H", "1:4")
     assert [p.name for p in mine.iterdir()] == ["notes.txt"]
     shutil.rmtree(mine)
 
@@ -208,7 +212,7 @@ def test_a_materialised_mixture_replaces_its_folder_and_nothing_else(run):
 @pytest.fixture(scope="module")
 def mixtures(run):
     cfg, records = run
-    return {ratio: build_mixture(cfg, records, "D_A", ratio) for ratio in RATIOS}
+    return {ratio: build_mixture(cfg, open_source(cfg.dataset), records, "D_A", ratio) for ratio in RATIOS}
 
 
 @pytest.mark.parametrize("ratio", RATIOS)

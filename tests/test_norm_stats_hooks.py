@@ -36,6 +36,7 @@ from tread_local.export.norm_stats import compute_norm_stats, write_norm_stats
 from tread_local.formats.lerobot_v3 import DatasetError, LeRobotV3Dataset
 from tread_local.formats.openpi_norm import NORM_STATS_FILE
 from tread_local.labels import read_labels
+from tread_local.sources import open_source
 
 OPENPI_FEATURES = {"state": "observation.state", "actions": "action"}  # the sample data's names
 
@@ -113,7 +114,7 @@ def mixture(sample_dataset, tmp_path_factory):
     cfg = load_config(None, {"dataset": str(sample_dataset), "output": str(out)})
     assert local.run(cfg, backend=SchemaAnswers()).failed == 0
     records = list(read_labels(out / "labels.jsonl").values())
-    return build_mixture(cfg, records, "D_A", "1:2").path
+    return build_mixture(cfg, open_source(cfg.dataset), records, "D_A", "1:2").path
 
 
 def test_every_written_dataset_carries_its_norm_stats(mixture):

@@ -40,6 +40,7 @@ from tread_local.formats.lerobot_v3 import (
 )
 from tread_local.formats.lerobot_v21 import video_files, write_v21
 from tread_local.labels import read_labels
+from tread_local.sources import open_source
 
 READER = Path(__file__).with_name("lerobot_v21_reader.py")
 HORIZON = 10  # pi0_fast_libero's action_horizon: the delta_timestamps openpi asks for
@@ -126,7 +127,7 @@ def mixture(sample_dataset, tmp_path_factory):
     cfg = load_config(None, {"dataset": str(sample_dataset), "output": str(out)})
     assert local.run(cfg, backend=SchemaAnswers()).failed == 0
     records = list(read_labels(out / "labels.jsonl").values())
-    return build_mixture(cfg, records, "D_A", "1:2").path
+    return build_mixture(cfg, open_source(cfg.dataset), records, "D_A", "1:2").path
 
 
 SUB_ITEMS = [

@@ -20,6 +20,7 @@ from tread_local.formats.lerobot_v3 import NewEpisode, write_dataset
 from tread_local.labels import read_labels
 from tread_local.remix.train import RemixConfig, run_remix
 from tread_local.remix.update import domain_means, proxy_objective, running_mean, update_weights
+from tread_local.sources import open_source
 
 # ------------------------------------------------------------------ the update rule (no data)
 
@@ -171,7 +172,7 @@ def mixed(sample_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("remix-cli") / "out"
     cfg = load_config(None, {"dataset": str(sample_dataset), "output": str(out)})
     assert local.run(cfg, backend=SchemaAnswers()).failed == 0
-    return build_mixture(cfg, list(read_labels(out / "labels.jsonl").values()), "D_A", "1:2")
+    return build_mixture(cfg, open_source(cfg.dataset), list(read_labels(out / "labels.jsonl").values()), "D_A", "1:2")
 
 
 def test_cli_remix_writes_a_mixture_hooks_accept(mixed, tmp_path, one_torch_thread):

@@ -17,6 +17,7 @@ from tread_local.config import load_config
 from tread_local.executors import local
 from tread_local.labels import STAGES, read_labels
 from tread_local.paths import PROMPTS_DIR
+from tread_local.sources import open_source
 
 
 def _run(engine: SchemaAnswers, **sets):
@@ -152,5 +153,43 @@ def test_a_run_resolves_its_engine_once(sample_dataset, tmp_path, monkeypatch):
     assert calls == []  # loading a config resolves no engine
     assert local.run(config, backend=backend, console=Console(file=io.StringIO())).done == 1
     assert len(calls) == 1
-    worker = ShardWorker(config, original(config), 0, lambda spec: backend)
+    worker = ShardWorker(config, open_source(config.dataset), original(config), 0, lambda spec: backend)
     assert len(calls) == 1 and worker.engine.backend is backend
+
+
+def test_a_command_classifies_its_source_once(sample_dataset, tmp_path, monkeypatch):
+    """The dataset's format is detected once per command, where it starts (open_source), and the Source is handed
+    down: to the runner and its preparation workers (a thread here, so that they are counted), the export and the
+    run's end, a Ray worker. Every format's `detect` is counted; each classification tries the first one."""
+    from tread_local import sources
+    from tread_local.engine import engine_spec
+    from tread_local.executors.ray_executor import ShardWorker
+    from tread_local.executors.shards import plan_shards
+    from tread_local.runner import run_fingerprints
+
+    calls = []
+    for kind in sources.SOURCES:
+
+        def counted(cls, path, original=kind.detect.__func__):
+            calls.append(cls)
+            return original(cls, path)
+
+        monkeypatch.setattr(kind, "detect", classmethod(counted))
+    out, backend = tmp_path / "out", SchemaAnswers()
+    run = {"dataset": str(sample_dataset), "output": str(out), "episodes": [0], "prepare_workers": 0}
+    config = load_config(None, run)
+    assert local.run(config, backend=backend, console=Console(file=io.StringIO())).done == 1
+    assert calls == [sources.SOURCES[0]]  # the relabel run, its export included
+    cli = CliRunner()
+    for command in (["export"], ["mix", "--no-materialise"], ["eval", "--no-paraphrases"]):
+        calls.clear()
+        result = cli.invoke(app, [*command, "--dataset", str(sample_dataset), "--output", str(out)])
+        assert result.exit_code == 0, result.output
+        assert calls == [sources.SOURCES[0]], command
+    source, spec = open_source(config.dataset), engine_spec(config)
+    episodes = sources.run_episodes(config, source)
+    calls.clear()
+    worker = ShardWorker(config, source, spec, 0, lambda spec: backend)
+    (shard,) = plan_shards([ep.index for ep in episodes], 1)
+    assert worker.run_shard(shard, str(out), run_fingerprints(config, spec, episodes, STAGES), False).report
+    assert calls == []  # the Ray worker reads the Source it was handed

@@ -27,16 +27,15 @@ from test_lerobot_v3 import frame_code, read_codes
 from typer.testing import CliRunner
 
 from tread_local.cli import app
-from tread_local.config import RldsSection, load_config
+from tread_local.config import load_config
 from tread_local.executors import local
 from tread_local.export.mix import build_mixture
 from tread_local.export.octo import REPORT_FILE
 from tread_local.export.rlds import export_rlds
 from tread_local.formats.lerobot_v3 import LeRobotV3Dataset
 from tread_local.labels import read_labels
-from tread_local.sources import source_kind
+from tread_local.sources import open_source
 from tread_local.sources.copy import SOURCE_MAP_PATH
-from tread_local.sources.rlds import ensure_rlds_copy
 
 pytestmark = pytest.mark.skipif(
     importlib.util.find_spec("tensorflow_datasets") is None,
@@ -103,10 +102,17 @@ def source(tmp_path_factory) -> dict:
 def relabelled(source, tmp_path_factory):
     """The source relabelled (the schema's answers), then a D_A 1:1 mixture and `tread hooks octo` on it."""
     out = tmp_path_factory.mktemp("rlds_run") / "out"
-    cfg = load_config(None, {"dataset": source["builder"], "output": str(out), "rlds": {"fps": 10}})
+    cfg = load_config(None, {"dataset": source["builder"], "output": str(out), "source": {"options": {"fps": 10}}})
     summary = local.run(cfg, backend=SchemaAnswers())
     assert summary.failed == 0
-    mix = build_mixture(cfg, list(read_labels(out / "labels.jsonl").values()), "D_A", "1:1", materialise=False)
+    mix = build_mixture(
+        cfg,
+        open_source(cfg.dataset, cfg.source.options),
+        list(read_labels(out / "labels.jsonl").values()),
+        "D_A",
+        "1:1",
+        materialise=False,
+    )
     result = cli.invoke(app, ["hooks", "octo", "--mixture", str(mix.path)])
     assert result.exit_code == 0, result.output
     report = json.loads((mix.path / REPORT_FILE).read_text())
@@ -114,12 +120,12 @@ def relabelled(source, tmp_path_factory):
 
 
 def test_the_builder_folder_is_rlds_input(source) -> None:
-    assert source_kind(source["builder"]) == "rlds"
+    assert open_source(source["builder"]).format == "rlds"
     assert sum(source["lengths"]) == len(LENGTHS) and len(source["files"]) == 2
 
 
 def test_the_copy_holds_the_chosen_features(source, tmp_path) -> None:
-    copy = ensure_rlds_copy(source["builder"], tmp_path / "D", RldsSection(fps=20))
+    copy = open_source(source["builder"], {"fps": 20}).d_copy(tmp_path, "hardlink")
     assert not copy.reused and copy.source_episodes == (0, 1, 2, 3) and copy.frames == sum(LENGTHS)
     dataset = LeRobotV3Dataset(copy.root)
     assert dataset.fps == 20
@@ -135,15 +141,15 @@ def test_the_copy_holds_the_chosen_features(source, tmp_path) -> None:
 
 
 def test_the_copy_is_kept_while_the_source_and_settings_are_unchanged(source, tmp_path) -> None:
-    first = ensure_rlds_copy(source["builder"], tmp_path / "D", RldsSection())
+    first = open_source(source["builder"]).d_copy(tmp_path, "hardlink")
     assert not first.reused
-    assert ensure_rlds_copy(source["builder"], tmp_path / "D", RldsSection()).reused
-    assert not ensure_rlds_copy(source["builder"], tmp_path / "D", RldsSection(images=["observation/image"])).reused
+    assert open_source(source["builder"]).d_copy(tmp_path, "hardlink").reused
+    assert not open_source(source["builder"], {"images": ["observation/image"]}).d_copy(tmp_path, "hardlink").reused
     assert LeRobotV3Dataset(tmp_path / "D").video_keys == ("observation.images.image",)
     os.utime(source["files"][0])  # touched: a changed source
-    assert not ensure_rlds_copy(source["builder"], tmp_path / "D", RldsSection()).reused
+    assert not open_source(source["builder"]).d_copy(tmp_path, "hardlink").reused
     (tmp_path / "D" / SOURCE_MAP_PATH).unlink()  # as a conversion killed before its end leaves it
-    assert not ensure_rlds_copy(source["builder"], tmp_path / "D", RldsSection()).reused
+    assert not open_source(source["builder"]).d_copy(tmp_path, "hardlink").reused
 
 
 def test_rlds_input_is_relabelled_with_the_source_numbering(relabelled) -> None:
@@ -205,12 +211,13 @@ def test_an_episode_level_language_key(tmp_path) -> None:
     """language: episode_metadata/<key>: the copy's tasks come from it, and the RLDS written back holds the
     new instruction there, the steps unchanged."""
     written = write_rlds(tmp_path, "oxe_meta", (12, 14), TASKS, episode_language=True)
-    section = RldsSection(language="episode_metadata/language_instruction")
+    options = {"language": "episode_metadata/language_instruction"}
     line = one_line_error(cli.invoke(app, ["decompose", "-d", written["builder"], "-o", str(tmp_path / "o")]))
     assert (
-        "field 'steps/language_instruction' (rlds.language)" in line and "episode_metadata/language_instruction" in line
+        "field 'steps/language_instruction' (source.options.language)" in line
+        and "episode_metadata/language_instruction" in line
     )
-    copy = ensure_rlds_copy(written["builder"], tmp_path / "D", section)
+    copy = open_source(written["builder"], options).d_copy(tmp_path, "hardlink")
     assert [m.tasks for m in LeRobotV3Dataset(copy.root).episodes] == [(TASKS[0],), (TASKS[1],)]
     result = export_rlds(copy.root, tmp_path / "rlds_out", "tread_d", origin=copy.root)
     back, arrays = read_rlds({"D": result.builder_dir, "src": Path(written["builder"])}, tmp_path)
@@ -286,10 +293,16 @@ def test_a_bad_episode_fails_alone_with_a_one_line_error(bad, episode, field) ->
 @pytest.mark.parametrize(
     ("setting", "where"),
     [
-        ("rlds.images=[observation/top_image]", "field 'steps/observation/top_image' (rlds.images)"),
-        ("rlds.language=natural_language_instruction", "field 'steps/natural_language_instruction' (rlds.language)"),
-        ("rlds.state=observation/proprio", "field 'steps/observation/proprio' (rlds.state)"),
-        ("rlds.split=val", "field 'splits': no split 'val'"),
+        (
+            "source.options.images=[observation/top_image]",
+            "field 'steps/observation/top_image' (source.options.images)",
+        ),
+        (
+            "source.options.language=natural_language_instruction",
+            "field 'steps/natural_language_instruction' (source.options.language)",
+        ),
+        ("source.options.state=observation/proprio", "field 'steps/observation/proprio' (source.options.state)"),
+        ("source.options.split=val", "field 'splits': no split 'val'"),
     ],
 )
 def test_a_key_the_source_lacks_is_a_one_line_error(source, tmp_path, setting, where) -> None:
@@ -297,3 +310,22 @@ def test_a_key_the_source_lacks_is_a_one_line_error(source, tmp_path, setting, w
         cli.invoke(app, ["decompose", "--dataset", source["builder"], "-o", str(tmp_path / "o"), "--set", setting])
     )
     assert where in line and ("features.json" in line or "dataset_info.json" in line)
+
+
+@pytest.mark.parametrize(
+    ("setting", "line"),
+    [
+        ("rlds.fps=20", "error: config: field 'rlds.fps' is now 'source.options.fps'; rename it"),
+        (
+            "source.options.fps=0",
+            "error: config: field 'source.options.fps': Input should be greater than or equal to 1",
+        ),
+        ("source.options.camera=x", "error: config: field 'source.options.camera': Extra inputs are not permitted"),
+    ],
+)
+def test_the_source_options_are_the_detected_formats(source, tmp_path, setting, line) -> None:
+    """source.options are checked against the RLDS options model once the format is detected, before any output
+    folder is made; the old top-level rlds section names the new field."""
+    out = tmp_path / "o"
+    result = cli.invoke(app, ["decompose", "--dataset", source["builder"], "-o", str(out), "--set", setting])
+    assert one_line_error(result) == line and not out.exists()

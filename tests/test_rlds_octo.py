@@ -52,6 +52,7 @@ from tread_local.export.rlds import (
 from tread_local.export.settings import OctoSettings
 from tread_local.formats.lerobot_v3 import LeRobotV3Dataset
 from tread_local.labels import read_labels, write_labels
+from tread_local.sources import open_source
 
 OCTO_PYTHON = Path(__file__).resolve().parents[1] / ".venv" / "octo-tf215" / "bin" / "python"  # scripts/setup.sh
 
@@ -169,7 +170,7 @@ def run(sample_dataset, tmp_path_factory):
 def hook(run):
     """`tread hooks octo --all-paraphrases` on a D_H mixture (1:2), through the CLI; plus D_A exported on its own."""
     cfg, records = run
-    mix = build_mixture(cfg, records, "D_H", "1:2", materialise=False)
+    mix = build_mixture(cfg, open_source(cfg.dataset), records, "D_H", "1:2", materialise=False)
     result = CliRunner().invoke(app, ["hooks", "octo", "--mixture", str(mix.path), "--all-paraphrases"])
     assert result.exit_code == 0, result.output
     d_a = export_rlds(

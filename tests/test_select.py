@@ -14,7 +14,7 @@ from tread_local.errors import ConfigError
 from tread_local.executors import local
 from tread_local.export.mix import build_mixture
 from tread_local.labels import read_labels
-from tread_local.sources import select_episodes
+from tread_local.sources import open_source, select_episodes
 
 
 def _episodes(tasks: list[str], source: str = "/data/libero") -> list[Episode]:
@@ -87,5 +87,7 @@ def test_the_run_the_summary_and_the_mixture_follow_the_selection(sample_dataset
     assert sorted(records) == [0, 1]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["selection"] == {"episodes": None, **select, "selected": 2}
-    mixture = build_mixture(cfg, list(records.values()), "D_A", "1:2", materialise=False).mixture
+    mixture = build_mixture(
+        cfg, open_source(cfg.dataset), list(records.values()), "D_A", "1:2", materialise=False
+    ).mixture
     assert [d.episodes for d in mixture.datasets if d.name == "D"] == [2]

@@ -155,14 +155,15 @@ app.command("diversify")(_stage_command(("diversify",), False, "Stage 3 only: pa
 @contextlib.contextmanager
 def _labelled(cfg: RunConfig, what: str) -> Iterator[LabelStore]:
     """The run's labels, compacted, with the output folder's lock held, for commands that work from
-    finished labels: an output folder without labels is an error before anything is created in it."""
-    from tread_local.sources import run_lock
+    finished labels (their source opened first): an output folder without labels is an error before
+    anything is created in it."""
+    from tread_local.lock import output_lock
 
     store = LabelStore(cfg.output_dir / LABELS_FILE)
     missing = MissingInput(f"{store.path}: no labels to {what} (run tread relabel first)")
     if not (store.path.exists() or store.journal.exists()):
         raise missing
-    with run_lock(cfg):
+    with output_lock(cfg.output_dir):
         store.compact()  # a journal of nothing but a cut-short line leaves no labels
         if not store.path.exists():
             raise missing
@@ -176,10 +177,12 @@ def export_cmd(
 ) -> None:
     """Write D_A and D_H from an existing labels.jsonl (no VLM calls)."""
     from tread_local.export.datasets import export_datasets
+    from tread_local.sources import open_source
 
     cfg = _config(config, dataset, output, None, set_)
+    source = open_source(cfg.dataset, cfg.source.options, str(config or "config"))
     with _labelled(cfg, "export") as store:
-        results = export_datasets(cfg, store.records())
+        results = export_datasets(cfg, source, store.records())
     for x in results:
         console.print(
             f"{x.name}: {x.path} ({x.episodes} episodes, {x.frames} frames, {x.size_ratio:.1%} of source size)"
@@ -212,11 +215,14 @@ def mix_cmd(
 ) -> None:
     """Build the training mixture of D with D_A or D_H: weights (mixture.json) and one dataset (no VLM calls)."""
     from tread_local.export.mix import build_mixture
+    from tread_local.sources import open_source
 
     cfg = _config(config, dataset, output, None, set_)
+    source = open_source(cfg.dataset, cfg.source.options, str(config or "config"))
     with _labelled(cfg, "mix") as store:
         result = build_mixture(
             cfg,
+            source,
             list(store.records()),
             with_,
             ratio,
@@ -304,10 +310,11 @@ def eval_cmd(
         segmentation_table,
         summary_lines,
     )
+    from tread_local.sources import open_source
 
-    record, path = run_eval(
-        _config(config, dataset, output, None, set_), ground_truth, json_out, paraphrases=paraphrases
-    )
+    cfg = _config(config, dataset, output, None, set_)
+    source = open_source(cfg.dataset, cfg.source.options, str(config or "config"))
+    record, path = run_eval(cfg, source, ground_truth, json_out, paraphrases=paraphrases)
     out = Console()
     out.print(segmentation_table(record))
     for line in summary_lines(record):
@@ -337,9 +344,13 @@ def report_cmd(
     """Write a static HTML report of a run: film strips, timelines, paraphrases, repairs, failures, eval metrics (no VLM calls)."""  # noqa: E501 - typer help text: a line break would show in --help
     from tread_local.report.build import report_run
     from tread_local.report.media import MediaSettings
+    from tread_local.sources import open_source
 
     cfg = _config(config, dataset, output, None, set_)
-    result = report_run(cfg, report_dir, ground_truth, paraphrases=paraphrases, media=MediaSettings(previews=previews))
+    source = open_source(cfg.dataset, cfg.source.options, str(config or "config"))
+    result = report_run(
+        cfg, source, report_dir, ground_truth, paraphrases=paraphrases, media=MediaSettings(previews=previews)
+    )
     for index, why in result.media_errors.items():
         _say(f"[yellow]warning:[/yellow] episode {index}: no pictures: {why}")
     _say(

@@ -131,18 +131,10 @@ class SelectSection(_Section):
         return patterns
 
 
-class RldsSection(_Section):
-    """RLDS (TFDS builder folder) input: which step features the LeRobot v3.0 copy at `<output>/D` holds
-    (sources/rlds.py). Paths are "/"-separated inside a step, as Open X-Embodiment names them; the
-    language may also be an episode-level key, `episode_metadata/<name>`."""
-
-    split: str = "train"  # the TFDS split relabelled
-    # RGB image features; None: every uint8 3-channel Image under observation/ (features.json's order)
-    images: list[str] | None = None
-    language: str = "language_instruction"  # a step's (its first step's value is the episode's task)
-    state: str = "observation/state"
-    action: str = "action"
-    fps: int = Field(10, ge=1)  # RLDS stores no control rate (LIBERO's RLDS copy: 20, Bridge: 5)
+class SourceSection(_Section):
+    # The input format's settings: checked against the detected format's options model (e.g. RLDS's split and
+    # feature keys: tread_local/sources/rlds.py RldsOptions) where a command opens the source (sources.open_source).
+    options: dict[str, Any] = Field(default_factory=dict)
 
 
 class ExportSection(_Section):
@@ -195,7 +187,7 @@ class RunConfig(_Section):
     refine: RefineSection = RefineSection()
     diversify: DiversifySection = DiversifySection()
     retry: RetrySection = RetrySection()
-    rlds: RldsSection = RldsSection()  # RLDS input only
+    source: SourceSection = SourceSection()  # the input format's options
     export: ExportSection = ExportSection()
     executor: ExecutorSection = ExecutorSection()
 
@@ -210,7 +202,9 @@ class RunConfig(_Section):
 
 
 # Settings that were renamed: an old config gets the new name, not "extra inputs are not permitted".
-RENAMED = {"batch_size": "in_flight", "executor.in_flight": "in_flight"}
+RENAMED = {"batch_size": "in_flight", "executor.in_flight": "in_flight"} | {
+    f"rlds.{name}": f"source.options.{name}" for name in ("split", "images", "language", "state", "action", "fps")
+}
 
 
 def _set_dotted(data: dict[str, Any], key: str, value: Any) -> None:

@@ -14,10 +14,11 @@ from rich.table import Table
 
 from tread_local.atomic import dump_json
 from tread_local.config import RunConfig
+from tread_local.episodes import Episode
 from tread_local.export.datasets import ExportResult, export_datasets
 from tread_local.labels import LABELS_FILE, STAGES, EpisodeLabels, LabelStore
 from tread_local.runner import StageCounts, StagesReport
-from tread_local.sources import config_episodes
+from tread_local.sources.base import Source
 
 SUMMARY_FILE = "summary.json"
 
@@ -81,6 +82,8 @@ def total_of(workers: Sequence[StagesReport], wall: float) -> StagesReport:
 
 def finish_run(
     config: RunConfig,
+    source: Source,
+    episodes: Sequence[Episode],
     workers: Sequence[StagesReport],
     wall: float,
     *,
@@ -88,12 +91,12 @@ def finish_run(
     console: Console | None = None,
     extra: dict[str, object] | None = None,
 ) -> RunSummary:
-    """Compact the labels, export D_A/D_H for the run's episodes, write summary.json (with `extra`,
-    e.g. the Ray executor's shards) and print the run table. `wall`: the stages' wall time."""
+    """Compact the labels, export D_A/D_H for the run's `episodes` (of `source`), write summary.json (with
+    `extra`, e.g. the Ray executor's shards) and print the run table. `wall`: the stages' wall time."""
     out = config.output_dir
     store = LabelStore(out / LABELS_FILE)
     store.compact()
-    wanted = {ep.index for ep in config_episodes(config)}
+    wanted = {ep.index for ep in episodes}
 
     def records() -> Iterator[EpisodeLabels]:
         return (rec for rec in store.records() if rec.episode_index in wanted)
@@ -102,7 +105,7 @@ def finish_run(
     _count(summary, records())
     if export:
         t0 = time.perf_counter()
-        summary.exports = export_datasets(config, records())
+        summary.exports = export_datasets(config, source, records())
         summary.export_seconds = time.perf_counter() - t0
     # how the run's episodes were chosen (`episodes`, `select`): labels.jsonl may hold others, from earlier runs
     selection = {"episodes": config.episodes, **config.select.model_dump(), "selected": len(wanted)}

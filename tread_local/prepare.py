@@ -27,7 +27,7 @@ from tread_local.config import RunConfig
 from tread_local.episodes import EpisodeError
 from tread_local.labels import EpisodeLabels, Stage
 from tread_local.query import Answer, Request, SamplingSettings
-from tread_local.sources import config_episodes
+from tread_local.sources.base import Source
 from tread_local.stages import make_stages
 from tread_local.stages.base import StageContext
 
@@ -37,6 +37,8 @@ class Setup:
     """What every worker is started with (pickled once per worker)."""
 
     config: RunConfig
+    source: Source  # the run's, opened once where the run started
+    run_out: Path  # the run's output folder (where the source's D lies)
     stages: tuple[Stage, ...]
     camera: str
     card: ModelCard  # with the config's overrides
@@ -86,7 +88,7 @@ def retried(request: Request, temperature: float) -> Request:
 class Preparer:
     def __init__(self, setup: Setup) -> None:
         self.setup = setup
-        self.episodes = {ep.index: ep for ep in config_episodes(setup.config)}
+        self.episodes = {ep.index: ep for ep in setup.source.episodes(setup.config.camera, setup.run_out)}
         ctx = StageContext(setup.config, setup.card, setup.camera, setup.sampling)
         self.stages = make_stages(ctx, setup.stages)
         # The prefixes' pixel digests, made once: every key of a stage starts from a copy.

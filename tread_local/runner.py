@@ -24,6 +24,7 @@ from collections import deque
 from collections.abc import Iterator, Sequence
 from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 from rich.console import Console
 from rich.progress import (
@@ -51,7 +52,8 @@ from tread_local.labels import (
 )
 from tread_local.prepare import Item, Prepared, Setup, Task, prepare, start
 from tread_local.query import Answer, SamplingSettings
-from tread_local.sources import config_episodes, run_camera
+from tread_local.sources import run_camera
+from tread_local.sources.base import Source
 from tread_local.stages import make_stages, run_settings
 from tread_local.stages.base import (
     AnswerRejected,
@@ -196,22 +198,37 @@ class _Open:
 
 def run_stages(
     config: RunConfig,
+    source: Source,
+    episodes: Sequence[Episode],
     stages: Sequence[Stage] = STAGES,
     *,
     engine: Engine,
+    run_out: Path | None = None,
     retry_failed: bool = False,
     console: Console | None = None,
     worker: str = "local",
 ) -> StagesReport:
-    """Run the stages over the config's episodes into its output folder (labels journal, request
-    cache); the caller holds the folder's lock and finishes the run (tread_local/finish.py)."""
+    """Run the stages over `episodes` (of `source`, the run's selection) into the config's output folder
+    (labels journal, request cache); the caller holds the folder's lock and finishes the run
+    (tread_local/finish.py). `run_out`: the run's output folder, where the source's D lies, when it is not
+    the config's (a Ray shard's)."""
     out = config.output_dir
     out.mkdir(parents=True, exist_ok=True)
     store = LabelStore(out / LABELS_FILE).open()
     cache = RequestCache(out / CACHE_FILE)
     try:
         return _Scheduler(
-            config, tuple(stages), engine, store, cache, retry_failed, console or Console(stderr=True), worker
+            config,
+            source,
+            list(episodes),
+            run_out or out,
+            tuple(stages),
+            engine,
+            store,
+            cache,
+            retry_failed,
+            console or Console(stderr=True),
+            worker,
         ).run()
     finally:
         store.close()
@@ -222,6 +239,9 @@ class _Scheduler:
     def __init__(
         self,
         config: RunConfig,
+        source: Source,
+        episodes: list[Episode],
+        run_out: Path,
         stages: tuple[Stage, ...],
         engine: Engine,
         store: LabelStore,
@@ -235,11 +255,13 @@ class _Scheduler:
         self.spec = engine.spec
         self.workers = default_prepare_workers() if config.prepare_workers is None else config.prepare_workers
         self.context = _forkserver() if self.workers else None
-        self.episodes = config_episodes(config)
+        self.episodes = episodes
         camera = run_camera(config, self.episodes)
         identity = self.spec.identity()
         self.setup = Setup(
             config,
+            source,
+            run_out,
             stages,
             camera,
             self.spec.card,

@@ -13,7 +13,7 @@ from tread_local.eval.evaluate import evaluate
 from tread_local.eval.ground_truth import Truth, load_truth
 from tread_local.eval.paraphrase import Encoder, minilm_encoder
 from tread_local.labels import EpisodeLabels, LabelsError, read_labels
-from tread_local.sources import source_episodes
+from tread_local.sources.base import Source
 
 EVAL_FILE = "eval.json"
 
@@ -28,14 +28,14 @@ class EvaluatedRun:
     encode: Encoder | None  # the paraphrase encoder the record was scored with
 
 
-def evaluate_run(cfg: RunConfig, truth: Truth | None, *, paraphrases: bool) -> EvaluatedRun:
-    """Read cfg's labels.jsonl and source dataset, check they belong together (and to `truth`), and
+def evaluate_run(cfg: RunConfig, source: Source, truth: Truth | None, *, paraphrases: bool) -> EvaluatedRun:
+    """Read cfg's labels.jsonl and its source's episodes, check they belong together (and to `truth`), and
     evaluate; without ground truth only the label-side metrics are scored (`ground_truth`: None)."""
     labels_path = cfg.output_dir / "labels.jsonl"
     records = read_labels(labels_path)
     if not records:
         raise LabelsError(f"{labels_path}: no labels to evaluate")
-    episodes = {ep.index: ep for ep in source_episodes(cfg)}
+    episodes = {ep.index: ep for ep in source.episodes(cfg.camera, cfg.output_dir)}
     if truth is not None:
         truth.check_against({i: ep.length for i, ep in episodes.items()}, cfg.dataset)
     for rec in records.values():
@@ -61,11 +61,16 @@ def evaluate_run(cfg: RunConfig, truth: Truth | None, *, paraphrases: bool) -> E
 
 
 def run_eval(
-    cfg: RunConfig, ground_truth: Path | None = None, json_out: Path | None = None, *, paraphrases: bool = True
+    cfg: RunConfig,
+    source: Source,
+    ground_truth: Path | None = None,
+    json_out: Path | None = None,
+    *,
+    paraphrases: bool = True,
 ) -> tuple[dict, Path]:
     """The eval record of cfg's output folder against `ground_truth` (default: the dataset's
     ground_truth.jsonl), written to `json_out` (default: <output>/eval.json)."""
-    record = evaluate_run(cfg, load_truth(ground_truth or cfg.dataset), paraphrases=paraphrases).record
+    record = evaluate_run(cfg, source, load_truth(ground_truth or cfg.dataset), paraphrases=paraphrases).record
     path = json_out or cfg.output_dir / EVAL_FILE
     dump_json(path, record)
     return record, path

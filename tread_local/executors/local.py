@@ -11,8 +11,9 @@ from tread_local.config import RunConfig
 from tread_local.engine import Engine, engine_spec
 from tread_local.finish import RunSummary, finish_run
 from tread_local.labels import STAGES, Stage
+from tread_local.lock import output_lock
 from tread_local.runner import run_stages
-from tread_local.sources import run_lock
+from tread_local.sources import open_source, run_episodes
 
 
 def run(
@@ -29,11 +30,15 @@ def run(
     engine to use instead of the config's (tests); it is not closed here. `where`: the config file,
     as errors in its engine settings name it."""
     engine = Engine(engine_spec(config, where), None if backend is None else lambda _: backend)
+    source = open_source(config.dataset, config.source.options, where)  # a wrong dataset path creates no output folder
     console = console or Console(stderr=True)
-    with run_lock(config):
+    with output_lock(config.output_dir):
+        episodes = run_episodes(config, source)
         try:
-            report = run_stages(config, stages, engine=engine, retry_failed=retry_failed, console=console)
+            report = run_stages(
+                config, source, episodes, stages, engine=engine, retry_failed=retry_failed, console=console
+            )
         finally:
             if backend is None:
                 engine.close()
-        return finish_run(config, [report], report.seconds, export=export, console=console)
+        return finish_run(config, source, episodes, [report], report.seconds, export=export, console=console)

@@ -51,7 +51,8 @@ from tread_local.finish import RunSummary, finish_run
 from tread_local.labels import LABELS_FILE, STAGES, LabelStore, Stage
 from tread_local.lock import output_lock
 from tread_local.runner import StagesReport, run_fingerprints, run_stages
-from tread_local.sources import config_episodes, run_lock
+from tread_local.sources import open_source, run_episodes
+from tread_local.sources.base import Source
 
 # Environment a worker needs to find the same weights and stay offline, wherever it runs.
 PASSED_ENV = ("TREAD_HOME", "HF_HOME", "HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE", "VLLM_CPU_KVCACHE_SPACE")
@@ -71,8 +72,10 @@ class ShardWorker:
     """A Ray actor's body: one engine, started at the first request any shard sends (a shard whose
     answers are all stored starts nothing), and `run_stages` for each shard it is handed."""
 
-    def __init__(self, config: RunConfig, spec: EngineSpec, worker: int, make_backend: BackendFactory | None) -> None:
-        self.config, self.worker = config, worker
+    def __init__(
+        self, config: RunConfig, source: Source, spec: EngineSpec, worker: int, make_backend: BackendFactory | None
+    ) -> None:
+        self.config, self.source, self.worker = config, source, worker
         self.engine = Engine(spec, make_backend)
 
     def run_shard(self, shard: Shard, out: str, fingerprints: dict[Stage, str], retry_failed: bool) -> ShardResult:
@@ -89,11 +92,15 @@ class ShardWorker:
             }
         )
         name = f"worker-{self.worker}"  # the same name after Ray restarted the actor
+        by_index = {ep.index: ep for ep in self.source.episodes(config.camera, Path(out))}
         with output_lock(folder):
             report = run_stages(
                 config,
+                self.source,
+                [by_index[i] for i in shard.episodes],
                 stages,
                 engine=self.engine,
+                run_out=Path(out),
                 retry_failed=retry_failed,
                 console=Console(file=io.StringIO(), width=200),
                 worker=name,
@@ -256,6 +263,7 @@ class ShardPool:
 
 def _run_shards(
     config: RunConfig,
+    source: Source,
     spec: EngineSpec,
     todo: list[Shard],
     fingerprints: dict[Stage, str],
@@ -287,7 +295,7 @@ def _run_shards(
             f"({resources.get('CPU', 0):g} CPUs, {resources.get('GPU', 0):g} GPUs); running {max(fit, 1)}"
         )
     count = max(1, min(ex.workers, len(todo), fit))
-    actors = [actor_class.remote(config, worker_spec(spec, n), n, make_backend) for n in range(count)]
+    actors = [actor_class.remote(config, source, worker_spec(spec, n), n, make_backend) for n in range(count)]
     out = str(config.output_dir)
     try:
         t0 = time.perf_counter()
@@ -332,15 +340,16 @@ def run(
     config = absolute_paths(config)  # the workers' working folder is not this one
     out, console = config.output_dir, console or Console(stderr=True)
     spec = engine_spec(config, where)  # the config's engine checked before any actor starts
-    with run_lock(config):  # held to the end, the merge included
+    source = open_source(config.dataset, config.source.options, where)  # handed to the actors as it is
+    with output_lock(out):  # held to the end, the merge included
         LabelStore(out / LABELS_FILE).compact()  # what a killed local run left in the journal
-        episodes = config_episodes(config)
+        episodes = run_episodes(config, source)
         fingerprints = run_fingerprints(config, spec, episodes, stages)
         shards = plan_shards([ep.index for ep in episodes], config.executor.shard_size)
         todo = [s for s in shards if not finished(s, out, fingerprints, retry_failed)]
         seed_shards(todo, out)
         results, lost, wall = (
-            _run_shards(config, spec, todo, fingerprints, retry_failed, make_backend, console)
+            _run_shards(config, source, spec, todo, fingerprints, retry_failed, make_backend, console)
             if todo
             else ([], [], 0.0)
         )
@@ -354,7 +363,14 @@ def run(
         workers = _per_worker(results)
         wall -= max((w.load_seconds for w in workers), default=0.0)  # the engines start side by side
         summary = finish_run(
-            config, workers, max(wall, 0.0), export=export, console=console, extra={"shards": shards_run}
+            config,
+            source,
+            episodes,
+            workers,
+            max(wall, 0.0),
+            export=export,
+            console=console,
+            extra={"shards": shards_run},
         )
     console.print(
         f"ray executor: {len(results)} of {len(shards)} shards run ({len(shards) - len(todo)} finished before)"

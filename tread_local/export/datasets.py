@@ -12,11 +12,7 @@ from tread_local.export.language import language_rows
 from tread_local.formats.lerobot_v3 import SubEpisode, write_subepisodes
 from tread_local.formats.lerobot_v3.language import FrameRow, write_language_dataset
 from tread_local.labels import EpisodeLabels, Segment
-from tread_local.sources import source_kind
-from tread_local.sources.copy import Conversion
-from tread_local.sources.lerobot_v21 import ensure_v3_dataset
-from tread_local.sources.libero_hdf5 import ensure_converted, libero_files
-from tread_local.sources.rlds import ensure_rlds_copy
+from tread_local.sources.base import Source
 
 # name -> which text of a segment becomes the sub-episode's task
 VARIANTS: dict[str, Callable[[Segment], str | None]] = {
@@ -67,12 +63,14 @@ def sub_episodes(records: Iterable[EpisodeLabels], variant: str) -> list[SubEpis
     return variant_plans(sorted(records, key=lambda r: r.episode_index), (variant,))[variant]
 
 
-def export_datasets(config: RunConfig, records: Iterable[EpisodeLabels], out: Path | None = None) -> list[ExportResult]:
-    """Write D_A and D_H for the finished episodes (records in episode order) into the run's output
-    folder (atomically each).
+def export_datasets(
+    config: RunConfig, source: Source, records: Iterable[EpisodeLabels], out: Path | None = None
+) -> list[ExportResult]:
+    """Write D_A and D_H for the finished episodes (records in episode order) of `source` into the run's
+    output folder (atomically each).
 
-    Their episodes point into a LeRobot v3.0 dataset's mp4 files: a v3.0 source's own, else those of `<out>/D`
-    (`ensure_d`), into which D_A/D_H then point.
+    Their episodes point into a LeRobot v3.0 dataset's mp4 files: a v3.0 source's own, else those of its copy
+    `<out>/D` (Source.d_copy).
     """
     out = out or config.output_dir
     rows: dict[int, list[FrameRow]] = {}  # D_L's, by episode
@@ -86,10 +84,10 @@ def export_datasets(config: RunConfig, records: Iterable[EpisodeLabels], out: Pa
     plans = {variant: items for variant, items in variant_plans(collected()).items() if items}
     if not plans:
         return []
-    source, results = config.dataset, []
-    copy = ensure_d(config, out / "D")
+    root, results = source.path, []
+    copy = source.d_copy(out, config.export.video_mode)
     if copy is not None:
-        files = _source_files(config.dataset)
+        files = source.files()
         source_bytes = sum(f.stat().st_size for f in files)
         copy_bytes = _own_bytes(copy.root, files)
         results.append(ExportResult("D", copy.root, len(copy.source_episodes), copy.frames, copy_bytes, source_bytes))
@@ -98,41 +96,20 @@ def export_datasets(config: RunConfig, records: Iterable[EpisodeLabels], out: Pa
             for variant, items in plans.items()
         }
         rows = {copy.index_of(episode): episode_rows for episode, episode_rows in rows.items()}
-        source = copy.root
+        root = copy.root
     for variant, items in plans.items():
-        report = write_subepisodes(source, out / variant, items, video_mode=config.export.video_mode)
+        report = write_subepisodes(root, out / variant, items, video_mode=config.export.video_mode)
         results.append(
             ExportResult(
                 variant, out / variant, report.episodes, report.frames, report.output_bytes, report.source_bytes
             )
         )
     if rows:
-        lang = write_language_dataset(source, out / "D_L", rows, video_mode=config.export.video_mode)
+        lang = write_language_dataset(root, out / "D_L", rows, video_mode=config.export.video_mode)
         results.append(
             ExportResult("D_L", out / "D_L", lang.episodes, lang.frames, lang.output_bytes, lang.source_bytes)
         )
     return results
-
-
-def ensure_d(config: RunConfig, out: Path) -> Conversion | None:
-    """D as a LeRobot v3.0 dataset at `out` where the source is not one (kept while complete and current): LIBERO
-    HDF5 converted once (video encoded), LeRobot v2.1 / v2.0 as a v3.0 view linking its mp4 files
-    (sources.lerobot_v21; converted where a camera is an image feature), RLDS converted once in a TensorFlow child
-    process (sources.rlds; a run makes it before its first stage); None for a v3.0 source, which is D itself."""
-    kind = source_kind(config.dataset)
-    if kind == "libero_hdf5":
-        return ensure_converted(config.dataset, out)
-    if kind == "lerobot_v21":
-        return ensure_v3_dataset(config.dataset, out, video_mode=config.export.video_mode)
-    if kind == "rlds":
-        return ensure_rlds_copy(config.dataset, out, config.rlds)
-    return None
-
-
-def _source_files(dataset: Path) -> list[Path]:
-    if source_kind(dataset) == "libero_hdf5":
-        return list(libero_files(dataset))
-    return [p for p in Path(dataset).rglob("*") if p.is_file()]
 
 
 def _own_bytes(root: Path, source_files: Iterable[Path]) -> int:

@@ -55,11 +55,12 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationIn
 from tread_local.atomic import FolderKind, dump_json
 from tread_local.config import RunConfig
 from tread_local.errors import TreadError, first_problem
-from tread_local.export.datasets import VARIANTS, ensure_d, sub_episodes
+from tread_local.export.datasets import VARIANTS, sub_episodes
 from tread_local.export.settings import REMIX_SMOOTHING, REMIX_STEP_SIZE
 from tread_local.formats.lerobot_v3 import INFO_PATH, LeRobotV3Dataset, SubEpisode, write_subepisodes
 from tread_local.labels import EpisodeLabels
-from tread_local.sources import config_episodes
+from tread_local.sources import run_episodes
+from tread_local.sources.base import Source
 
 MIXTURE_FILE = "mixture.json"
 # What a materialised mixture replaces: a mixture's folder (mixture.json, the hooks' files beside it), or a dataset
@@ -412,15 +413,16 @@ class MixResult:
         return self.path / MIXTURE_FILE
 
 
-def _source(config: RunConfig, out: Path):  # -> (LeRobot v3.0 root of D, source episode -> its index there)
-    copy = ensure_d(config, out / "D")  # as export_datasets: D_A/D_H point into <out>/D, unless the source is v3.0
+def _d_of(config: RunConfig, source: Source, out: Path):  # -> (LeRobot v3.0 root of D, source episode -> index there)
+    copy = source.d_copy(out, config.export.video_mode)  # as export_datasets: D_A/D_H point into <out>/D, or the source
     if copy is not None:
         return copy.root, copy.index_of
-    return Path(config.dataset), lambda i: i
+    return source.path, lambda i: i
 
 
 def build_mixture(
     config: RunConfig,
+    source: Source,
     records: Sequence[EpisodeLabels],
     variant: str,
     ratio: str | MixRatio,
@@ -433,7 +435,7 @@ def build_mixture(
 ) -> MixResult:
     """Write `<out>/mix_<variant>_<ratio>[_remix]/` (mixture.json, and the dataset if `materialise`).
 
-    D is every episode of the source dataset that the run relabels (`config.episodes`, `config.select`), each with
+    D is every episode of `source` that the run relabels (`config.episodes`, `config.select`), each with
     its first task as instruction; D_X is `sub_episodes(records, variant)`. With `losses`, the
     weights (and the materialised dataset) are Re-Mix's update of the ratio's weights. Everything
     is checked before anything is written; the dataset and mixture.json are each written atomically.
@@ -462,12 +464,11 @@ def build_mixture(
         raise MixError(
             f"{out / 'labels.jsonl'}: no finished episodes, so no {variant} to mix (run `tread relabel` first)"
         )
-    root, index_of = _source(config, out)
+    root, index_of = _d_of(config, source, out)
     x_items = [replace(item, source_episode=index_of(item.source_episode)) for item in x_items]
-    source = LeRobotV3Dataset(root)
-    wanted = set(_indices([ep.index for ep in config_episodes(config)], index_of))
+    wanted = set(_indices([ep.index for ep in run_episodes(config, source)], index_of))
     d_items = []
-    for meta in source.episodes:
+    for meta in LeRobotV3Dataset(root).episodes:
         if meta.index not in wanted:
             continue
         if not meta.tasks or not meta.tasks[0].strip():

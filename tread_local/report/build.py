@@ -43,6 +43,7 @@ from tread_local.report.media import (
     episode_media,
 )
 from tread_local.sources import run_camera
+from tread_local.sources.base import Source
 
 REPORT_MARK = "report.json"
 REPORT = FolderKind("a tread report", (REPORT_MARK,))  # what `tread report` replaces
@@ -277,13 +278,14 @@ def _truth(dataset: Path, ground_truth: Path | None) -> Truth | None:
 
 def report_run(
     cfg: RunConfig,
+    source: Source,
     report_dir: Path | None = None,
     ground_truth: Path | None = None,
     *,
     paraphrases: bool = True,
     media: MediaSettings = DEFAULT_MEDIA,
 ) -> ReportResult:
-    """The report of cfg's output folder (default destination: <output>/report), with the metrics of
+    """The report of cfg's output folder (default destination: <output>/report) over its `source`, with the metrics of
     `tread eval` against `ground_truth` (default: the dataset's ground_truth.jsonl, if it has one)."""
     labels_path = cfg.output_dir / "labels.jsonl"
     if not labels_path.is_file():
@@ -291,7 +293,7 @@ def report_run(
     out = Path(report_dir) if report_dir is not None else cfg.output_dir / "report"
     check_replaceable(out, REPORT, "give another --report-dir")  # before the metrics' embedding model loads
     truth = _truth(cfg.dataset, ground_truth)
-    run = evaluate_run(cfg, truth, paraphrases=paraphrases)
+    run = evaluate_run(cfg, source, truth, paraphrases=paraphrases)
     records, episodes, record = run.records, run.episodes, run.record
     camera = run_camera(cfg, episodes.values())
     return build_report(

@@ -1,47 +1,47 @@
-"""Adapters that turn a source dataset on disk into tread_local.episodes.Episode records."""
+"""The input formats: one module each, holding a Source (sources/base.py), tried in SOURCES' order by open_source;
+and which of a source's episodes a run relabels."""
 
 from __future__ import annotations
 
 import random
 import re
-from collections.abc import Iterable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Literal
+from typing import Any
+
+from pydantic import ValidationError
 
 from tread_local.config import RunConfig, SelectSection
 from tread_local.episodes import Episode, EpisodeError
-from tread_local.formats.lerobot_v3 import CODEBASE_VERSION, INFO_PATH, DatasetError
-from tread_local.formats.lerobot_v3.reader import read_json_object
-from tread_local.formats.lerobot_v21 import READ_VERSIONS
-from tread_local.lock import output_lock
+from tread_local.errors import ConfigError, validation_lines
+from tread_local.formats.lerobot_v3 import INFO_PATH, DatasetError
+from tread_local.sources.base import Source
+from tread_local.sources.lerobot_v3 import LeRobotV3Source
+from tread_local.sources.lerobot_v21 import LeRobotV21Source
+from tread_local.sources.libero_hdf5 import SUFFIXES, LiberoHdf5Source
+from tread_local.sources.rlds import FEATURES_FILE as RLDS_FEATURES
+from tread_local.sources.rlds import INFO_FILE as RLDS_INFO
+from tread_local.sources.rlds import RldsSource
 
-SourceKind = Literal["lerobot_v3", "lerobot_v21", "libero_hdf5", "rlds"]
-V1_INFO_PATH = "meta_data/info.json"  # LeRobot v1.x's
+# The input formats, in the order open_source tries them: the first whose detect(path) holds reads the path.
+SOURCES: tuple[type[Source], ...] = (LeRobotV3Source, LeRobotV21Source, RldsSource, LiberoHdf5Source)
 
 
-def source_kind(path: str | Path) -> SourceKind:
-    """Which reader a dataset path needs: a folder with meta/info.json is LeRobot v3.0 or v2.1 / v2.0 (its
-    codebase_version says which); one with dataset_info.json and features.json an RLDS (TFDS) builder
-    folder; a .hdf5/.h5 file, or a folder of them, is LIBERO HDF5. Anything else raises DatasetError."""
-    from tread_local.sources.rlds import FEATURES_FILE as RLDS_FEATURES
-    from tread_local.sources.rlds import INFO_FILE as RLDS_INFO
-    from tread_local.sources.rlds import is_rlds_dir
-
+def open_source(path: str | Path, options: Mapping[str, Any] | None = None, where: str = "config") -> Source:
+    """The dataset at `path` as the Source of its format, the first of SOURCES that detects it: a folder with
+    meta/info.json is LeRobot v3.0 or v2.1 / v2.0 (its codebase_version says which), one with dataset_info.json
+    and features.json an RLDS (TFDS) builder folder, a .hdf5/.h5 file or a folder of them LIBERO HDF5; anything
+    else raises DatasetError. `options` (a config's source.options) are checked against that format's options
+    model: a ConfigError naming the field (`where`: the config file). Called once per command; the Source is
+    handed down."""
     path = Path(path)
-    if path.is_dir() and (path / INFO_PATH).is_file():
-        return _lerobot_kind(path / INFO_PATH)
-    if path.is_dir() and (path / V1_INFO_PATH).is_file():
-        _lerobot_kind(path / V1_INFO_PATH)  # raises: no version before v2.0 is read
-    if is_rlds_dir(path):
-        return "rlds"
-    from tread_local.sources.libero_hdf5 import (  # h5py only where it is needed
-        SUFFIXES,
-        is_hdf5_path,
-    )
-
-    if is_hdf5_path(path):
-        return "libero_hdf5"
+    for kind in SOURCES:
+        if kind.detect(path):
+            try:
+                checked = kind.options_model.model_validate(dict(options or {}))
+            except ValidationError as e:
+                raise ConfigError("\n".join(validation_lines(e, where, prefix=("source", "options")))) from None
+            return kind(path, checked)
     if path.is_dir():
         raise DatasetError(
             f"{path}: not a LeRobot v3.0 dataset (no {INFO_PATH}) nor a folder of LIBERO HDF5 files "
@@ -54,55 +54,10 @@ def source_kind(path: str | Path) -> SourceKind:
     raise DatasetError(f"{path}: dataset folder or file does not exist")
 
 
-def _lerobot_kind(info_path: Path) -> SourceKind:
-    """lerobot_v3 or lerobot_v21 by the info.json's codebase_version; DatasetError naming any other version and
-    the way out."""
-    version = read_json_object(info_path).get("codebase_version")
-    if version == CODEBASE_VERSION:
-        return "lerobot_v3"
-    if version in READ_VERSIONS:
-        return "lerobot_v21"
-    raise DatasetError(
-        f"{info_path}: field 'codebase_version' is {version!r}; tread reads LeRobot {CODEBASE_VERSION}, "
-        f"{', '.join(reversed(READ_VERSIONS))} datasets (a v1.x one: convert it with lerobot 0.3.3's "
-        "python -m lerobot.datasets.v2.convert_dataset_v1_to_v2, then pass the v2.0 folder)"
-    )
-
-
-def open_source(path: str | Path, camera: str | None = None) -> list[Episode]:
-    """The episodes of a LeRobot v3.0, v2.1 or v2.0 dataset or of LIBERO HDF5 demos (LIBERO's defaults: its
-    control rate, images rotated upright), in index order; `camera` first in Episode.cameras. RLDS input
-    is read through its copy in a run's output folder: `source_episodes`."""
-    kind = source_kind(path)
-    if kind == "lerobot_v3":
-        from tread_local.sources.lerobot_v3 import open_lerobot_v3
-
-        return open_lerobot_v3(path, camera)
-    if kind == "lerobot_v21":
-        from tread_local.sources.lerobot_v21 import open_lerobot_v21
-
-        return open_lerobot_v21(path, camera)
-    if kind == "rlds":
-        raise DatasetError(f"{path}: an RLDS dataset is read through a run config (its rlds section and output)")
-    from tread_local.sources.libero_hdf5 import open_libero_hdf5
-
-    return open_libero_hdf5(path, camera)
-
-
-def source_episodes(config: RunConfig) -> list[Episode]:
-    """Every episode of the config's dataset: open_source's, or for RLDS input those of its LeRobot
-    copy at `<output>/D` (converted first when missing or stale: sources/rlds.py)."""
-    if source_kind(config.dataset) == "rlds":
-        from tread_local.sources.rlds import open_rlds
-
-        return open_rlds(config)
-    return open_source(config.dataset, config.camera)
-
-
-def config_episodes(config: RunConfig) -> list[Episode]:
-    """The episodes a run config names (`episodes`, in its order; default: all), then those its
+def run_episodes(config: RunConfig, source: Source) -> list[Episode]:
+    """The episodes of `source` a run config names (`episodes`, in its order; default: all), then those its
     `select` section keeps, metadata only."""
-    episodes = source_episodes(config)
+    episodes = source.episodes(config.camera, config.output_dir)
     if config.episodes is not None:
         by_index = {ep.index: ep for ep in episodes}
         missing = [i for i in config.episodes if i not in by_index]
@@ -136,12 +91,3 @@ def select_episodes(episodes: Sequence[Episode], select: SelectSection) -> list[
 def run_camera(config: RunConfig, episodes: Iterable[Episode]) -> str:
     """The camera the stages show: the config's, or the dataset's first ("" for no episodes)."""
     return config.camera or next((ep.cameras[0] for ep in episodes), "")
-
-
-@contextmanager
-def run_lock(config: RunConfig) -> Iterator[None]:
-    """The lock of the config's output folder (tread_local/lock.py), taken once its dataset is known
-    to be a dataset: a missing or mistyped dataset path creates no output folder."""
-    source_kind(config.dataset)
-    with output_lock(config.output_dir):
-        yield

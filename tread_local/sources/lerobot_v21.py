@@ -24,8 +24,8 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 from tread_local.episodes import Episode, EpisodeError
 from tread_local.errors import DatasetError
@@ -36,50 +36,57 @@ from tread_local.formats.lerobot_v3 import (
     write_dataset,
     write_subepisodes,
 )
-from tread_local.formats.lerobot_v21 import LeRobotV21Dataset
+from tread_local.formats.lerobot_v21 import READ_VERSIONS, LeRobotV21Dataset
+from tread_local.sources.base import D_DIR, Source, VideoMode
 from tread_local.sources.copy import SOURCE_MAP_PATH, Conversion, check_output, reused_copy, write_record
-from tread_local.sources.lerobot_v3 import dataset_episodes
+from tread_local.sources.lerobot_v3 import dataset_episodes, lerobot_version
 
 FORMAT = "lerobot_v21"
-VideoMode = Literal["hardlink", "symlink", "copy"]
 Skipped = list[tuple[int, str]]  # (source episode, why it is not in D)
 
 
-def open_lerobot_v21(root: str | Path, camera: str | None = None) -> list[Episode]:
-    """One Episode per dataset episode, in episode_index order, as open_lerobot_v3 gives them."""
-    return dataset_episodes(LeRobotV21Dataset(root), camera)
+@dataclass(frozen=True)
+class LeRobotV21Source(Source):
+    format = FORMAT
 
+    @classmethod
+    def detect(cls, path: Path) -> bool:
+        return (lerobot_version(path) or "") in READ_VERSIONS
 
-def ensure_v3_dataset(source: str | Path, out: str | Path, *, video_mode: VideoMode = "hardlink") -> Conversion:
-    """D of the LeRobot v2.x dataset `source` at `out`: kept if complete and made from the same files (and, when
-    linked, with the same `video_mode`), else (re)written, linked or converted (see the module doc)."""
-    dataset, out = LeRobotV21Dataset(source), Path(out)
-    video = "encoded" if dataset.image_keys else "linked"
-    options = {"video": video} | ({"video_mode": video_mode} if video == "linked" else {})
-    files = _files_digest(dataset.root)
-    kept = reused_copy(
-        out, {"format": FORMAT, "source": str(dataset.root.resolve()), "options": options, "files": files}
-    )
-    if kept is not None:
-        return kept
-    check_output(dataset.root, out)
-    (out / SOURCE_MAP_PATH).unlink(missing_ok=True)  # an old D stays marked unfinished until the new one is done
-    if video == "linked":
-        written, skipped = _write_linked(dataset, out, video_mode)
-    else:
-        written, skipped = _write_encoded(dataset, out)
-    record = {
-        "format": FORMAT,
-        "source": str(dataset.root.resolve()),
-        "codebase_version": dataset.version,
-        "options": options,
-        "files": files,
-        "episodes": [{"source_episode": i} for i in written],
-        "skipped": [{"source_episode": i, "error": why} for i, why in skipped],
-    }
-    write_record(out, record)
-    frames = sum(dataset.episode(i).length for i in written)
-    return Conversion(out, tuple(written), tuple(skipped), frames, reused=False)
+    def episodes(self, camera: str | None, out: Path) -> list[Episode]:
+        """One Episode per dataset episode, in episode_index order, as a LeRobot v3.0 source gives them."""
+        return dataset_episodes(LeRobotV21Dataset(self.path), camera)
+
+    def d_copy(self, out: Path, video_mode: VideoMode) -> Conversion:
+        """D at `<out>/D`: kept if complete and made from the same files (and, when linked, with the same
+        `video_mode`), else (re)written, linked or converted (see the module doc)."""
+        dataset, out = LeRobotV21Dataset(self.path), out / D_DIR
+        video = "encoded" if dataset.image_keys else "linked"
+        options = {"video": video} | ({"video_mode": video_mode} if video == "linked" else {})
+        files = _files_digest(dataset.root)
+        kept = reused_copy(
+            out, {"format": FORMAT, "source": str(dataset.root.resolve()), "options": options, "files": files}
+        )
+        if kept is not None:
+            return kept
+        check_output(dataset.root, out)
+        (out / SOURCE_MAP_PATH).unlink(missing_ok=True)  # an old D stays marked unfinished until the new one is done
+        if video == "linked":
+            written, skipped = _write_linked(dataset, out, video_mode)
+        else:
+            written, skipped = _write_encoded(dataset, out)
+        record = {
+            "format": FORMAT,
+            "source": str(dataset.root.resolve()),
+            "codebase_version": dataset.version,
+            "options": options,
+            "files": files,
+            "episodes": [{"source_episode": i} for i in written],
+            "skipped": [{"source_episode": i, "error": why} for i, why in skipped],
+        }
+        write_record(out, record)
+        frames = sum(dataset.episode(i).length for i in written)
+        return Conversion(out, tuple(written), tuple(skipped), frames, reused=False)
 
 
 def _write_linked(dataset: LeRobotV21Dataset, out: Path, video_mode: VideoMode) -> tuple[list[int], Skipped]:

@@ -57,9 +57,11 @@ from typing import Any
 
 import h5py
 import numpy as np
+from pydantic import Field
 
 from tread_local.episodes import Episode, EpisodeError
 from tread_local.formats.lerobot_v3 import DatasetError, NewEpisode, write_dataset
+from tread_local.sources.base import D_DIR, Source, SourceOptions, VideoMode
 from tread_local.sources.copy import (
     SOURCE_MAP_PATH,
     Conversion,
@@ -131,7 +133,7 @@ class Demo:
         return f"{head}: field '{self.group}/{path}'" if path else f"{head} ({self.group})"
 
 
-class LiberoHdf5Source:
+class LiberoDemos:
     """One Episode per demo of a LIBERO HDF5 file or folder of files, read lazily (see the module doc)."""
 
     def __init__(
@@ -193,7 +195,7 @@ def open_libero_hdf5(
     path: str | Path, camera: str | None = None, *, fps: float | None = None, unflip: bool = True
 ) -> list[Episode]:
     """One Episode per demo, in index order; `camera` (default: agentview) comes first in Episode.cameras."""
-    return LiberoHdf5Source(path, camera, fps=fps, unflip=unflip).episodes
+    return LiberoDemos(path, camera, fps=fps, unflip=unflip).episodes
 
 
 def convert_libero(source: str | Path, out: str | Path, *, fps: int | None = None, unflip: bool = True) -> Conversion:
@@ -202,7 +204,7 @@ def convert_libero(source: str | Path, out: str | Path, *, fps: int | None = Non
     `fps` (default: the files' control rate, 20 in LIBERO) must be an int, as LeRobot's info.json
     holds it; `unflip` rotates the stored (upside-down) images upright, see sources.libero_hdf5.
     """
-    src = LiberoHdf5Source(source, fps=fps, unflip=unflip)
+    src = LiberoDemos(source, fps=fps, unflip=unflip)
     out = Path(out)
     check_output(src.root, out)
     rates = sorted({ep.fps for ep in src.episodes})
@@ -247,17 +249,41 @@ def convert_libero(source: str | Path, out: str | Path, *, fps: int | None = Non
     return conversion(out, record, sum(ep.length for ep in src.episodes if ep.index in kept), reused=False)
 
 
-def ensure_converted(source: str | Path, out: str | Path, *, fps: int | None = None, unflip: bool = True) -> Conversion:
-    """The LeRobot copy of `source` at `out`: kept if complete and made from the same files with the
-    same options, else (re)written by convert_libero."""
-    wanted = {
-        "format": "libero_hdf5",
-        "source": str(Path(source).resolve()),
-        "options": {"fps": fps, "unflip": unflip},
-        "files": fingerprint(libero_files(source)),
-    }
-    kept = reused_copy(Path(out), wanted)
-    return kept or convert_libero(source, out, fps=fps, unflip=unflip)
+class LiberoOptions(SourceOptions):
+    """`source.options` of LIBERO HDF5 input (those of `tread convert libero`)."""
+
+    fps: int | None = Field(None, ge=1)  # None: the files' control rate (20 in LIBERO)
+    unflip: bool = True  # rotate the stored (upside-down) images upright
+
+
+@dataclass(frozen=True)
+class LiberoHdf5Source(Source):
+    format = "libero_hdf5"
+    options_model = LiberoOptions
+    options: LiberoOptions
+
+    @classmethod
+    def detect(cls, path: Path) -> bool:
+        return is_hdf5_path(path)
+
+    def episodes(self, camera: str | None, out: Path) -> list[Episode]:
+        return open_libero_hdf5(self.path, camera, fps=self.options.fps, unflip=self.options.unflip)
+
+    def d_copy(self, out: Path, video_mode: VideoMode) -> Conversion:
+        """D at `<out>/D`: kept if complete and made from the same files with the same options, else
+        (re)written by convert_libero (video encoded: `video_mode` does not apply)."""
+        fps, unflip = self.options.fps, self.options.unflip
+        wanted = {
+            "format": self.format,
+            "source": str(self.path.resolve()),
+            "options": {"fps": fps, "unflip": unflip},
+            "files": fingerprint(libero_files(self.path)),
+        }
+        kept = reused_copy(out / D_DIR, wanted)
+        return kept or convert_libero(self.path, out / D_DIR, fps=fps, unflip=unflip)
+
+    def files(self) -> list[Path]:
+        return list(libero_files(self.path))
 
 
 def _new_episode(ep: Episode) -> NewEpisode:

@@ -2,9 +2,9 @@
 Open X-Embodiment dataset or the RLDS copy of LIBERO, read through a LeRobot v3.0 copy.
 
 The stages never read the shards: TensorFlow cannot share their process (tread_local/tf_child.py).
-`ensure_rlds_copy` converts the config's split once, in a child process (sources/rlds_tf.py), to a
-LeRobot v3.0 dataset at ``<output>/D``, kept while the source's files and the ``rlds`` settings
-(config.RldsSection) are unchanged, as a LIBERO HDF5 copy is (sources/copy.py). The copy holds, per
+`RldsSource.d_copy` converts the split once, in a child process (sources/rlds_tf.py), to a
+LeRobot v3.0 dataset at ``<output>/D``, kept while the source's files and its options
+(``source.options``, RldsOptions) are unchanged, as a LIBERO HDF5 copy is (sources/copy.py). The copy holds, per
 step, each chosen image as the video ``observation.images.<name>`` (``observation/wrist_image`` ->
 ``observation.images.wrist_image``), the state as ``observation.state`` and the action as ``action``
 (their dtypes kept), and as the episode's task the language of its first step (or the episode-level
@@ -26,9 +26,11 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from tread_local.config import RldsSection, RunConfig
+from pydantic import Field
+
 from tread_local.episodes import Episode, EpisodeError
 from tread_local.formats.lerobot_v3 import DatasetError, LeRobotV3Dataset
+from tread_local.sources.base import D_DIR, Source, SourceOptions, VideoMode
 from tread_local.sources.copy import (
     SOURCE_MAP_PATH,
     Conversion,
@@ -50,6 +52,20 @@ ACTION_FEATURE = "action"
 IMAGE_CLASS = "tensorflow_datasets.core.features.image_feature.Image"
 TEXT_CLASS = "tensorflow_datasets.core.features.text_feature.Text"
 EPISODE_PREFIX = "episode_metadata/"
+
+
+class RldsOptions(SourceOptions):
+    """`source.options` of RLDS input: which step features the LeRobot v3.0 copy at `<output>/D` holds. Paths are
+    "/"-separated inside a step, as Open X-Embodiment names them; the language may also be an episode-level
+    key, `episode_metadata/<name>`."""
+
+    split: str = "train"  # the TFDS split relabelled
+    # RGB image features; None: every uint8 3-channel Image under observation/ (features.json's order)
+    images: list[str] | None = None
+    language: str = "language_instruction"  # a step's (its first step's value is the episode's task)
+    state: str = "observation/state"
+    action: str = "action"
+    fps: int = Field(10, ge=1)  # RLDS stores no control rate (LIBERO's RLDS copy: 20, Bridge: 5)
 
 
 def is_rlds_dir(path: str | Path) -> bool:
@@ -90,56 +106,56 @@ class RldsPlan:
         return {v: k for k, v in self.names.items()}[lerobot_key]
 
 
-def plan_rlds(source: str | Path, section: RldsSection) -> RldsPlan:
-    """The checked plan for converting `source` with `section`'s keys; DatasetError (one line naming
+def plan_rlds(source: str | Path, options: RldsOptions) -> RldsPlan:
+    """The checked plan for converting `source` with the options' keys; DatasetError (one line naming
     the file and field) when a key is missing or of the wrong kind."""
     root = Path(source)
     info = _load(root / INFO_FILE)
     steps, metadata = _features(root / FEATURES_FILE)
     where = root / FEATURES_FILE
-    images = section.images
+    images = options.images
     if images is None:
         images = [f.path for f in steps.values() if f.path.startswith("observation/") and _rgb(f)]
         if not images:
-            raise DatasetError(f"{where}: field 'steps/observation': no RGB image feature (set rlds.images)")
+            raise DatasetError(f"{where}: field 'steps/observation': no RGB image feature (set source.options.images)")
     for path in images:
         if path not in steps or not _rgb(steps[path]):
             found = [f.path for f in steps.values() if f.kind == "image"]
             raise DatasetError(
-                f"{where}: field 'steps/{path}' (rlds.images): not an RGB uint8 image feature "
+                f"{where}: field 'steps/{path}' (source.options.images): not an RGB uint8 image feature "
                 f"(image features: {', '.join(found) or 'none'})"
             )
-    text = metadata if section.language.startswith(EPISODE_PREFIX) else steps
-    if text.get(section.language, Feature("", "", "", ())).kind != "text":
+    text = metadata if options.language.startswith(EPISODE_PREFIX) else steps
+    if text.get(options.language, Feature("", "", "", ())).kind != "text":
         found = [
             ("" if f.path.startswith(EPISODE_PREFIX) else "steps/") + f.path
             for f in (*steps.values(), *metadata.values())
             if f.kind == "text"
         ]
         raise DatasetError(
-            f"{where}: field '{_shown(section.language)}' (rlds.language): no text feature "
+            f"{where}: field '{_shown(options.language)}' (source.options.language): no text feature "
             f"(text features: {', '.join(found) or 'none'})"
         )
-    for name, path in (("state", section.state), ("action", section.action)):
+    for name, path in (("state", options.state), ("action", options.action)):
         feature = steps.get(path)
         if feature is None or feature.kind != "tensor" or len(feature.shape) > 1 or feature.dtype not in _NUMERIC:
             found = [f.path for f in steps.values() if f.kind == "tensor" and len(f.shape) <= 1]
             raise DatasetError(
-                f"{where}: field 'steps/{path}' (rlds.{name}): not a numeric scalar or vector feature "
+                f"{where}: field 'steps/{path}' (source.options.{name}): not a numeric scalar or vector feature "
                 f"(such features: {', '.join(found) or 'none'})"
             )
-    files, lengths = _split_files(root, info, section.split)
+    files, lengths = _split_files(root, info, options.split)
     keys = {path: "observation.images." + path.removeprefix("observation/").replace("/", ".") for path in images}
     return RldsPlan(
         str(root.resolve()),
-        section.split,
+        options.split,
         files,
         lengths,
         keys,
-        section.language,
-        section.state,
-        section.action,
-        section.fps,
+        options.language,
+        options.state,
+        options.action,
+        options.fps,
     )
 
 
@@ -147,40 +163,6 @@ def rlds_files(plan: RldsPlan) -> tuple[Path, ...]:
     """The files a copy depends on: dataset_info.json, features.json and the split's shards."""
     root = Path(plan.root)
     return (root / INFO_FILE, root / FEATURES_FILE, *(Path(f) for f in plan.files))
-
-
-def ensure_rlds_copy(source: str | Path, out: str | Path, section: RldsSection) -> Conversion:
-    """The LeRobot copy of the RLDS `source` at `out`: kept if complete and made from the same files
-    with the same settings, else (re)written in a TensorFlow child process."""
-    out = Path(out)
-    plan = plan_rlds(source, section)
-    options, files = _options(plan), rlds_files(plan)
-    before = fingerprint(files)
-    kept = reused_copy(out, {"format": FORMAT, "source": plan.root, "options": options, "files": before})
-    if kept is not None:
-        return kept
-    check_output(Path(plan.root), out)
-    (out / SOURCE_MAP_PATH).unlink(missing_ok=True)  # an old copy stays marked unfinished until the new one is done
-    report = run_tf_child(
-        "tread_local.sources.rlds_tf",
-        {"plan": asdict(plan), "out": str(out)},
-        DatasetError,
-        f"RLDS conversion of {plan.root}",
-    )
-    if fingerprint(files) != before:
-        raise DatasetError(f"{plan.root}: the source changed while it was converted; run again")
-    record = {
-        "format": FORMAT,
-        "source": plan.root,
-        "options": options,
-        "fps": plan.fps,
-        "files": before,
-        "plan": asdict(plan),
-        "episodes": [{"source_episode": i, "file": f} for i, f in report["written"]],
-        "skipped": [{"source_episode": i, "file": f, "error": why} for i, f, why in report["skipped"]],
-    }
-    write_record(out, record)
-    return conversion(out, record, report["frames"], reused=False)
 
 
 def rlds_origin(copy_root: str | Path) -> RldsPlan | None:
@@ -197,18 +179,64 @@ def rlds_origin(copy_root: str | Path) -> RldsPlan | None:
     return plan
 
 
-def open_rlds(config: RunConfig) -> list[Episode]:
-    """The episodes of the config's RLDS dataset, read from its LeRobot copy at `<output>/D` (made first
-    when missing or stale), numbered as the source numbers them; the config's camera (a copy video key)
-    first in Episode.cameras. An episode the copy left out is one that fails its check with its error."""
-    copy = ensure_rlds_copy(config.dataset, config.output_dir / "D", config.rlds)
-    dataset = LeRobotV3Dataset(copy.root)
-    episodes = dataset_episodes(dataset, config.camera, copy.source_episodes)
-    cameras = episodes[0].cameras if episodes else (config.camera or dataset.video_keys[0],)
-    for index, error in copy.skipped:
-        unread = functools.partial(_unreadable, error)
-        episodes.append(Episode(str(dataset.root), index, "", dataset.fps, 0, cameras, unread, unread, error))
-    return sorted(episodes, key=lambda ep: ep.index)
+@dataclass(frozen=True)
+class RldsSource(Source):
+    format = FORMAT
+    options_model = RldsOptions
+    options: RldsOptions
+
+    @classmethod
+    def detect(cls, path: Path) -> bool:
+        return is_rlds_dir(path)
+
+    def episodes(self, camera: str | None, out: Path) -> list[Episode]:
+        """The episodes of the RLDS split, read from its LeRobot copy at `<out>/D` (made first when missing or
+        stale), numbered as the source numbers them; `camera` (a copy video key) first in Episode.cameras. An
+        episode the copy left out is one that fails its check with its error."""
+        copy = self._copy(out)
+        dataset = LeRobotV3Dataset(copy.root)
+        episodes = dataset_episodes(dataset, camera, copy.source_episodes)
+        cameras = episodes[0].cameras if episodes else (camera or dataset.video_keys[0],)
+        for index, error in copy.skipped:
+            unread = functools.partial(_unreadable, error)
+            episodes.append(Episode(str(dataset.root), index, "", dataset.fps, 0, cameras, unread, unread, error))
+        return sorted(episodes, key=lambda ep: ep.index)
+
+    def d_copy(self, out: Path, video_mode: VideoMode) -> Conversion:
+        """D at `<out>/D`: kept if complete and made from the same files with the same options, else (re)written
+        in a TensorFlow child process (video encoded: `video_mode` does not apply)."""
+        return self._copy(out)
+
+    def _copy(self, out: Path) -> Conversion:
+        out = out / D_DIR
+        plan = plan_rlds(self.path, self.options)
+        options, files = _options(plan), rlds_files(plan)
+        before = fingerprint(files)
+        kept = reused_copy(out, {"format": FORMAT, "source": plan.root, "options": options, "files": before})
+        if kept is not None:
+            return kept
+        check_output(Path(plan.root), out)
+        (out / SOURCE_MAP_PATH).unlink(missing_ok=True)  # an old copy stays marked unfinished until the new one is done
+        report = run_tf_child(
+            "tread_local.sources.rlds_tf",
+            {"plan": asdict(plan), "out": str(out)},
+            DatasetError,
+            f"RLDS conversion of {plan.root}",
+        )
+        if fingerprint(files) != before:
+            raise DatasetError(f"{plan.root}: the source changed while it was converted; run again")
+        record = {
+            "format": FORMAT,
+            "source": plan.root,
+            "options": options,
+            "fps": plan.fps,
+            "files": before,
+            "plan": asdict(plan),
+            "episodes": [{"source_episode": i, "file": f} for i, f in report["written"]],
+            "skipped": [{"source_episode": i, "file": f, "error": why} for i, f, why in report["skipped"]],
+        }
+        write_record(out, record)
+        return conversion(out, record, report["frames"], reused=False)
 
 
 def _unreadable(error: str, *args: object) -> Any:
@@ -277,7 +305,7 @@ def _split_files(root: Path, info: dict[str, Any], split: str) -> tuple[tuple[st
     splits = {s.get("name"): s for s in info.get("splits", [])}
     if split not in splits:
         raise DatasetError(
-            f"{root / INFO_FILE}: field 'splits': no split {split!r} (rlds.split; "
+            f"{root / INFO_FILE}: field 'splits': no split {split!r} (source.options.split; "
             f"splits: {', '.join(map(str, splits)) or 'none'})"
         )
     if info.get("fileFormat", "tfrecord") != "tfrecord":
