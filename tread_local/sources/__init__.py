@@ -24,7 +24,12 @@ from tread_local.sources.rlds import INFO_FILE as RLDS_INFO
 from tread_local.sources.rlds import RldsSource
 
 # The input formats, in the order open_source tries them: the first whose detect(path) holds reads the path.
-SOURCES: tuple[type[Source], ...] = (LeRobotV3Source, LeRobotV21Source, RldsSource, LiberoHdf5Source)
+SOURCES: tuple[type[Source], ...] = (
+    LeRobotV3Source,
+    LeRobotV21Source,
+    RldsSource,
+    LiberoHdf5Source,
+)
 
 
 def open_source(path: str | Path, options: Mapping[str, Any] | None = None, where: str = "config") -> Source:
