@@ -104,7 +104,7 @@ def _child(spec: dict) -> dict:
     from tread_local.sources import open_source
 
     config = load_config(None, {"dataset": spec["dataset"], "output": spec["out"]})
-    source = open_source(config.dataset)
+    source = open_source(config.dataset, config.source.options)
     out = config.output_dir / "D"
     files = source.files()
     before = _max_rss_mb(resource.RUSAGE_SELF), _max_rss_mb(resource.RUSAGE_CHILDREN)
