@@ -83,6 +83,7 @@ STATE_PARTS: tuple[tuple[tuple[str, ...], ...], ...] = (
 DEFAULT_FPS = 20  # LIBERO's control_freq
 MIN_FRAMES = 2  # fewer frames show no motion to decompose or segment
 SUFFIXES = (".hdf5", ".h5")
+FORMAT = "libero_hdf5"  # as D's record names it
 _DEMO = re.compile(r"demo_(\d+)")
 
 
@@ -234,7 +235,7 @@ def convert_libero(source: str | Path, out: str | Path, *, fps: int | None = Non
         raise
     demos = {d.index: d for d in src.demos}
     record = {
-        "format": "libero_hdf5",
+        "format": FORMAT,
         "source": str(src.root.resolve()),
         "options": {"fps": fps, "unflip": unflip},
         "fps": int(rates[0]),
@@ -258,7 +259,7 @@ class LiberoOptions(SourceOptions):
 
 @dataclass(frozen=True)
 class LiberoHdf5Source(Source):
-    format = "libero_hdf5"
+    format = FORMAT
     options_model = LiberoOptions
     options: LiberoOptions
 
