@@ -35,6 +35,14 @@ Episode, whose frame and array readers raise EpisodeError naming the file, the d
 field, so the pipeline fails that episode alone. A file without a usable
 ``problem_info.language_instruction`` gives its episodes the instruction "", which fails them
 at stage 1, as a LeRobot episode without a task does.
+
+The LeRobot v3.0 copy (`tread convert libero`, and D when relabelling HDF5 input): the source's episodes
+are written in index order through formats.lerobot_v3.write_dataset (one mp4 per episode and camera,
+replaced atomically): features ``observation.images.image`` and ``observation.images.image2`` (videos),
+``observation.state`` and ``action``; task = the file's instruction. A demo that cannot be read (its
+Episode raises EpisodeError, or it has no instruction) is skipped, so a copy's episode numbers can differ
+from the source's. ``meta/tread_source.json`` (sources/copy.py) records the source episode, file and demo
+of each copy episode, the skipped ones with their errors, the options and the source files' fingerprint.
 """
 
 from __future__ import annotations
@@ -49,9 +57,20 @@ from typing import Any
 
 import h5py
 import numpy as np
+from pydantic import Field
 
 from tread_local.episodes import Episode, EpisodeError
-from tread_local.formats.lerobot_v3 import DatasetError
+from tread_local.formats.lerobot_v3 import DatasetError, NewEpisode, write_dataset
+from tread_local.sources.base import D_DIR, Source, SourceOptions, VideoMode
+from tread_local.sources.copy import (
+    SOURCE_MAP_PATH,
+    Conversion,
+    check_output,
+    conversion,
+    fingerprint,
+    reused_copy,
+    write_record,
+)
 
 AGENT_CAMERA = "observation.images.image"
 WRIST_CAMERA = "observation.images.image2"
@@ -64,6 +83,7 @@ STATE_PARTS: tuple[tuple[tuple[str, ...], ...], ...] = (
 DEFAULT_FPS = 20  # LIBERO's control_freq
 MIN_FRAMES = 2  # fewer frames show no motion to decompose or segment
 SUFFIXES = (".hdf5", ".h5")
+FORMAT = "libero_hdf5"  # as D's record names it
 _DEMO = re.compile(r"demo_(\d+)")
 
 
@@ -114,7 +134,7 @@ class Demo:
         return f"{head}: field '{self.group}/{path}'" if path else f"{head} ({self.group})"
 
 
-class LiberoHdf5Source:
+class LiberoDemos:
     """One Episode per demo of a LIBERO HDF5 file or folder of files, read lazily (see the module doc)."""
 
     def __init__(
@@ -176,7 +196,104 @@ def open_libero_hdf5(
     path: str | Path, camera: str | None = None, *, fps: float | None = None, unflip: bool = True
 ) -> list[Episode]:
     """One Episode per demo, in index order; `camera` (default: agentview) comes first in Episode.cameras."""
-    return LiberoHdf5Source(path, camera, fps=fps, unflip=unflip).episodes
+    return LiberoDemos(path, camera, fps=fps, unflip=unflip).episodes
+
+
+def convert_libero(source: str | Path, out: str | Path, *, fps: int | None = None, unflip: bool = True) -> Conversion:
+    """Write the LIBERO HDF5 file or folder `source` as a LeRobot v3.0 dataset at `out` (see the module doc).
+
+    `fps` (default: the files' control rate, 20 in LIBERO) must be an int, as LeRobot's info.json
+    holds it; `unflip` rotates the stored (upside-down) images upright, see sources.libero_hdf5.
+    """
+    src = LiberoDemos(source, fps=fps, unflip=unflip)
+    out = Path(out)
+    check_output(src.root, out)
+    rates = sorted({ep.fps for ep in src.episodes})
+    if len(rates) != 1 or float(rates[0]) != int(rates[0]):
+        raise DatasetError(f"{src.root}: control rates {rates} are not one whole number of Hz; give fps (--fps)")
+    written: list[int] = []
+    skipped: list[tuple[int, str]] = []
+
+    def episodes() -> Iterator[NewEpisode]:
+        for ep in src.episodes:
+            try:
+                episode = _new_episode(ep)
+            except EpisodeError as e:
+                skipped.append((ep.index, str(e)))
+                continue
+            written.append(ep.index)
+            yield episode
+
+    (out / SOURCE_MAP_PATH).unlink(missing_ok=True)  # an old copy stays marked unfinished until the new one is done
+    try:
+        write_dataset(out, fps=int(rates[0]), episodes=episodes(), robot_type=src.robot_type)
+    except DatasetError:
+        if skipped and not written:
+            raise DatasetError(
+                f"{src.root}: no demo could be converted ({len(skipped)} skipped; first: {skipped[0][1]})"
+            ) from None
+        raise
+    demos = {d.index: d for d in src.demos}
+    record = {
+        "format": FORMAT,
+        "source": str(src.root.resolve()),
+        "options": {"fps": fps, "unflip": unflip},
+        "fps": int(rates[0]),
+        "files": fingerprint(src.files),
+        "episodes": [{"source_episode": i, "file": str(demos[i].file), "demo": demos[i].name} for i in written],
+        "skipped": [
+            {"source_episode": i, "file": str(demos[i].file), "demo": demos[i].name, "error": why} for i, why in skipped
+        ],
+    }
+    write_record(out, record)
+    kept = set(written)
+    return conversion(out, record, sum(ep.length for ep in src.episodes if ep.index in kept), reused=False)
+
+
+class LiberoOptions(SourceOptions):
+    """`source.options` of LIBERO HDF5 input (those of `tread convert libero`)."""
+
+    fps: int | None = Field(None, ge=1)  # None: the files' control rate (20 in LIBERO)
+    unflip: bool = True  # rotate the stored (upside-down) images upright
+
+
+@dataclass(frozen=True)
+class LiberoHdf5Source(Source):
+    format = FORMAT
+    options_model = LiberoOptions
+    options: LiberoOptions
+
+    @classmethod
+    def detect(cls, path: Path) -> bool:
+        return is_hdf5_path(path)
+
+    def episodes(self, camera: str | None, out: Path) -> list[Episode]:
+        return open_libero_hdf5(self.path, camera, fps=self.options.fps, unflip=self.options.unflip)
+
+    def d_copy(self, out: Path, video_mode: VideoMode) -> Conversion:
+        """D at `<out>/D`: kept if complete and made from the same files with the same options, else
+        (re)written by convert_libero (video encoded: `video_mode` does not apply)."""
+        fps, unflip = self.options.fps, self.options.unflip
+        wanted = {
+            "format": self.format,
+            "source": str(self.path.resolve()),
+            "options": {"fps": fps, "unflip": unflip},
+            "files": fingerprint(libero_files(self.path)),
+        }
+        kept = reused_copy(out / D_DIR, wanted)
+        return kept or convert_libero(self.path, out / D_DIR, fps=fps, unflip=unflip)
+
+    def files(self) -> list[Path]:
+        return list(libero_files(self.path))
+
+
+def _new_episode(ep: Episode) -> NewEpisode:
+    if not ep.instruction.strip():
+        raise EpisodeError(
+            f"{ep.source}: episode {ep.index}: attribute 'data/problem_info': no language_instruction for the task"
+        )
+    frames = {camera: ep.frames(camera, range(ep.length)) for camera in ep.cameras}
+    return NewEpisode(task=ep.instruction, frames=frames, arrays=ep.arrays())
 
 
 # --------------------------------------------------------------------------------------------
