@@ -29,11 +29,11 @@ from tread_local.config import load_config
 from tread_local.episodes import EpisodeError
 from tread_local.executors import local
 from tread_local.export.mix import MIXTURE_FILE, Mixture
-from tread_local.export.openpi import export_openpi
-from tread_local.export.rlds import prepare_rlds
 from tread_local.formats.lerobot_v3 import DatasetError, LeRobotV3Dataset
 from tread_local.formats.lerobot_v21 import LeRobotV21Dataset
 from tread_local.formats.openpi_norm import NORM_STATS_FILE
+from tread_local.hooks.openpi import export_openpi
+from tread_local.hooks.rlds import prepare_rlds
 from tread_local.kinematics import LIBERO_LAYOUT, signals
 from tread_local.labels import read_labels
 from tread_local.remix.data import DataSettings, load_mixture_data

@@ -23,7 +23,10 @@ from typer.testing import CliRunner
 from tread_local.cli import app
 from tread_local.config import load_config
 from tread_local.executors import local
-from tread_local.export.hooks import (
+from tread_local.export.mix import build_mixture
+from tread_local.formats.lerobot_v3 import DatasetError, LeRobotV3Dataset
+from tread_local.formats.openpi_norm import NORM_STATS_FILE
+from tread_local.hooks.lerobot import (
     POLICIES,
     HookError,
     TrainSettings,
@@ -31,10 +34,7 @@ from tread_local.export.hooks import (
     script_args,
     write_train_script,
 )
-from tread_local.export.mix import build_mixture
-from tread_local.export.norm_stats import compute_norm_stats, write_norm_stats
-from tread_local.formats.lerobot_v3 import DatasetError, LeRobotV3Dataset
-from tread_local.formats.openpi_norm import NORM_STATS_FILE
+from tread_local.hooks.norm_stats import compute_norm_stats, write_norm_stats
 from tread_local.labels import read_labels
 from tread_local.sources import open_source
 

@@ -28,10 +28,7 @@ from tread_local.cli import app
 from tread_local.config import load_config
 from tread_local.episodes import EpisodeError
 from tread_local.executors import local
-from tread_local.export.hooks import HookError, TrainSettings
 from tread_local.export.mix import MIXTURE_FILE, build_mixture
-from tread_local.export.norm_stats import compute_norm_stats, serialize
-from tread_local.export.openpi import OPENPI_NAMES, _pick_cameras, config_block, export_openpi
 from tread_local.formats.lerobot_v3 import (
     DatasetError,
     LeRobotV3Dataset,
@@ -39,6 +36,9 @@ from tread_local.formats.lerobot_v3 import (
     write_subepisodes,
 )
 from tread_local.formats.lerobot_v21 import video_files, write_v21
+from tread_local.hooks.lerobot import HookError, TrainSettings
+from tread_local.hooks.norm_stats import compute_norm_stats, serialize
+from tread_local.hooks.openpi import OPENPI_NAMES, _pick_cameras, config_block, export_openpi
 from tread_local.labels import read_labels
 from tread_local.sources import open_source
 

@@ -30,9 +30,9 @@ from tread_local.cli import app
 from tread_local.config import load_config
 from tread_local.executors import local
 from tread_local.export.mix import build_mixture
-from tread_local.export.octo import REPORT_FILE
-from tread_local.export.rlds import export_rlds
 from tread_local.formats.lerobot_v3 import LeRobotV3Dataset
+from tread_local.hooks.octo import REPORT_FILE
+from tread_local.hooks.rlds import export_rlds
 from tread_local.labels import read_labels
 from tread_local.sources import open_source
 from tread_local.sources.copy import SOURCE_MAP_PATH

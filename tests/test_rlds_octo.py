@@ -26,7 +26,8 @@ from tread_local.cli import app
 from tread_local.config import load_config
 from tread_local.executors import local
 from tread_local.export.mix import MIXTURE_FILE, Mixture, build_mixture
-from tread_local.export.octo import (
+from tread_local.formats.lerobot_v3 import LeRobotV3Dataset
+from tread_local.hooks.octo import (
     CONFIG_FILE,
     OCTO_MAX_TOKENS,
     REPORT_FILE,
@@ -38,7 +39,7 @@ from tread_local.export.octo import (
     estimate_t5_tokens,
     t5_counter,
 )
-from tread_local.export.rlds import (
+from tread_local.hooks.rlds import (
     LANGUAGE_KEY,
     UNSAMPLED_KEY,
     RldsError,
@@ -49,8 +50,7 @@ from tread_local.export.rlds import (
     split_validation,
     step_instructions,
 )
-from tread_local.export.settings import OctoSettings
-from tread_local.formats.lerobot_v3 import LeRobotV3Dataset
+from tread_local.hooks.settings import OctoSettings
 from tread_local.labels import read_labels, write_labels
 from tread_local.sources import open_source
 

@@ -17,7 +17,6 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as npst
 
 from tread_local.episodes import EpisodeError
-from tread_local.export.norm_stats import compute_norm_stats
 from tread_local.formats import stats
 from tread_local.formats.lerobot_v3 import (
     DatasetError,
@@ -30,6 +29,7 @@ from tread_local.formats.lerobot_v3 import (
     writer,
 )
 from tread_local.formats.stats import QUANTILES, Moments, exact_stats, moments_of, quantiles
+from tread_local.hooks.norm_stats import compute_norm_stats
 
 FPS = 10
 

@@ -16,7 +16,7 @@ from tread_local.backends.base import BackendStopped
 from tread_local.cards import TINY_CARD, ModelCard, all_cards, card_rows, load_card
 from tread_local.config import RunConfig, load_config, parse_override
 from tread_local.errors import ConfigError, MissingInput, TreadError
-from tread_local.export.settings import REMIX_SMOOTHING, REMIX_STEP_SIZE, OctoSettings, TrainSettings
+from tread_local.hooks.settings import REMIX_SMOOTHING, REMIX_STEP_SIZE, OctoSettings, TrainSettings
 from tread_local.labels import LABELS_FILE, STAGES, LabelStore, Stage
 
 P = ParamSpec("P")
@@ -634,9 +634,9 @@ def stats_cmd(
     ] = None,
 ) -> None:
     """Write openpi's norm_stats.json (state, actions: mean, std, q01, q99 per dimension) and print it."""
-    from tread_local.export.norm_stats import write_norm_stats
     from tread_local.formats.lerobot_v3 import LeRobotV3Dataset
     from tread_local.formats.openpi_norm import openpi_features
+    from tread_local.hooks.norm_stats import write_norm_stats
 
     path, stats = write_norm_stats(dataset, output)
     sources = ", ".join(
@@ -654,7 +654,7 @@ def stats_cmd(
 hooks_app = typer.Typer(help="Training commands for a materialised mixture.", no_args_is_help=True)
 app.add_typer(hooks_app, name="hooks")
 
-# The hooks' shared options. Their defaults are the settings models' (tread_local/export/settings.py).
+# The hooks' shared options. Their defaults are the settings models' (tread_local/hooks/settings.py).
 TRAIN_DEFAULTS, OCTO_DEFAULTS = TrainSettings(), OctoSettings()
 MixtureOpt = Annotated[
     Path,
@@ -693,7 +693,7 @@ def hooks_lerobot_cmd(
     ] = None,
 ) -> None:
     """Write <mixture>/train_<policy>.sh: the lerobot-train (lerobot 0.4.4) command for the mixture, and print it."""
-    from tread_local.export.hooks import write_train_script
+    from tread_local.hooks.lerobot import write_train_script
 
     settings = TrainSettings(
         steps=steps,
@@ -739,7 +739,7 @@ def hooks_openpi_cmd(
     decay_lr: DecayLrOpt = TRAIN_DEFAULTS.decay_lr,
 ) -> None:
     """Write <mixture>/openpi/: the mixture as LeRobot v2.1, openpi norm stats and a TrainConfig block; print the steps."""  # noqa: E501 - typer help text: a line break would show in --help
-    from tread_local.export.openpi import export_openpi
+    from tread_local.hooks.openpi import export_openpi
 
     settings = TrainSettings(steps=steps, batch_size=batch_size, lr=lr, warmup_steps=warmup_steps, decay_lr=decay_lr)
     result = export_openpi(
@@ -786,7 +786,7 @@ def hooks_octo_cmd(
     ] = False,
 ) -> None:
     """Write <mixture>/rlds/ (D and D_A/D_H as RLDS), octo_finetune_config.py and octo_report.json; print how to run Octo."""  # noqa: E501 - typer help text: a line break would show in --help
-    from tread_local.export.octo import OCTO_MAX_TOKENS, run_instructions, write_octo_hook
+    from tread_local.hooks.octo import OCTO_MAX_TOKENS, run_instructions, write_octo_hook
 
     settings = OctoSettings(
         steps=steps,

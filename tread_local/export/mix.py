@@ -56,8 +56,8 @@ from tread_local.atomic import FolderKind, dump_json
 from tread_local.config import RunConfig
 from tread_local.errors import TreadError, first_problem
 from tread_local.export.datasets import VARIANTS, sub_episodes
-from tread_local.export.settings import REMIX_SMOOTHING, REMIX_STEP_SIZE
 from tread_local.formats.lerobot_v3 import INFO_PATH, LeRobotV3Dataset, SubEpisode, write_subepisodes
+from tread_local.hooks.settings import REMIX_SMOOTHING, REMIX_STEP_SIZE
 from tread_local.labels import EpisodeLabels
 from tread_local.sources import run_episodes
 from tread_local.sources.base import Source

@@ -43,7 +43,7 @@ from tread_local.export.mix import (
     replan,
     write_materialised,
 )
-from tread_local.export.settings import REMIX_SMOOTHING, REMIX_STEP_SIZE
+from tread_local.hooks.settings import REMIX_SMOOTHING, REMIX_STEP_SIZE
 from tread_local.remix.data import DataSettings, Encoder, MixtureData, load_mixture_data
 from tread_local.remix.policy import BCPolicy, PolicySettings
 from tread_local.remix.update import normalised, proxy_objective, running_mean, update_weights

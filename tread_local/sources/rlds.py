@@ -14,7 +14,7 @@ field, no language, no steps) is left out of the copy with a one-line error nami
 episode and field, and the others are complete.
 
 Only the features are read here (JSON); which image, language, state and action features to use is
-checked against them before TensorFlow starts. The RLDS written back (export/rlds.py) copies the
+checked against them before TensorFlow starts. The RLDS written back (hooks/rlds.py) copies the
 source's own steps, so that D_A / D_H keep its feature names and encoded images.
 """
 

@@ -3,7 +3,7 @@
 `read_episodes` reads a split's episodes shard by shard and record by record (so a truncated shard
 loses only its own episodes from the damaged record on), with every Image feature left encoded; the
 conversion (``python -m tread_local.sources.rlds_tf``, called by sources/rlds.py) decodes the chosen
-images and writes the LeRobot v3.0 copy; export/rlds.py writes segments of the same steps back.
+images and writes the LeRobot v3.0 copy; hooks/rlds.py writes segments of the same steps back.
 """
 
 from __future__ import annotations

@@ -8,7 +8,7 @@ writes, under ``MIXDIR/openpi/``::
 
     <repo_id>/                                   the mixture as LeRobot v2.1 (formats/lerobot_v21.py);
                                                  so HF_LEROBOT_HOME=MIXDIR/openpi
-    assets/<config>/<repo_id>/norm_stats.json    openpi's norm stats (export/norm_stats.py), where the
+    assets/<config>/<repo_id>/norm_stats.json    openpi's norm stats (hooks/norm_stats.py), where the
                                                  config's assets_base_dir points: openpi loads them from
                                                  <assets_base_dir>/<config name>/<asset_id = repo_id>
     <config>.py                                  a block to append to openpi's training/config.py
@@ -56,14 +56,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from tread_local.atomic import write_atomic
-from tread_local.export.hooks import check_mixture
-from tread_local.export.norm_stats import compute_norm_stats, serialize
-from tread_local.export.render import render
-from tread_local.export.settings import HookError, TrainSettings
 from tread_local.formats.features import NAMES, either
 from tread_local.formats.lerobot_v3 import LeRobotV3Dataset
 from tread_local.formats.lerobot_v21 import ENCODINGS, V21Report, write_v21
 from tread_local.formats.openpi_norm import NORM_STATS_FILE, OPENPI_ROLES, openpi_features
+from tread_local.hooks.lerobot import check_mixture
+from tread_local.hooks.norm_stats import compute_norm_stats, serialize
+from tread_local.hooks.render import render
+from tread_local.hooks.settings import HookError, TrainSettings
 from tread_local.sources.libero_hdf5 import WRIST_CAMERA as LIBERO_WRIST_CAMERA
 
 OPENPI_PEAK_LR = 2.5e-5  # _optimizer.CosineDecaySchedule's default peak_lr, as pi0_libero and pi0_fast_libero train

@@ -11,7 +11,7 @@ own config (policies/pi0_fast/configuration_pi0_fast.py and the pi0 / smolvla on
 ``n_action_steps``, ``dtype``, ``gradient_checkpointing``); the same test builds each policy's config
 from the script's ``--policy.*`` flags with the installed lerobot, so its own checks run on them too.
 
-The defaults (``TrainSettings`` in tread_local/export/settings.py, ``POLICIES`` below) follow the
+The defaults (``TrainSettings`` in tread_local/hooks/settings.py, ``POLICIES`` below) follow the
 paper's pi0-FAST fine-tune and openpi's recipe it mirrors: 30k steps, batch 32, AdamW at the policy's
 own peak lr (2.5e-5 for pi0 and pi0-FAST, 1e-4 for SmolVLA) with 1000 warm-up steps and cosine
 decay to 2.5e-6 over the run (lerobot's ``CosineDecayWithWarmupSchedulerConfig``, which the
@@ -28,10 +28,10 @@ from pathlib import Path
 
 from tread_local.atomic import write_atomic
 from tread_local.export.mix import MIXTURE_FILE, Mixture
-from tread_local.export.render import render
-from tread_local.export.settings import HookError, TrainSettings
 from tread_local.formats.features import NAMES, feature_for
 from tread_local.formats.lerobot_v3 import LeRobotV3Dataset
+from tread_local.hooks.render import render
+from tread_local.hooks.settings import HookError, TrainSettings
 
 
 @dataclass(frozen=True)

@@ -44,7 +44,7 @@ all of a mixture's datasets, so no source episode trains in one dataset and vali
 source. Octo's dataset statistics (``split="all"``) count every frame once; the mixture's weights do not
 use them (``balance_weights=False``), so the held-out episodes do not shift the ratio.
 
-TensorFlow runs in a child process (``python -m tread_local.export.rlds``): TensorFlow and triton
+TensorFlow runs in a child process (``python -m tread_local.hooks.rlds``): TensorFlow and triton
 (vLLM's) both carry LLVM, and importing TensorFlow before triton in one process aborts it. Everything
 that can be checked without TensorFlow (dataset, cameras, features, labels) is checked here first;
 the dataset is built in a temporary folder next to the target and renamed into place, so a failure
@@ -312,7 +312,7 @@ def build_rlds(jobs: Sequence[RldsJob], data_dir: str | Path, val: Collection[in
     with tempfile.TemporaryDirectory(prefix=".rlds.tmp-", dir=data_dir) as stage:
         specs = [{**j.spec, "data_dir": stage, "val": val} for j in jobs]
         what = f"RLDS export of {', '.join(j['root'] for j in specs)}"
-        reports = run_tf_child("tread_local.export.rlds", specs, RldsError, what)
+        reports = run_tf_child("tread_local.hooks.rlds", specs, RldsError, what)
         old = Path(tempfile.mkdtemp(prefix=".rlds.old-", dir=data_dir))
         try:
             for job in jobs:

@@ -3,7 +3,7 @@
 Writes, next to the mixture (``MIXDIR`` holds mixture.json from ``tread mix``):
 
 * ``MIXDIR/rlds/tread_d/1.0.0`` and ``MIXDIR/rlds/tread_d_a/1.0.0`` (or ``tread_d_h``): the RLDS exports
-  of D and the mixture's variant (tread_local/export/rlds.py), replaced as a whole, atomically. Their
+  of D and the mixture's variant (tread_local/hooks/rlds.py), replaced as a whole, atomically. Their
   ``val`` splits are held out: ``val_fraction`` (5%) of the source episodes both datasets hold, drawn
   with ``val_seed``, each with all its sub-episodes, so nothing validated on was trained on in either;
 * ``MIXDIR/octo_finetune_config.py``: an Octo config file in the style of octo's
@@ -11,7 +11,7 @@ Writes, next to the mixture (``MIXDIR`` holds mixture.json from ``tread mix``):
   ``make_interleaved_dataset(dataset_kwargs_list, sample_weights=mixture.json's weights,
   balance_weights=False)`` (the weights already are frame shares; balancing would multiply them by
   the datasets' sizes again, see mix.py), with the paper's settings (``OctoSettings`` in
-  tread_local/export/settings.py): Octo-Small 1.5
+  tread_local/hooks/settings.py): Octo-Small 1.5
   (``hf://rail-berkeley/octo-small-1.5``), 50k steps, batch 256, linear warm-up (2000 steps) then
   cosine decay from a peak lr of 3e-4, primary + wrist images, proprio (a new LowdimObsTokenizer,
   as octo's examples/02_finetune_new_observation_action.py adds one), ``language_key`` glob
@@ -43,15 +43,15 @@ from pydantic import BaseModel, ConfigDict
 
 from tread_local.atomic import FolderKind, dump_json, staged_dir, write_atomic
 from tread_local.export.mix import MIXTURE_FILE, Mixture
-from tread_local.export.render import render
-from tread_local.export.rlds import (
+from tread_local.hooks.render import render
+from tread_local.hooks.rlds import (
     RldsError,
     RldsResult,
     build_rlds,
     prepare_rlds,
     split_validation,
 )
-from tread_local.export.settings import OctoHookError, OctoSettings
+from tread_local.hooks.settings import OctoHookError, OctoSettings
 from tread_local.labels import EpisodeLabels, read_labels
 
 OCTO_MAX_TOKENS = 16  # octo's text_processor: HFTokenizer("t5-base", max_length=16, truncation=True)

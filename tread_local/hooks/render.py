@@ -1,4 +1,4 @@
-"""The generated training files' text: Jinja templates in export/templates/, rendered exactly.
+"""The generated training files' text: Jinja templates in hooks/templates/, rendered exactly.
 
 The hooks (hooks.py, openpi.py, octo.py) keep the logic (validation, weights, dataset kwargs) and pass
 plain values; the templates hold the files' text. Set up like prompts.py's environment (a missing value

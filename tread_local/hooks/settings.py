@@ -41,7 +41,7 @@ class _Settings(BaseModel):
 
 
 class TrainSettings(_Settings):
-    """lerobot-train's and openpi's training run (tread_local/export/hooks.py and openpi.py say where each goes)."""
+    """lerobot-train's and openpi's training run (tread_local/hooks/lerobot.py and openpi.py say where each goes)."""
 
     error = HookError
     what = "training settings"
@@ -58,7 +58,7 @@ class TrainSettings(_Settings):
 
 
 class OctoSettings(_Settings):
-    """Octo's fine-tuning run (tread_local/export/octo.py)."""
+    """Octo's fine-tuning run (tread_local/hooks/octo.py)."""
 
     error = OctoHookError
     what = "Octo settings"
