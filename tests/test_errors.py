@@ -84,7 +84,7 @@ def test_every_error_class_of_the_package_is_a_tread_error():
 def test_the_cli_prints_a_tread_error_as_one_line_and_lets_a_bug_show_its_traceback(monkeypatch, tmp_path):
     from typer.testing import CliRunner
 
-    import tread_local.cli as cli
+    import tread_local.cli.common as cli
     from tread_local.errors import ConfigError
 
     def config_error(*args, **kwargs):
