@@ -101,10 +101,10 @@ def _cpu_s() -> float:
 def _child(spec: dict) -> dict:
     from tread_local.config import load_config
     from tread_local.export.datasets import _own_bytes
-    from tread_local.sources import open_source
+    from tread_local.sources import config_source
 
     config = load_config(None, {"dataset": spec["dataset"], "output": spec["out"]})
-    source = open_source(config.dataset, config.source.options)
+    source = config_source(config)
     out = config.output_dir / "D"
     files = source.files()
     before = _max_rss_mb(resource.RUSAGE_SELF), _max_rss_mb(resource.RUSAGE_CHILDREN)

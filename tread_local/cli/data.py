@@ -45,10 +45,10 @@ def eval_cmd(
         segmentation_table,
         summary_lines,
     )
-    from tread_local.sources import open_source
+    from tread_local.sources import config_source
 
     cfg = _config(config, dataset, output, None, set_)
-    source = open_source(cfg.dataset, cfg.source.options, str(config or "config"))
+    source = config_source(cfg, str(config or "config"))
     record, path = run_eval(cfg, source, ground_truth, json_out, paraphrases=paraphrases)
     out = Console()
     out.print(segmentation_table(record))
@@ -79,10 +79,10 @@ def report_cmd(
     """Write a static HTML report of a run: film strips, timelines, paraphrases, repairs, failures, eval metrics (no VLM calls)."""  # noqa: E501 - typer help text: a line break would show in --help
     from tread_local.report.build import report_run
     from tread_local.report.media import MediaSettings
-    from tread_local.sources import open_source
+    from tread_local.sources import config_source
 
     cfg = _config(config, dataset, output, None, set_)
-    source = open_source(cfg.dataset, cfg.source.options, str(config or "config"))
+    source = config_source(cfg, str(config or "config"))
     result = report_run(
         cfg, source, report_dir, ground_truth, paraphrases=paraphrases, media=MediaSettings(previews=previews)
     )

@@ -61,10 +61,10 @@ def export_cmd(
 ) -> None:
     """Write D_A and D_H from an existing labels.jsonl (no VLM calls)."""
     from tread_local.export.datasets import export_datasets
-    from tread_local.sources import open_source
+    from tread_local.sources import config_source
 
     cfg = _config(config, dataset, output, None, set_)
-    source = open_source(cfg.dataset, cfg.source.options, str(config or "config"))
+    source = config_source(cfg, str(config or "config"))
     with _labelled(cfg, "export") as store:
         results = export_datasets(cfg, source, store.records())
     for x in results:

@@ -51,10 +51,10 @@ def mix_cmd(
 ) -> None:
     """Build the training mixture of D with D_A or D_H: weights (mixture.json) and one dataset (no VLM calls)."""
     from tread_local.export.mix import build_mixture
-    from tread_local.sources import open_source
+    from tread_local.sources import config_source
 
     cfg = _config(config, dataset, output, None, set_)
-    source = open_source(cfg.dataset, cfg.source.options, str(config or "config"))
+    source = config_source(cfg, str(config or "config"))
     with _labelled(cfg, "mix") as store:
         result = build_mixture(
             cfg,

@@ -13,7 +13,7 @@ from tread_local.finish import RunSummary, finish_run
 from tread_local.labels import STAGES, Stage
 from tread_local.lock import output_lock
 from tread_local.runner import run_stages
-from tread_local.sources import open_source, run_episodes
+from tread_local.sources import config_source, run_episodes
 
 
 def run(
@@ -30,7 +30,7 @@ def run(
     engine to use instead of the config's (tests); it is not closed here. `where`: the config file,
     as errors in its engine settings name it."""
     engine = Engine(engine_spec(config, where), None if backend is None else lambda _: backend)
-    source = open_source(config.dataset, config.source.options, where)  # a wrong dataset path creates no output folder
+    source = config_source(config, where)  # a wrong dataset path creates no output folder
     console = console or Console(stderr=True)
     with output_lock(config.output_dir):
         episodes = run_episodes(config, source)

@@ -51,7 +51,7 @@ from tread_local.finish import RunSummary, finish_run
 from tread_local.labels import LABELS_FILE, STAGES, LabelStore, Stage
 from tread_local.lock import output_lock
 from tread_local.runner import StagesReport, run_fingerprints, run_stages
-from tread_local.sources import open_source, run_episodes
+from tread_local.sources import config_source, run_episodes
 from tread_local.sources.base import Source
 
 # Environment a worker needs to find the same weights and stay offline, wherever it runs.
@@ -340,7 +340,7 @@ def run(
     config = absolute_paths(config)  # the workers' working folder is not this one
     out, console = config.output_dir, console or Console(stderr=True)
     spec = engine_spec(config, where)  # the config's engine checked before any actor starts
-    source = open_source(config.dataset, config.source.options, where)  # handed to the actors as it is
+    source = config_source(config, where)  # handed to the actors as it is
     with output_lock(out):  # held to the end, the merge included
         LabelStore(out / LABELS_FILE).compact()  # what a killed local run left in the journal
         episodes = run_episodes(config, source)

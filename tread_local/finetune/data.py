@@ -53,7 +53,7 @@ from tread_local.schemas import (
     segmentation_json,
     time_grid,
 )
-from tread_local.sources import open_source, run_camera
+from tread_local.sources import config_source, run_camera
 from tread_local.stages import make_stages
 from tread_local.stages.base import StageContext, StageError, validate
 from tread_local.stages.decompose import DecomposeStage
@@ -105,7 +105,7 @@ def labels_examples(labels_path: Path, run: RunConfig, card: ModelCard, stages: 
             f"{counts['failed']} failed); finish a relabel run (tread relabel) first"
         )
     try:
-        source = open_source(run.dataset, run.source.options)  # once per fine-tune
+        source = config_source(run)  # once per fine-tune
         by_index = {ep.index: ep for ep in source.episodes(run.camera, run.output_dir)}
     except (DatasetError, EpisodeError, OSError) as e:
         raise FinetuneDataError(f"source dataset of {labels_path}: {e}") from None

@@ -59,6 +59,11 @@ def open_source(path: str | Path, options: Mapping[str, Any] | None = None, wher
     raise DatasetError(f"{path}: dataset folder or file does not exist")
 
 
+def config_source(config: RunConfig, where: str = "config") -> Source:
+    """The dataset a run config names, as its format's Source: open_source with the config's source.options."""
+    return open_source(config.dataset, config.source.options, where)
+
+
 def run_episodes(config: RunConfig, source: Source) -> list[Episode]:
     """The episodes of `source` a run config names (`episodes`, in its order; default: all), then those its
     `select` section keeps, metadata only."""
