@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import shutil
-import sys
 import tempfile
 import time
 from collections.abc import Sequence
@@ -122,8 +121,7 @@ def synthetic(n: int, size: int, seed: int = 0) -> tuple[dict[int, EpisodeLabels
 
 
 def _browse(index: Path) -> tuple[float, float]:
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-    from headless_chromium import Chromium
+    from tread_local.testing.headless_chromium import Chromium
 
     browser = Chromium()
     try:

@@ -6,9 +6,10 @@ keeps it costs, what D adds on disk and how much memory the copy needs, per inpu
         [--work DIR] [--keep]
 
 Sources of N episodes (20-30 frames each, 64 x 64 coded frames) are built with the tests' writers
-(tests/source_writers.py): RLDS with tensorflow-datasets' own writer (one shard per 100 episodes), LeRobot
-v2.1 with lerobot 0.3.3 (AV1 mp4s), LIBERO HDF5 as h5py writes LIBERO's layout (one file per 50 demos, as
-LIBERO holds a task's demos). Building them is not measured; a built source is kept under --work and reused.
+(tread_local/testing/source_writers.py): RLDS with tensorflow-datasets' own writer (one shard per 100
+episodes), LeRobot v2.1 with lerobot 0.3.3 (AV1 mp4s), LIBERO HDF5 as h5py writes LIBERO's layout (one file
+per 50 demos, as LIBERO holds a task's demos). Building them is not measured; a built source is kept under
+--work and reused.
 
 Measured, each N in a fresh process (`--child`), through the source's Source.d_copy (what a run and `tread
 export` call): the first copy into <output>/D (seconds; ms per episode, wall and CPU: the process's and its
@@ -57,9 +58,7 @@ def build_source(kind: str, n: int, root: Path) -> tuple[Path, float]:
         return Path(built["path"]), built["seconds"]
     shutil.rmtree(root, ignore_errors=True)
     root.mkdir(parents=True)
-    if str(REPO / "tests") not in sys.path:
-        sys.path.insert(0, str(REPO / "tests"))
-    import source_writers
+    from tread_local.testing import source_writers
 
     lengths = lengths_of(n)
     tasks = [TASKS[e % len(TASKS)] for e in range(n)]

@@ -11,7 +11,6 @@ import pyarrow.parquet as pq
 import pytest
 from conftest import SchemaAnswers
 from rich.console import Console
-from test_lerobot_v3 import FPS, coded_episode
 
 from tread_local.cards import load_card
 from tread_local.config import RunConfig, load_config
@@ -23,6 +22,7 @@ from tread_local.labels import read_labels
 from tread_local.query import Image, Video
 from tread_local.stages import StageContext
 from tread_local.stages.decompose import DecomposeStage
+from tread_local.testing.coded_frames import FPS, coded_episode
 
 CAMERA = "observation.images.front"
 TASKS = ("debug", "pick up the red block and put it in the bowl")

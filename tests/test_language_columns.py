@@ -14,7 +14,6 @@ import pyarrow.parquet as pq
 import pytest
 from conftest import SchemaAnswers
 from rich.console import Console
-from test_lerobot_v3 import FPS, coded_episode
 
 from tread_local.config import load_config
 from tread_local.episodes import EpisodeError
@@ -33,6 +32,7 @@ from tread_local.formats.lerobot_v3.language import (
     write_language_dataset,
 )
 from tread_local.labels import read_labels
+from tread_local.testing.coded_frames import FPS, coded_episode
 
 LENGTHS = (12, 9)
 TASKS = ("stack the cups", "wipe the table")

@@ -18,9 +18,9 @@ pytest.importorskip("lerobot")
 pytest.importorskip("torchcodec")
 
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
-from test_lerobot_v3 import coded_episode, frame_code, read_codes
 
 from tread_local.formats.lerobot_v3 import LeRobotV3Dataset, SubEpisode, write_dataset, write_subepisodes
+from tread_local.testing.coded_frames import coded_episode, frame_code, read_codes
 
 FPS = 10
 CAMERA = "observation.images.front"

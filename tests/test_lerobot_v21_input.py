@@ -16,11 +16,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from conftest import SchemaAnswers
-from source_writers import V21_REPO_ID as REPO_ID
-from source_writers import v21_arrays as episode_arrays
-from source_writers import write_with_lerobot_033
 from test_bad_input import one_line_error
-from test_lerobot_v3 import coded_frames, frame_code, read_codes
 from test_openpi_v21 import _openpi_stubs, read_v21
 from typer.testing import CliRunner
 
@@ -39,6 +35,10 @@ from tread_local.labels import read_labels
 from tread_local.remix.data import DataSettings, load_mixture_data
 from tread_local.sources import open_source
 from tread_local.sources.copy import SOURCE_MAP_PATH
+from tread_local.testing.coded_frames import coded_frames, frame_code, read_codes
+from tread_local.testing.source_writers import V21_REPO_ID as REPO_ID
+from tread_local.testing.source_writers import v21_arrays as episode_arrays
+from tread_local.testing.source_writers import write_with_lerobot_033
 
 cli = CliRunner()
 FPS = 20

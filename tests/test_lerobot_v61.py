@@ -15,13 +15,13 @@ from pathlib import Path
 import pytest
 from conftest import SchemaAnswers
 from rich.console import Console
-from source_writers import REPO
 
 from tread_local.config import load_config
 from tread_local.executors import local
 from tread_local.formats.lerobot_v3 import LeRobotV3Dataset
 from tread_local.formats.lerobot_v3.language import FrameRow, episode_rows, write_language_dataset
 from tread_local.labels import read_labels
+from tread_local.testing.source_writers import REPO
 
 V61_DIR = Path(os.environ.get("TREAD_LEROBOT_V61_DIR", REPO / ".venv" / "lerobot-v61"))  # scripts/setup.sh
 READER = Path(__file__).with_name("lerobot_v61_reader.py")

@@ -17,9 +17,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from source_writers import INSTRUCTION, expected_arrays, upright, write_libero
 from test_bad_input import one_line_error
-from test_lerobot_v3 import coded_episode, frame_code, read_codes
 from typer.testing import CliRunner
 
 from tread_local.cli import app
@@ -30,6 +28,8 @@ from tread_local.sources import open_source
 from tread_local.sources.copy import SOURCE_MAP_PATH
 from tread_local.sources.lerobot_v3 import open_lerobot_v3
 from tread_local.sources.libero_hdf5 import AGENT_CAMERA, WRIST_CAMERA, open_libero_hdf5
+from tread_local.testing.coded_frames import coded_episode, frame_code, read_codes
+from tread_local.testing.source_writers import INSTRUCTION, expected_arrays, upright, write_libero
 
 cli = CliRunner()
 

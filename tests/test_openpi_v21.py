@@ -21,7 +21,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import SchemaAnswers
-from source_writers import V21_DIR
 from typer.testing import CliRunner
 
 from tread_local.cli import app
@@ -41,6 +40,7 @@ from tread_local.hooks.norm_stats import compute_norm_stats, serialize
 from tread_local.hooks.openpi import OPENPI_NAMES, _pick_cameras, config_block, export_openpi
 from tread_local.labels import read_labels
 from tread_local.sources import open_source
+from tread_local.testing.source_writers import V21_DIR
 
 READER = Path(__file__).with_name("lerobot_v21_reader.py")
 HORIZON = 10  # pi0_fast_libero's action_horizon: the delta_timestamps openpi asks for

@@ -14,7 +14,6 @@ from pathlib import Path
 import av
 import numpy as np
 import pytest
-from headless_chromium import Chromium
 from PIL import Image
 from test_eval import ShiftedTruth
 from typer.testing import CliRunner
@@ -24,6 +23,7 @@ from tread_local.config import load_config
 from tread_local.executors import local
 from tread_local.labels import read_labels
 from tread_local.report.media import MediaSettings, preview_indices
+from tread_local.testing.headless_chromium import Chromium
 
 FAILED, REPAIRED = 2, 1
 

@@ -20,10 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import SchemaAnswers
-from source_writers import rlds_arrays as source_arrays
-from source_writers import run_script, write_rlds
 from test_bad_input import one_line_error
-from test_lerobot_v3 import frame_code, read_codes
 from typer.testing import CliRunner
 
 from tread_local.cli import app
@@ -36,6 +33,9 @@ from tread_local.hooks.rlds import export_rlds
 from tread_local.labels import read_labels
 from tread_local.sources import open_source
 from tread_local.sources.copy import SOURCE_MAP_PATH
+from tread_local.testing.coded_frames import frame_code, read_codes
+from tread_local.testing.source_writers import rlds_arrays as source_arrays
+from tread_local.testing.source_writers import run_script, write_rlds
 
 pytestmark = pytest.mark.skipif(
     importlib.util.find_spec("tensorflow_datasets") is None,

@@ -1,5 +1,5 @@
 """Writers of the non-v3.0 sources tread reads through a copy (RLDS, LeRobot v2.1, LIBERO HDF5): each writes
-episodes of coded frames (test_lerobot_v3: camera c of episode e, frame t shows frame_code(c, e, t)) and known
+episodes of coded frames (coded_frames.py: camera c of episode e, frame t shows frame_code(c, e, t)) and known
 arrays, with the format's own writer where there is one (tensorflow-datasets, lerobot 0.3.3) in a child process.
 Shared by the tests that read such sources and scripts/bench_sources.py, which builds them at scale: a writer
 holds one episode's arrays at a time (the child processes read theirs from an npz written array by array).
@@ -18,12 +18,11 @@ from pathlib import Path
 
 import h5py
 import numpy as np
-import pytest
-from test_lerobot_v3 import coded_frames, frame_code
 
 from tread_local.sources.libero_hdf5 import AGENT_CAMERA, WRIST_CAMERA
+from tread_local.testing.coded_frames import coded_frames, frame_code
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 V21_DIR = Path(os.environ.get("TREAD_LEROBOT_V21_DIR", REPO / ".venv" / "lerobot-v21"))  # scripts/setup.sh
 V21_WRITER = Path(__file__).with_name("lerobot_v21_writer.py")
 V21_REPO_ID = "local/v21"
@@ -205,7 +204,7 @@ def write_libero(
     return path
 
 
-# ---- LeRobot v2.1: lerobot 0.3.3's own writer (tests/lerobot_v21_writer.py) -------------------------------
+# ---- LeRobot v2.1: lerobot 0.3.3's own writer (lerobot_v21_writer.py) ------------------------------------
 
 
 def v21_arrays(e: int, n: int) -> dict[str, np.ndarray]:
@@ -231,7 +230,7 @@ def write_with_lerobot_033(
     task tasks[e], written by lerobot 0.3.3 at <tmp>/home/local/v21 (the $HF_LEROBOT_HOME layout in which lerobot
     0.3.3 reads it back)."""
     if not (V21_DIR / "lerobot-0.3.3.dist-info").is_dir():
-        pytest.fail(f"{V21_DIR}: no lerobot 0.3.3 (run scripts/setup.sh)")
+        raise FileNotFoundError(f"{V21_DIR}: no lerobot 0.3.3 (run scripts/setup.sh)")
     info = {"fps": fps, "cameras": cameras, "camera_dtype": camera_dtype, "numeric": numeric, "tasks": list(tasks)}
 
     def arrays() -> Iterable[tuple[str, np.ndarray]]:

@@ -1,6 +1,6 @@
 """Write a LeRobot v2.1 dataset with a real v2.1 lerobot release (0.3.3, its default encoder: libsvtav1,
 yuv420p, CRF 30, a keyframe every 2 frames) from the episodes in an .npz; run in a subprocess by
-tests/conftest.py (lerobot_v21_dataset).
+source_writers.write_with_lerobot_033.
 
     PYTHONPATH=<lerobot 0.3.3 + datasets 3.6 dir> python lerobot_v21_writer.py IN.npz ROOT
 
