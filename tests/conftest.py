@@ -1,16 +1,29 @@
-"""Session-wide fixtures: the tiny model and the sample dataset are built once per test session."""
+"""Session-wide fixtures (the tiny model and the sample dataset are built once per test session), the vLLM tests'
+xdist group, and what the test files share: stand-in backends, damage to a dataset, checks of a command's error, of
+generated Python and of a v2.1 copy read by lerobot 0.3.3."""
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import os
+import pathlib
+import subprocess
+import sys
+import types
 from concurrent.futures import Future
 from pathlib import Path
 
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 
 from tread_local.backends.base import Backend, answered
 from tread_local.backends.dryrun import answer_text
 from tread_local.query import Answer, Request
+
+ROOT = Path(__file__).resolve().parents[1]
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # tests must never reach a hub
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
@@ -129,3 +142,141 @@ class SchemaAnswers(Backend):
     def submit(self, request: Request) -> Future[Answer]:
         self.requests.append(request)
         return answered(Answer(request.id, answer_text(request), 1, 1, 0.0))
+
+
+SHIFT_S = 0.2  # the oracle's every inner boundary is this late
+
+
+class ShiftedTruth(Backend):
+    """Answers with the ground truth's plan, its boundaries SHIFT_S late, and paraphrases made by
+    rewording the label: a stand-in VLM whose errors are known."""
+
+    def __init__(self, dataset: Path) -> None:
+        from tread_local.eval.ground_truth import load_ground_truth
+
+        self.truth = load_ground_truth(dataset)
+
+    def _text(self, request: Request) -> str:
+        stage, episode, i = request.id.split("/")[:3]
+        gt = self.truth[int(episode)]
+        if stage == "decompose":
+            return json.dumps({"subtasks": gt.plan})
+        if stage == "segment":
+            end = gt.segments[-1].end_s
+            late = [0.0, *(round(s.start_s + SHIFT_S, 6) for s in gt.segments[1:]), end]
+            return json.dumps(
+                {
+                    f"subtask_{k + 1}": {"subtask": s.label, "start": late[k], "end": late[k + 1]}
+                    for k, s in enumerate(gt.segments)
+                }
+            )
+        label = gt.segments[int(i)].label
+        return json.dumps({"paraphrases": [f"now {label}", f"{label} carefully", f"please {label} slowly"]})
+
+    def submit(self, request):
+        return answered(Answer(request.id, self._text(request), 1, 1, 0.0))
+
+
+def _set_episode_column(root: Path, name: str, values: list) -> None:
+    """Overwrite column `name` of a LeRobot v3.0 dataset's episode metadata with `values` (to damage it)."""
+    path = root / "meta/episodes/chunk-000/file-000.parquet"
+    table = pq.read_table(path)
+    column = table.schema.get_field_index(name)
+    pq.write_table(table.set_column(column, name, pa.array(values, table.schema.field(name).type)), path)
+
+
+def one_line_error(result) -> str:
+    """The one `error:` line of a command that failed on bad input (exit 2): its last line, no traceback."""
+    assert result.exit_code == 2, result.output
+    errors = [line for line in result.output.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and result.output.rstrip().endswith(errors[0]), result.output  # one line, no traceback
+    return errors[0]
+
+
+def ruff_problems(path: Path) -> str:
+    """What `ruff check` and `ruff format --check`, with the project's settings, find wrong with the file at `path`
+    (anywhere: pyproject.toml is given); "" when both pass."""
+    config = ["--config", str(ROOT / "pyproject.toml")]
+    found = []
+    for args in (["check", "--output-format", "concise", "--no-cache"], ["format", "--check", "--diff", "--no-cache"]):
+        result = subprocess.run(
+            [sys.executable, "-m", "ruff", *args, *config, str(path)], capture_output=True, text=True
+        )
+        if result.returncode != 0:
+            found.append(f"ruff {args[0]}:\n{result.stdout}{result.stderr}")
+    return "\n".join(found)
+
+
+READER = Path(__file__).with_name("lerobot_v21_reader.py")
+HORIZON = 10  # pi0_fast_libero's action_horizon: the delta_timestamps openpi asks for
+
+
+def read_v21(home: Path, repo_ids: list[str], tmp: Path) -> list[tuple[dict, dict[str, np.ndarray]]]:
+    """What lerobot 0.3.3 returns for each $HF_LEROBOT_HOME/<repo_id>, as openpi asks for it (one subprocess)."""
+    from tread_local.testing.source_writers import V21_DIR
+
+    if not (V21_DIR / "lerobot-0.3.3.dist-info").is_dir():
+        pytest.fail(f"{V21_DIR}: no lerobot 0.3.3 (run scripts/setup.sh)")
+    outs = [tmp / f"read_{n}.npz" for n in range(len(repo_ids))]
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(V21_DIR), *filter(None, [os.environ.get("PYTHONPATH")])]),
+        "HF_LEROBOT_HOME": str(home),
+        "HF_HUB_OFFLINE": "1",
+        "HF_DATASETS_CACHE": str(tmp / "hf_datasets"),
+    }
+    args = [str(HORIZON)] + [str(x) for pair in zip(repo_ids, outs, strict=True) for x in pair]
+    proc = subprocess.run(
+        [sys.executable, str(READER), *args], check=False, env=env, capture_output=True, text=True, timeout=300
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    reads = []
+    for out in outs:
+        z = np.load(out)
+        info = json.loads(str(z["info"]))
+        assert info["codebase_version"] == "v2.1" and Path(info["lerobot_file"]).is_relative_to(
+            V21_DIR
+        )  # not the venv's 0.4.4
+        reads.append((info, {k: z[k] for k in z.files if k != "info"}))
+    return reads
+
+
+def _openpi_stubs() -> dict[str, object]:
+    """Stand-ins for the names of openpi's config.py with the fields the block may use (openpi itself
+    needs JAX and cannot be installed here); enough to run the block and its create()."""
+
+    @dataclasses.dataclass(frozen=True)
+    class DataConfig:  # training/config.py: the fields the block and create_base_config touch
+        repo_id: str | None = None
+        repack_transforms: object = None
+        data_transforms: object = None
+        model_transforms: object = None
+        action_sequence_keys: tuple = ("actions",)
+        prompt_from_task: bool = False
+
+    @dataclasses.dataclass(frozen=True)
+    class DataConfigFactory:
+        repo_id: str = "MISSING"
+        base_config: DataConfig | None = None
+
+        def create_base_config(self, assets_dirs, model_config):
+            return dataclasses.replace(self.base_config or DataConfig(), repo_id=self.repo_id)
+
+    def model(kind):
+        return lambda **kw: types.SimpleNamespace(kind=kind, model_type=kind.upper(), kw=kw)
+
+    ns = types.SimpleNamespace
+    return {
+        "dataclasses": dataclasses, "pathlib": pathlib, "override": lambda f: f,
+        "_model": ns(BaseModelConfig=object),
+        "_transforms": ns(Group=lambda inputs=(), outputs=(): ("group", tuple(inputs), tuple(outputs)),
+                          RepackTransform=lambda structure: ("repack", structure)),
+        "libero_policy": ns(LiberoInputs=lambda model_type: ("LiberoInputs", model_type),
+                            LiberoOutputs=lambda: "LiberoOutputs"),
+        "pi0_fast": ns(Pi0FASTConfig=model("pi0_fast")), "pi0_config": ns(Pi0Config=model("pi0")),
+        "weight_loaders": ns(CheckpointWeightLoader=lambda params_path: ("weights", params_path)),
+        "_optimizer": ns(CosineDecaySchedule=lambda **kw: kw),
+        "DataConfig": DataConfig, "DataConfigFactory": DataConfigFactory,
+        "ModelTransformFactory": lambda: (lambda model_config: ("model_transforms", model_config.kind)),
+        "TrainConfig": lambda **kw: ns(**kw), "_CONFIGS": [], "_CONFIGS_DICT": {},
+    }  # fmt: skip

@@ -14,8 +14,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from conftest import SchemaAnswers
-from test_lerobot_v3 import _set_episode_column
+from conftest import SchemaAnswers, _set_episode_column
 
 from tread_local.config import load_config
 from tread_local.executors import local

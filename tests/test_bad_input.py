@@ -9,8 +9,7 @@ from concurrent.futures import Future
 from pathlib import Path
 
 import pytest
-from conftest import free_port
-from test_lerobot_v3 import _set_episode_column
+from conftest import _set_episode_column, free_port, one_line_error
 from typer.testing import CliRunner
 
 from tread_local.backends.base import Backend, BackendError
@@ -27,13 +26,6 @@ cli = CliRunner()
 
 def relabel(*args: str):
     return cli.invoke(app, ["relabel", *args])
-
-
-def one_line_error(result) -> str:
-    assert result.exit_code == 2, result.output
-    errors = [line for line in result.output.splitlines() if line.startswith("error:")]
-    assert len(errors) == 1 and result.output.rstrip().endswith(errors[0]), result.output  # one line, no traceback
-    return errors[0]
 
 
 @pytest.mark.parametrize("command", ["relabel", "decompose", "export", "mix"])

@@ -8,12 +8,12 @@ import json
 from pathlib import Path
 
 import pytest
+from conftest import SHIFT_S, ShiftedTruth
 from typer.testing import CliRunner
 
-from tread_local.backends.base import Backend, answered
 from tread_local.cli import app
 from tread_local.config import load_config
-from tread_local.eval.ground_truth import GroundTruthError, load_ground_truth, load_truth
+from tread_local.eval.ground_truth import GroundTruthError, load_truth
 from tread_local.eval.metrics import (
     boundary_error,
     boundary_match,
@@ -29,7 +29,6 @@ from tread_local.eval.paraphrase import (
 )
 from tread_local.executors import local
 from tread_local.labels import read_labels
-from tread_local.query import Answer, Request
 
 # --- metrics: hand-made cases -----------------------------------------------------------------
 
@@ -99,36 +98,6 @@ def test_action_object_rule():
 
 
 # --- the command on the sample data ------------------------------------------------------------
-
-SHIFT_S = 0.2  # the oracle's every inner boundary is this late
-
-
-class ShiftedTruth(Backend):
-    """Answers with the ground truth's plan, its boundaries SHIFT_S late, and paraphrases made by
-    rewording the label: a stand-in VLM whose errors are known."""
-
-    def __init__(self, dataset: Path) -> None:
-        self.truth = load_ground_truth(dataset)
-
-    def _text(self, request: Request) -> str:
-        stage, episode, i = request.id.split("/")[:3]
-        gt = self.truth[int(episode)]
-        if stage == "decompose":
-            return json.dumps({"subtasks": gt.plan})
-        if stage == "segment":
-            end = gt.segments[-1].end_s
-            late = [0.0, *(round(s.start_s + SHIFT_S, 6) for s in gt.segments[1:]), end]
-            return json.dumps(
-                {
-                    f"subtask_{k + 1}": {"subtask": s.label, "start": late[k], "end": late[k + 1]}
-                    for k, s in enumerate(gt.segments)
-                }
-            )
-        label = gt.segments[int(i)].label
-        return json.dumps({"paraphrases": [f"now {label}", f"{label} carefully", f"please {label} slowly"]})
-
-    def submit(self, request):
-        return answered(Answer(request.id, self._text(request), 1, 1, 0.0))
 
 
 def _relabel(dataset: Path, out: Path, **overrides) -> Path:

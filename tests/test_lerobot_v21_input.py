@@ -15,9 +15,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from conftest import SchemaAnswers
-from test_bad_input import one_line_error
-from test_openpi_v21 import _openpi_stubs, read_v21
+from conftest import SchemaAnswers, _openpi_stubs, one_line_error, read_v21
 from typer.testing import CliRunner
 
 from tread_local.cli import app

@@ -14,9 +14,9 @@ import shutil
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from conftest import _set_episode_column
 from hypothesis import given, settings
 from hypothesis.extra import numpy as npst
 
@@ -49,13 +49,6 @@ def source(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def broken(source: Path, tmp_path: Path) -> Path:
     """A private copy of the source dataset, for tests that damage it."""
     return Path(shutil.copytree(source, tmp_path / "broken"))
-
-
-def _set_episode_column(root: Path, name: str, values: list) -> None:
-    path = root / "meta/episodes/chunk-000/file-000.parquet"
-    table = pq.read_table(path)
-    column = table.schema.get_field_index(name)
-    pq.write_table(table.set_column(column, name, pa.array(values, table.schema.field(name).type)), path)
 
 
 def _tree(root: Path) -> dict[str, bytes]:

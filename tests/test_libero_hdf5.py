@@ -17,7 +17,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from test_bad_input import one_line_error
+from conftest import one_line_error
 from typer.testing import CliRunner
 
 from tread_local.cli import app

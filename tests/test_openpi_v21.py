@@ -7,20 +7,16 @@ from __future__ import annotations
 
 import ast
 import builtins
-import dataclasses
 import json
 import os
-import pathlib
 import shutil
-import subprocess
-import sys
 import types
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import SchemaAnswers
+from conftest import HORIZON, SchemaAnswers, _openpi_stubs, read_v21
 from typer.testing import CliRunner
 
 from tread_local.cli import app
@@ -40,40 +36,9 @@ from tread_local.hooks.norm_stats import compute_norm_stats, serialize
 from tread_local.hooks.openpi import OPENPI_NAMES, _pick_cameras, config_block, export_openpi
 from tread_local.labels import read_labels
 from tread_local.sources import open_source
-from tread_local.testing.source_writers import V21_DIR
 
-READER = Path(__file__).with_name("lerobot_v21_reader.py")
-HORIZON = 10  # pi0_fast_libero's action_horizon: the delta_timestamps openpi asks for
 LOSSY_MAX = 48  # h264 yuv420p CRF 18 re-encoding of the sample's frames: 35-36 measured, at sharp colour edges
 LOSSY_MEAN = 2.5  # mean absolute pixel difference: about 1.4 measured
-
-
-def read_v21(home: Path, repo_ids: list[str], tmp: Path) -> list[tuple[dict, dict[str, np.ndarray]]]:
-    """What lerobot 0.3.3 returns for each $HF_LEROBOT_HOME/<repo_id>, as openpi asks for it (one subprocess)."""
-    if not (V21_DIR / "lerobot-0.3.3.dist-info").is_dir():
-        pytest.fail(f"{V21_DIR}: no lerobot 0.3.3 (run scripts/setup.sh)")
-    outs = [tmp / f"read_{n}.npz" for n in range(len(repo_ids))]
-    env = {
-        **os.environ,
-        "PYTHONPATH": os.pathsep.join([str(V21_DIR), *filter(None, [os.environ.get("PYTHONPATH")])]),
-        "HF_LEROBOT_HOME": str(home),
-        "HF_HUB_OFFLINE": "1",
-        "HF_DATASETS_CACHE": str(tmp / "hf_datasets"),
-    }
-    args = [str(HORIZON)] + [str(x) for pair in zip(repo_ids, outs, strict=True) for x in pair]
-    proc = subprocess.run(
-        [sys.executable, str(READER), *args], check=False, env=env, capture_output=True, text=True, timeout=300
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    reads = []
-    for out in outs:
-        z = np.load(out)
-        info = json.loads(str(z["info"]))
-        assert info["codebase_version"] == "v2.1" and Path(info["lerobot_file"]).is_relative_to(
-            V21_DIR
-        )  # not the venv's 0.4.4
-        reads.append((info, {k: z[k] for k in z.files if k != "info"}))
-    return reads
 
 
 def check_against(source: LeRobotV3Dataset, info: dict, got: dict[str, np.ndarray], exact: bool) -> int:
@@ -236,47 +201,6 @@ def _call_kwargs(tree: ast.AST, func: str) -> dict[str, ast.expr]:
     return {k.arg: k.value for k in call.keywords}
 
 
-def _openpi_stubs() -> dict[str, object]:
-    """Stand-ins for the names of openpi's config.py with the fields the block may use (openpi itself
-    needs JAX and cannot be installed here); enough to run the block and its create()."""
-
-    @dataclasses.dataclass(frozen=True)
-    class DataConfig:  # training/config.py: the fields the block and create_base_config touch
-        repo_id: str | None = None
-        repack_transforms: object = None
-        data_transforms: object = None
-        model_transforms: object = None
-        action_sequence_keys: tuple = ("actions",)
-        prompt_from_task: bool = False
-
-    @dataclasses.dataclass(frozen=True)
-    class DataConfigFactory:
-        repo_id: str = "MISSING"
-        base_config: DataConfig | None = None
-
-        def create_base_config(self, assets_dirs, model_config):
-            return dataclasses.replace(self.base_config or DataConfig(), repo_id=self.repo_id)
-
-    def model(kind):
-        return lambda **kw: types.SimpleNamespace(kind=kind, model_type=kind.upper(), kw=kw)
-
-    ns = types.SimpleNamespace
-    return {
-        "dataclasses": dataclasses, "pathlib": pathlib, "override": lambda f: f,
-        "_model": ns(BaseModelConfig=object),
-        "_transforms": ns(Group=lambda inputs=(), outputs=(): ("group", tuple(inputs), tuple(outputs)),
-                          RepackTransform=lambda structure: ("repack", structure)),
-        "libero_policy": ns(LiberoInputs=lambda model_type: ("LiberoInputs", model_type),
-                            LiberoOutputs=lambda: "LiberoOutputs"),
-        "pi0_fast": ns(Pi0FASTConfig=model("pi0_fast")), "pi0_config": ns(Pi0Config=model("pi0")),
-        "weight_loaders": ns(CheckpointWeightLoader=lambda params_path: ("weights", params_path)),
-        "_optimizer": ns(CosineDecaySchedule=lambda **kw: kw),
-        "DataConfig": DataConfig, "DataConfigFactory": DataConfigFactory,
-        "ModelTransformFactory": lambda: (lambda model_config: ("model_transforms", model_config.kind)),
-        "TrainConfig": lambda **kw: ns(**kw), "_CONFIGS": [], "_CONFIGS_DICT": {},
-    }  # fmt: skip
-
-
 def test_config_block_has_the_papers_settings_and_openpis_names(mixture, lossless):
     result = lossless[0]
     source = result.config_file.read_text()
@@ -350,7 +274,7 @@ def test_the_config_block_keeps_the_projects_style(lossless, tmp_path):
     """The block `tread hooks openpi` writes passes ruff check and ruff format --check with the project's
     settings (pyproject.toml): the one written for the mixture, and pi0 / pi0-FAST blocks for a mixture at a path
     no line can hold, with instructions that name it."""
-    from test_style import ruff_problems
+    from conftest import ruff_problems
 
     result = lossless[0]
     assert ruff_problems(result.config_file) == ""

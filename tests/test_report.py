@@ -14,8 +14,8 @@ from pathlib import Path
 import av
 import numpy as np
 import pytest
+from conftest import ShiftedTruth
 from PIL import Image
-from test_eval import ShiftedTruth
 from typer.testing import CliRunner
 
 from tread_local.cli import app

@@ -19,8 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import SchemaAnswers
-from test_bad_input import one_line_error
+from conftest import SchemaAnswers, one_line_error
 from typer.testing import CliRunner
 
 from tread_local.cli import app

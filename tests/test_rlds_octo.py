@@ -416,7 +416,7 @@ def test_the_octo_config_keeps_the_projects_style(hook, tmp_path):
     """octo_finetune_config.py passes ruff check and ruff format --check with the project's settings
     (pyproject.toml): the one the hook wrote, and one for a mixture at a path no line can hold (spaces, both
     quotes, wide characters), whose long values are Python literals as ruff writes them."""
-    from test_style import ruff_problems
+    from conftest import ruff_problems
 
     mix = hook[0]
     assert ruff_problems(mix.path / CONFIG_FILE) == ""

@@ -371,7 +371,7 @@ def test_sample_data_replaces_only_sample_data(tmp_path: Path, monkeypatch: pyte
     """`tread sample-data DIR` writes a new or empty folder, or replaces sample data (ground_truth.jsonl); a folder of
     other files (another dataset too), the working folder or one that contains it is refused with one line (exit 2)
     before anything is made, and left as it was."""
-    from test_bad_input import one_line_error
+    from conftest import one_line_error
     from typer.testing import CliRunner
 
     from tread_local.cli import app

@@ -1,6 +1,6 @@
 """The code stays formatted and lint-clean: ruff, configured in pyproject.toml ([tool.ruff]). Only the project's own
 files are checked (what a user leaves in the tree, such as an example's output, is not), and the Python the hooks
-generate is held to the same settings (ruff_problems, used by the hooks' tests)."""
+generate is held to the same settings (conftest.ruff_problems, used by the hooks' tests)."""
 
 from __future__ import annotations
 
@@ -34,17 +34,3 @@ def test_what_a_user_leaves_in_the_tree_is_not_checked(tmp_path):
     (tmp_path / "sample.tread/mix_D_A_1-2/openpi/pi0_fast_mix_D_A_1-2.py").write_text("x = 1\n")
     (tmp_path / "setup.py").write_text("")
     assert project_paths(tmp_path) == ["tread_local", "tests", "setup.py"]
-
-
-def ruff_problems(path: Path) -> str:
-    """What `ruff check` and `ruff format --check`, with the project's settings, find wrong with the file at `path`
-    (anywhere: pyproject.toml is given); "" when both pass."""
-    config = ["--config", str(ROOT / "pyproject.toml")]
-    found = []
-    for args in (["check", "--output-format", "concise", "--no-cache"], ["format", "--check", "--diff", "--no-cache"]):
-        result = subprocess.run(
-            [sys.executable, "-m", "ruff", *args, *config, str(path)], capture_output=True, text=True
-        )
-        if result.returncode != 0:
-            found.append(f"ruff {args[0]}:\n{result.stdout}{result.stderr}")
-    return "\n".join(found)

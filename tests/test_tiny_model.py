@@ -154,7 +154,7 @@ def test_verify_rejects_a_broken_folder(tiny_model: Path, tmp_path: Path) -> Non
 def test_build_tiny_replaces_only_a_build_of_its_own(tiny_model: Path, tmp_path: Path, monkeypatch) -> None:
     """`tread model build-tiny DIR` into a folder of other files, the working folder or one that contains it: one
     line (exit 2) before anything is built, the folder as it was; an empty folder or a build is fine."""
-    from test_bad_input import one_line_error
+    from conftest import one_line_error
     from typer.testing import CliRunner
 
     from tread_local.cli import app
