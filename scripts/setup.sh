@@ -65,7 +65,7 @@ stamp="$VENV/.setup-$(cat requirements.txt requirements-nodeps.txt requirements-
 [ -f "$VENV/.tread-kind" ] || need_space 11  # the venvs come to 8.7 GB, Debian's ffmpeg, chromium and EGL to about 0.6 GB
 
 # Debian's ffmpeg: torchcodec (the video backend of the real lerobot, used by the compatibility
-# tests) loads against it. Debian's chromium: tests/test_report.py opens `tread report`'s pages in it,
+# tests) loads against it. Debian's chromium: tests/report/test_report.py opens `tread report`'s pages in it,
 # headless (about 50 s to install). Debian's EGL and Mesa (llvmpipe): the physics sample data renders MuJoCo
 # offscreen through them on a CPU.
 EGL_PACKAGES="libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri"
@@ -91,7 +91,7 @@ pip install --no-deps -e .
 # nothing above moves; checked in its own process (importing TensorFlow before triton in one process aborts).
 pip install -r requirements-rlds.txt -c requirements.txt
 "$VENV/bin/python" -c "import tensorflow, tensorflow_datasets"
-# A LeRobot v2.1 reader (openpi pins one) for tests/test_openpi_v21.py, kept out of the venv's
+# A LeRobot v2.1 reader (openpi pins one) for tests/hooks/test_openpi_v21.py, kept out of the venv's
 # site-packages: lerobot 0.3.3 (the last v2.1 release) and the datasets it needs (< 4; datasets 4+
 # returns Column objects that lerobot 0.3.3's torch.stack cannot take). Put the folder first on
 # PYTHONPATH to shadow lerobot 0.4.4 and datasets 5; everything else comes from the venv.
@@ -99,7 +99,7 @@ V21_READER="$VENV/lerobot-v21"
 [ -f "$V21_READER/lerobot-0.3.3.dist-info/METADATA" ] && [ -f "$V21_READER/datasets-3.6.0.dist-info/METADATA" ] ||
   pip install --no-deps --upgrade --target "$V21_READER" lerobot==0.3.3 datasets==3.6.0
 
-# lerobot 0.6.1 (the newest release: datasets with language columns) for tests/test_lerobot_v61.py, kept out of the
+# lerobot 0.6.1 (the newest release: datasets with language columns) for tests/formats/test_lerobot_v61.py, kept out of the
 # venv's site-packages the same way, with what it pins apart from the main set (datasets < 5, draccus >= 0.11.6,
 # av < 16, gymnasium). It declares Python >= 3.12: installed without that check, its few lines of 3.12-only syntax
 # are rewritten for 3.11 (scripts/lerobot_py311.py); a Python 3.12 machine would install it as it is.
@@ -120,7 +120,7 @@ side_venv() {  # DIR REQUIREMENTS CHECK: a venv of its own from an exact require
   touch "$stamp"
 }
 # Octo's TensorFlow 2.15 and tensorflow-datasets 4.9.2 (octo's numpy and protobuf pins clash with the main set), for
-# tests/test_rlds_octo.py to read the RLDS export as Octo does (1.3 GB, ~1 min).
+# tests/hooks/test_rlds_octo.py to read the RLDS export as Octo does (1.3 GB, ~1 min).
 side_venv "$VENV/octo-tf215" requirements-octo.txt "import tensorflow, tensorflow_datasets"
 # robosuite 1.5.2 and MuJoCo 3.3.7 (robosuite's numpy pin clashes with the main set), the physics sample data's
 # simulator (tread_local/physics_data; 1.3 GB, under a minute); checked by rendering a frame through EGL.

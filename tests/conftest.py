@@ -207,7 +207,7 @@ def ruff_problems(path: Path) -> str:
     return "\n".join(found)
 
 
-READER = Path(__file__).with_name("lerobot_v21_reader.py")
+READER = Path(__file__).parent / "lerobot_scripts" / "lerobot_v21_reader.py"
 HORIZON = 10  # pi0_fast_libero's action_horizon: the delta_timestamps openpi asks for
 
 

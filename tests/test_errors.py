@@ -67,7 +67,7 @@ def test_every_error_class_of_the_package_is_a_tread_error():
     internal = {"GrammarError"}  # a schema the grammar cannot take: the backends raise it as a BackendError
     found = {}
     # not imported here: the torchvision hook (the package's __init__ ran it), and the TensorFlow child's module
-    # (importing TensorFlow in this process would abort a later import of triton, tests/test_rlds_octo.py)
+    # (importing TensorFlow in this process would abort a later import of triton, tests/hooks/test_rlds_octo.py)
     skipped = {"tread_local._torchvision_fix", "tread_local.sources.rlds_tf"}
     for info in pkgutil.walk_packages(tread_local.__path__, "tread_local."):
         if info.name in skipped:

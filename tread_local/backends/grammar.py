@@ -20,7 +20,7 @@ whole vocabulary token by token. What this module changes, and why:
   state, instead of the library's character-by-character walk of the token tree (seconds per
   token with Qwen's 151k tokens and a pattern such as `[A-Za-z0-9 ,'()/-]{1,79}`).
 
-Relies on lm-format-enforcer 0.11's parser internals (checked by tests/test_hf_backend.py).
+Relies on lm-format-enforcer 0.11's parser internals (checked by tests/backends/test_hf_backend.py).
 """
 
 from __future__ import annotations

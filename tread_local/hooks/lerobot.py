@@ -1,7 +1,7 @@
 """Training hooks: the `lerobot-train` command (lerobot 0.4.4) for a materialised mixture.
 
 ``tread hooks lerobot --mixture MIXDIR`` writes ``MIXDIR/train_<policy>.sh``. Every flag is a field
-of lerobot 0.4.4's config dataclasses (checked by tests/test_norm_stats_hooks.py against the installed
+of lerobot 0.4.4's config dataclasses (checked by tests/hooks/test_norm_stats_hooks.py against the installed
 package's source): ``TrainPipelineConfig`` (configs/train.py: ``steps``, ``batch_size``, ``output_dir``,
 ``job_name``, ``save_freq``, ``log_freq``, ``seed``), ``DatasetConfig`` (configs/default.py:
 ``repo_id``, ``root``), ``WandBConfig`` (``enable``), ``PreTrainedConfig`` (configs/policies.py:

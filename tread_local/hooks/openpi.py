@@ -19,7 +19,7 @@ mixture's ratio, as with the v3.0 mixture.
 
 The config block. Every name it uses without defining is one that openpi's
 ``src/openpi/training/config.py`` has at module level (``OPENPI_NAMES`` says where each comes from);
-the fields set are, by class (checked by hand against openpi's source; tests/test_openpi_v21.py
+the fields set are, by class (checked by hand against openpi's source; tests/hooks/test_openpi_v21.py
 checks that the block compiles, uses only those names, and holds the values below):
 
 * ``TrainConfig`` (training/config.py): ``name``, ``model``, ``data``, ``weight_loader``,

@@ -13,7 +13,7 @@ Filters for values spliced into code (plain ``{{ x }}`` is ``str(x)``, for comme
 * ``sh``: ``shlex.quote(x)``, one shell word.
 
 Generated Python (``*.py.j2``) keeps the project's own style (pyproject.toml's [tool.ruff]: ``ruff check`` and
-``ruff format --check`` pass on the hooks' files, tests/test_openpi_v21.py and tests/test_rlds_octo.py): the
+``ruff format --check`` pass on the hooks' files, tests/hooks/test_openpi_v21.py and tests/hooks/test_rlds_octo.py): the
 templates are written as ruff formats them, the literals too, and a line that nothing can shorten (a long path in
 a string or a comment) gets ``# noqa: E501``.
 """

@@ -10,7 +10,7 @@ PyAV, RGB) and encoded into one mp4 per episode and camera. Two settings:
   it (torchcodec, torchvision's pyav backend, hardware decoders); it is lossy: on the sample dataset
   (128x128 synthetic scenes, an h264 yuv420p CRF 30 source) the largest pixel difference to the
   source frames was 36-38 of 255, at sharp colour edges (the chroma is subsampled a second time),
-  99% of pixels within 7 and the mean absolute difference 1.4 (tests/test_openpi_v21.py bounds it at
+  99% of pixels within 7 and the mean absolute difference 1.4 (tests/hooks/test_openpi_v21.py bounds it at
   48 / 2.5); about 0.75 MB per 1000 frames and camera at 128x128.
 * ``"lossless"``: libx264rgb, rgb24, CRF 0 (H.264 High 4:4:4 Predictive). Decoded to RGB, it gives
   exactly the frames the v3.0 reader returns (max difference 0 with lerobot 0.3.3 + torchcodec here),

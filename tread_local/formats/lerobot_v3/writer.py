@@ -1,6 +1,6 @@
 """The LeRobot v3.0 writers: a new dataset from frames, or a derived dataset of sub-episodes of another.
 
-What the writers produce (lerobot's ``LeRobotDataset`` reads both; see tests/test_lerobot_compat.py):
+What the writers produce (lerobot's ``LeRobotDataset`` reads both; see tests/formats/test_lerobot_compat.py):
 
 * ``write_dataset`` encodes one mp4 per episode and camera, ``videos/<key>/chunk-{e // 1000}/
   file-{e % 1000}.mp4`` (so every ``from_timestamp`` is 0), with lerobot's encoder settings

@@ -1,6 +1,6 @@
 """Build a lerobot 0.4.4 policy config from `lerobot-train`'s --policy.* flags, as lerobot-train's parser does
 (draccus, the policy type as its choice key), and print the config's fields as JSON; run in a subprocess by
-tests/test_norm_stats_hooks.py.
+tests/hooks/test_norm_stats_hooks.py.
 
     python lerobot_policy_config.py '[["--policy.type=pi0_fast", "--policy.dtype=bfloat16", ...], ...]'
 

@@ -54,7 +54,7 @@ from tread_local.hooks.settings import OctoSettings
 from tread_local.labels import read_labels, write_labels
 from tread_local.sources import open_source
 
-OCTO_PYTHON = Path(__file__).resolve().parents[1] / ".venv" / "octo-tf215" / "bin" / "python"  # scripts/setup.sh
+OCTO_PYTHON = Path(__file__).resolve().parents[2] / ".venv" / "octo-tf215" / "bin" / "python"  # scripts/setup.sh
 
 pytestmark = pytest.mark.skipif(
     importlib.util.find_spec("tensorflow_datasets") is None,

@@ -1,5 +1,5 @@
 """LeRobot v2.1 (and v2.0) input: a dataset written by the real lerobot 0.3.3 (in a subprocess with
-.venv/lerobot-v21 first on PYTHONPATH; tests/lerobot_v21_writer.py) is read, relabelled, and its D, D_A
+.venv/lerobot-v21 first on PYTHONPATH; tread_local/testing/lerobot_v21_writer.py) is read, relabelled, and its D, D_A
 and D_H (LeRobot v3.0, linking the source's own mp4 files) read back by the installed lerobot 0.4.4
 frame by frame against what lerobot 0.3.3 reads of the source; older versions and bad input give
 one-line errors naming the file, the episode and the field, the other episodes complete."""

@@ -3,7 +3,7 @@ jpeg cameras, state, joint_state, action, language per step, episode_metadata), 
 LeRobot copy at <output>/D and when it is kept; `tread hooks octo` writing D / D_A / D_H back with the
 source's feature names and steps; bad input failing alone.
 
-Frames show a 16-bit code as 4 x 4 black/white blocks (test_lerobot_v3's coded frames), which survive
+Frames show a 16-bit code as 4 x 4 black/white blocks (tread_local/testing/coded_frames.py), which survive
 jpeg and the copy's lossy video. TensorFlow is only ever imported in child processes, as tread_local does.
 """
 
@@ -42,7 +42,7 @@ pytestmark = pytest.mark.skipif(
 )
 
 cli = CliRunner()
-OCTO_PYTHON = Path(__file__).resolve().parents[1] / ".venv" / "octo-tf215" / "bin" / "python"  # scripts/setup.sh
+OCTO_PYTHON = Path(__file__).resolve().parents[2] / ".venv" / "octo-tf215" / "bin" / "python"  # scripts/setup.sh
 TASKS = ("put the bowl on the plate", "open the top drawer")
 LENGTHS = (30, 24, 27, 26)
 

@@ -1,7 +1,8 @@
 """Our datasets read by lerobot 0.6.1 itself (in a subprocess with .venv/lerobot-v61 first on PYTHONPATH, installed
-by scripts/setup.sh for this machine's Python 3.11; see tests/lerobot_v61_reader.py): D_L's language columns as
-lerobot's ``active_at`` and task resolver read them, and D_A / D_H as lerobot 0.6.1's ``LeRobotDataset`` loads them,
-from a plain source and from one that already has language columns (as lerobot-annotate leaves a dataset)."""
+by scripts/setup.sh for this machine's Python 3.11; see tests/lerobot_scripts/lerobot_v61_reader.py): D_L's
+language columns as lerobot's ``active_at`` and task resolver read them, and D_A / D_H as lerobot 0.6.1's
+``LeRobotDataset`` loads them, from a plain source and from one that already has language columns (as
+lerobot-annotate leaves a dataset)."""
 
 from __future__ import annotations
 
@@ -24,7 +25,7 @@ from tread_local.labels import read_labels
 from tread_local.testing.source_writers import REPO
 
 V61_DIR = Path(os.environ.get("TREAD_LEROBOT_V61_DIR", REPO / ".venv" / "lerobot-v61"))  # scripts/setup.sh
-READER = Path(__file__).with_name("lerobot_v61_reader.py")
+READER = Path(__file__).parents[1] / "lerobot_scripts" / "lerobot_v61_reader.py"
 EPISODES = [0, 2]  # the runs label some of the sample's episodes: D_L holds the others too, with their own rows
 
 

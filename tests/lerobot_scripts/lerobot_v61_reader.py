@@ -1,5 +1,5 @@
 """Read a LeRobot v3.0 dataset with lerobot 0.6.1 itself and dump what its language code makes of it as JSON; run
-in a subprocess by tests/test_lerobot_v61.py, with lerobot 0.6.1 first on the path:
+in a subprocess by tests/formats/test_lerobot_v61.py, with lerobot 0.6.1 first on the path:
 
     PYTHONPATH=.venv/lerobot-v61 python lerobot_v61_reader.py ROOT OUT.json [ROOT OUT.json ...]
 

@@ -2,7 +2,7 @@
 file end to end, and bad demos failing alone.
 
 The synthetic files follow LIBERO's layout with 64x64 images that show a 16-bit code per frame as
-4 x 4 black/white blocks (test_lerobot_v3's coded frames), stored rotated 180 degrees as LIBERO's
+4 x 4 black/white blocks (tread_local/testing/coded_frames.py), stored rotated 180 degrees as LIBERO's
 OpenGL renders leave them; a rotation reverses the code's bits, so orientation is checkable and the
 codes survive lossy video.
 """

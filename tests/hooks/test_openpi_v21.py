@@ -1,5 +1,5 @@
 """The openpi route: a LeRobot v2.1 copy of a mixture read back by a real v2.1 lerobot release
-(0.3.3, in a subprocess with .venv/lerobot-v21 first on PYTHONPATH; see tests/lerobot_v21_reader.py),
+(0.3.3, in a subprocess with .venv/lerobot-v21 first on PYTHONPATH; see tests/lerobot_scripts/lerobot_v21_reader.py),
 frame by frame against the v3.0 source; the mixture's ratio in the copy; the openpi config block;
 bad input."""
 

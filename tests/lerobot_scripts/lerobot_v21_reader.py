@@ -1,5 +1,5 @@
 """Read a LeRobot v2.1 dataset with a real v2.1 lerobot release, the way openpi's data loader does,
-and dump what it returns to an .npz; run in a subprocess by tests/test_openpi_v21.py.
+and dump what it returns to an .npz; run in a subprocess by tests/hooks/test_openpi_v21.py.
 
     PYTHONPATH=<lerobot 0.3.3 + datasets 3.6 dir> HF_LEROBOT_HOME=<home> \\
         python lerobot_v21_reader.py HORIZON REPO_ID OUT.npz [REPO_ID OUT.npz ...]

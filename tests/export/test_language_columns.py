@@ -1,6 +1,6 @@
 """lerobot 0.6's language columns (tread_local/formats/lerobot_v3/language.py): D_L written beside D_A / D_H, its
 schema, the rules a row keeps, a source that already has the columns, and the sub-episodes D_A / D_H cut from one.
-lerobot 0.6.1's own reading of D_L is in tests/test_lerobot_v61.py."""
+lerobot 0.6.1's own reading of D_L is in tests/formats/test_lerobot_v61.py."""
 
 from __future__ import annotations
 

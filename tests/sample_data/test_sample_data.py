@@ -355,7 +355,7 @@ def test_few_shot_set_matches_its_dataset() -> None:
 
 
 def test_few_shot_script_reproduces_the_yaml() -> None:
-    path = Path(__file__).resolve().parents[1] / "scripts" / "make_fewshot_examples.py"
+    path = Path(__file__).resolve().parents[2] / "scripts" / "make_fewshot_examples.py"
     spec = importlib.util.spec_from_file_location("make_fewshot_examples", path)
     assert spec is not None and spec.loader is not None
     script = importlib.util.module_from_spec(spec)

@@ -29,7 +29,7 @@ FAILED, REPAIRED = 2, 1
 
 
 class Reviewed(ShiftedTruth):
-    """tests/test_eval.py's stand-in VLM (the true plan, boundaries 0.2 s late, three paraphrases),
+    """tests/eval/test_eval.py's stand-in VLM (the true plan, boundaries 0.2 s late, three paraphrases),
     except that episode FAILED's segmentation is never valid JSON and one paraphrase of episode
     REPAIRED repeats its label (dropped: a repair to show)."""
 

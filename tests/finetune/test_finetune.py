@@ -47,7 +47,7 @@ from tread_local.finetune.train import (
 from tread_local.labels import read_labels, write_labels
 from tread_local.query import Answer, Request
 
-SMOKE = Path(__file__).resolve().parent.parent / "finetune" / "tiny-smoke.yaml"
+SMOKE = Path(__file__).resolve().parents[2] / "finetune" / "tiny-smoke.yaml"
 CARD = "tiny-qwen2.5-vl"
 
 

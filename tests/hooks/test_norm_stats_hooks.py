@@ -226,7 +226,7 @@ def test_every_lerobot_train_flag_is_a_field_of_lerobots_configs(mixture, policy
 
 def test_lerobot_builds_each_policys_config_from_the_scripts_flags(mixture, tmp_path):
     """The installed lerobot's own config classes, with their checks, take every --policy.* flag (in a
-    subprocess: tests/lerobot_policy_config.py), and hold the values upstream trains with."""
+    subprocess: tests/lerobot_scripts/lerobot_policy_config.py), and hold the values upstream trains with."""
     flag_lists = []
     for policy in POLICIES:
         _, args = write_train_script(mixture, policy, output_dir=tmp_path / policy)
@@ -235,7 +235,7 @@ def test_lerobot_builds_each_policys_config_from_the_scripts_flags(mixture, tmp_
     out = subprocess.run(
         [
             sys.executable,
-            str(Path(__file__).with_name("lerobot_policy_config.py")),
+            str(Path(__file__).parents[1] / "lerobot_scripts" / "lerobot_policy_config.py"),
             json.dumps([*flag_lists, too_long]),
         ],
         capture_output=True,

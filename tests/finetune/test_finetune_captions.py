@@ -40,7 +40,7 @@ from tread_local.query import Image, Video
 from tread_local.schemas import Caption, json_schema
 from tread_local.video import sample_indices
 
-SMOKE = Path(__file__).resolve().parent.parent / "finetune" / "tiny-smoke.yaml"
+SMOKE = Path(__file__).resolve().parents[2] / "finetune" / "tiny-smoke.yaml"
 CARD = "tiny-qwen2.5-vl"
 CAMERA = "observation.images.image"
 
