@@ -13,7 +13,8 @@ PACKAGE = Path(tread_local.__file__).parent
 
 # Lowest first. A module belongs to the first layer that names it or a package above it; every module
 # of a layer imports only modules of its own layer or of lower ones. What no layer names (the runner,
-# the executors, the exports, the CLI...) sits on top and may import anything.
+# the executors, the exports, the CLI...) sits on top and may import anything. Above them all, `testing` (the test
+# data writers, for the tests and the benchmarks) may import anything and nothing of the package imports it.
 LAYERS: list[tuple[str, set[str]]] = [
     ("vocabulary", {"errors", "paths", "atomic", "query", "episodes", "schemas", "lock", "backends.options"}),
     ("data", {"cards", "prompts", "formats", "kinematics.signals", "kinematics.changepoints", "tf_child"}),
@@ -124,3 +125,13 @@ def test_no_lower_layer_imports_a_higher_one():
 
 def test_the_request_vocabulary_imports_nothing_of_the_package():
     assert _graph()["query"] == set()
+
+
+def test_nothing_of_the_package_imports_its_testing_helpers():
+    assert [
+        f"{module} imports {target}"
+        for module, targets in sorted(_graph().items())
+        if module.split(".")[0] != "testing"
+        for target in sorted(targets)
+        if target.split(".")[0] == "testing"
+    ] == []
