@@ -35,7 +35,8 @@ from tread_local.backends.vllm_engine import VllmBackend
 from tread_local.backends.vllm_server import start_server
 from tread_local.cards import ModelCard, load_card
 from tread_local.config import SheetSettings, load_config
-from tread_local.executors import local
+from tread_local.executors import relabel
+from tread_local.executors.plan import lend
 from tread_local.labels import STAGES, EpisodeLabels, Stage, read_labels
 from tread_local.sample_data import generate_sample_dataset
 from tread_local.sheets import episode_sheets
@@ -54,7 +55,7 @@ def on_cpu() -> bool:
     return not torch.cuda.is_available()
 
 
-def relabel(
+def timed_run(
     dataset: Path,
     out: Path,
     backend: dict,
@@ -63,7 +64,8 @@ def relabel(
     stages: Sequence[Stage] = STAGES,
 ) -> tuple[float, dict[int, EpisodeLabels]]:
     cfg = load_config(None, {"dataset": str(dataset), "output": str(out), "in_flight": in_flight, "backend": backend})
-    summary = local.run(cfg, stages, console=Console(stderr=True, quiet=True), backend=engine, export=False)
+    quiet = Console(stderr=True, quiet=True)
+    summary = relabel(cfg, stages, console=quiet, make_backend=None if engine is None else lend(engine), export=False)
     return summary.total.seconds, read_labels(cfg.output_dir / "labels.jsonl")
 
 
@@ -169,10 +171,10 @@ def stage2_alone(
 ) -> tuple[dict[int, EpisodeLabels], dict[str, float]]:
     """Stage 1, then the prefix cache reset, then stage 2 one request at a time: its labels and the
     PREFIX_METRICS it added."""
-    relabel(dataset, out, backend, in_flight=1, engine=engine, stages=("decompose",))
+    timed_run(dataset, out, backend, in_flight=1, engine=engine, stages=("decompose",))
     reset()
     before = metrics()
-    _, labels = relabel(dataset, out, backend, in_flight=1, engine=engine, stages=("segment",))
+    _, labels = timed_run(dataset, out, backend, in_flight=1, engine=engine, stages=("segment",))
     time.sleep(1)  # the server records its stats after it answers
     after = metrics()
     return labels, {name: after[name] - before[name] for name in PREFIX_METRICS}
@@ -306,11 +308,11 @@ def main() -> None:
         console.print(f"server ready in {time.perf_counter() - t0:.1f} s")
         try:
             one = {"name": "openai", "options": {"url": server.url, "concurrency": 1}}
-            seconds, labels = relabel(dataset, Path(tmp) / "a", one, in_flight=1)
+            seconds, labels = timed_run(dataset, Path(tmp) / "a", one, in_flight=1)
             table.add_row(*row("(a) server, 1 request at a time", seconds, labels))
             reset_prefix_cache(server.url)
             many = {"name": "openai", "options": {"url": server.url, "concurrency": args.concurrency}}
-            seconds, labels = relabel(dataset, Path(tmp) / "b", many, in_flight=args.concurrency)
+            seconds, labels = timed_run(dataset, Path(tmp) / "b", many, in_flight=args.concurrency)
             table.add_row(*row(f"(b) server, {args.concurrency} in flight", seconds, labels))
         finally:
             server.stop()
@@ -320,7 +322,7 @@ def main() -> None:
         )
         console.print(f"in-process engine ready in {time.perf_counter() - t0:.1f} s")
         try:
-            seconds, labels = relabel(
+            seconds, labels = timed_run(
                 dataset, Path(tmp) / "c", {"name": "vllm"}, in_flight=args.concurrency, engine=engine
             )
             table.add_row(*row(f"(c) in-process engine, {args.concurrency} in flight", seconds, labels))

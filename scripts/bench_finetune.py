@@ -37,7 +37,7 @@ from tread_local.cards import load_card
 from tread_local.config import load_config
 from tread_local.eval.evaluate import evaluate
 from tread_local.eval.ground_truth import GROUND_TRUTH_FILE, load_ground_truth, load_truth
-from tread_local.executors import local
+from tread_local.executors import relabel
 from tread_local.finetune.data import ground_truth_labels
 from tread_local.finetune.train import (
     METRICS_FILE,
@@ -138,7 +138,7 @@ def relabel_segment(
     }
     cfg = load_config(run, {**overrides, **{f"model.{k}": v for k, v in model.items()}})
     t0 = time.perf_counter()
-    local.run(cfg, ["segment"], console=Console(stderr=True, quiet=True), export=False)
+    relabel(cfg, ["segment"], console=Console(stderr=True, quiet=True), export=False)
     seconds = time.perf_counter() - t0
     records = read_labels(out / "labels.jsonl")
     failed = sum(r.status == "failed" for r in records.values())

@@ -15,7 +15,7 @@ from rich.table import Table
 
 from tread_local.cards import load_card
 from tread_local.config import load_config
-from tread_local.executors import local
+from tread_local.executors import relabel
 from tread_local.labels import STAGES, read_labels
 from tread_local.sample_data import generate_sample_dataset
 from tread_local.tiny import build_tiny
@@ -34,7 +34,7 @@ def main() -> None:
             None, {"dataset": str(dataset), "output": str(Path(tmp) / "out"), "in_flight": args.in_flight}
         )
         t0 = time.perf_counter()
-        summary = local.run(cfg, console=Console(stderr=True, quiet=True))
+        summary = relabel(cfg, console=Console(stderr=True, quiet=True))
         total = time.perf_counter() - t0
         labels = read_labels(cfg.output_dir / "labels.jsonl")
 

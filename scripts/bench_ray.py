@@ -27,7 +27,7 @@ from rich.table import Table
 
 from tread_local.cards import load_card
 from tread_local.config import load_config
-from tread_local.executors import local, ray_executor
+from tread_local.executors import relabel
 from tread_local.finish import RunSummary
 from tread_local.sample_data import generate_sample_dataset
 from tread_local.tiny import build_tiny
@@ -51,7 +51,7 @@ def main() -> None:
             "backend": {"name": "transformers", "options": {"threads": 1}},
         }
         t0 = time.perf_counter()
-        here = local.run(load_config(None, {**base, "output": str(Path(tmp) / "local")}), console=quiet)
+        here = relabel(load_config(None, {**base, "output": str(Path(tmp) / "local")}), console=quiet)
         rows.append(("local (1 process)", time.perf_counter() - t0, here))
         ray.init(num_cpus=args.cpus, include_dashboard=False, log_to_driver=False, configure_logging=False)
         try:
@@ -59,7 +59,7 @@ def main() -> None:
                 executor = {"kind": "ray", "workers": workers, "shard_size": args.shard_size}
                 cfg = load_config(None, {**base, "output": str(Path(tmp) / f"ray{workers}"), "executor": executor})
                 t0 = time.perf_counter()
-                summary = ray_executor.run(cfg, console=quiet)
+                summary = relabel(cfg, console=quiet)
                 rows.append((f"ray, {workers} worker{'s' * (workers > 1)}", time.perf_counter() - t0, summary))
         finally:
             ray.shutdown()

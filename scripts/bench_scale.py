@@ -120,7 +120,8 @@ def _child(spec: dict) -> dict:
         from tread_local.backends.dryrun import DryRunBackend
         from tread_local.backends.options import DryRunOptions
         from tread_local.cards import load_card
-        from tread_local.executors import local
+        from tread_local.executors import relabel
+        from tread_local.executors.plan import lend
 
         append, compact = labels.LabelStore.append, labels.LabelStore.compact
 
@@ -144,7 +145,8 @@ def _child(spec: dict) -> dict:
         sampler = _RssSampler()
         sampler.start()
         t0 = time.perf_counter()
-        summary = local.run(config, console=Console(stderr=True, quiet=True), backend=backend)
+        quiet = Console(stderr=True, quiet=True)
+        summary = relabel(config, console=quiet, make_backend=None if backend is None else lend(backend))
         wall = time.perf_counter() - t0
         stages, reported = summary.total.seconds, summary.total.utilisation
         if engine == "sim":

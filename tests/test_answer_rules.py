@@ -12,7 +12,8 @@ from conftest import CountingBackend, SchemaAnswers
 
 from tread_local.backends.base import Backend, answered
 from tread_local.config import load_config
-from tread_local.executors import local
+from tread_local.executors import relabel
+from tread_local.executors.plan import lend
 from tread_local.labels import read_labels
 from tread_local.query import Answer, Request
 from tread_local.repair import RepairRejected, repair_paraphrases, repair_plan
@@ -84,7 +85,7 @@ def _run(sample_dataset, tmp_path, script: dict[str, str], **overrides):
         | overrides,
     )
     backend = CountingBackend(Scripted(SchemaAnswers(), script))
-    summary = local.run(cfg, backend=backend)
+    summary = relabel(cfg, make_backend=lend(backend))
     return summary, read_labels(cfg.output_dir / "labels.jsonl")[0], [r.id for r in backend.requests]
 
 

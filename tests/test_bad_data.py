@@ -17,7 +17,8 @@ import pytest
 from conftest import SchemaAnswers, _set_episode_column
 
 from tread_local.config import load_config
-from tread_local.executors import local
+from tread_local.executors import relabel
+from tread_local.executors.plan import lend
 from tread_local.labels import read_labels
 
 AGENT = "observation.images.image"
@@ -111,7 +112,7 @@ def test_bad_data_row(row, sample_dataset, tmp_path, capsys):
     root = Path(shutil.copytree(sample_dataset, tmp_path / "data"))
     damage(root)
     cfg = load_config(None, {"dataset": str(root), "output": str(tmp_path / "out"), "episodes": [0, 1, 2]})
-    summary = local.run(cfg, backend=SchemaAnswers())  # the data is under test, not the model
+    summary = relabel(cfg, make_backend=lend(SchemaAnswers()))  # the data is under test, not the model
     labels = read_labels(cfg.output_dir / "labels.jsonl")
     assert {i for i, r in labels.items() if r.status == "failed"} == failing
     assert all(labels[i].status == "done" for i in {0, 1, 2} - failing)  # the others complete
@@ -133,16 +134,16 @@ def test_retry_failed_retries_only_the_failed_episodes(sample_dataset, tmp_path)
     _truncate(_video(root, AGENT, 1))
     cfg = load_config(None, {"dataset": str(root), "output": str(tmp_path / "out"), "episodes": [0, 1, 2]})
     backend = SchemaAnswers()
-    first = local.run(cfg, backend=backend)
+    first = relabel(cfg, make_backend=lend(backend))
     assert (first.done, first.failed) == (2, 1)
     before = read_labels(cfg.output_dir / "labels.jsonl")
 
     _video(root, AGENT, 1).write_bytes(good)  # the user repairs the file
     backend.requests.clear()
-    again = local.run(cfg, backend=backend)
+    again = relabel(cfg, make_backend=lend(backend))
     assert (again.done, again.failed) == (2, 1)  # without --retry-failed a failed episode stays failed
     assert backend.requests == []
-    fixed = local.run(cfg, backend=backend, retry_failed=True)
+    fixed = relabel(cfg, make_backend=lend(backend), retry_failed=True)
     assert (fixed.done, fixed.failed) == (3, 0)
     assert {r.id.split("/")[1] for r in backend.requests} == {"1"}  # only the failed episode was asked about
     after = read_labels(cfg.output_dir / "labels.jsonl")

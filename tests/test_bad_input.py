@@ -12,12 +12,13 @@ import pytest
 from conftest import _set_episode_column, free_port, one_line_error
 from typer.testing import CliRunner
 
+from tread_local import executors
 from tread_local.backends.base import Backend, BackendError
 from tread_local.backends.registry import create_backend
 from tread_local.cli import app
 from tread_local.config import load_config
 from tread_local.engine import engine_spec
-from tread_local.executors import local
+from tread_local.executors.plan import lend
 from tread_local.labels import read_labels
 from tread_local.query import Answer, Request
 
@@ -148,11 +149,11 @@ def test_a_dying_backend_keeps_what_was_finished(sample_dataset, tiny_model, tmp
     )
     inner = create_backend("transformers", engine_spec(cfg).card)
     with pytest.raises(BackendError, match="engine died"):
-        local.run(cfg, backend=DiesOnSecondCall(inner))
+        executors.relabel(cfg, make_backend=lend(DiesOnSecondCall(inner)))
     labels = read_labels(cfg.output_dir / "labels.jsonl")
     assert labels[0].finished("decompose") and (1 not in labels or not labels[1].finished("decompose"))
     plan0 = labels[0].plan
-    summary = local.run(cfg, backend=inner)  # the rerun finishes the job and keeps the stored answer
+    summary = executors.relabel(cfg, make_backend=lend(inner))  # the rerun finishes the job and keeps the stored answer
     inner.close()
     labels = read_labels(cfg.output_dir / "labels.jsonl")
     assert summary.done == 2 and labels[0].plan == plan0

@@ -16,7 +16,8 @@ from tread_local.cards import MediaPerPrompt, load_card
 from tread_local.cli import app
 from tread_local.config import load_config
 from tread_local.engine import EngineSpec
-from tread_local.executors import local
+from tread_local.executors import relabel
+from tread_local.executors.plan import lend
 from tread_local.labels import read_labels
 from tread_local.query import Image, Message, Request, SamplingSettings, Video
 
@@ -88,13 +89,13 @@ def test_a_rerun_without_labels_asks_the_model_nothing(backend, sample_dataset, 
         "sampling": {"temperature": 1.0},
     }
     cfg = load_config(None, overrides)
-    first = local.run(cfg, backend=backend)
+    first = relabel(cfg, make_backend=lend(backend))
     sent = len(backend.requests)
     assert first.cache_misses == sent and first.cache_hits == 0 and first.done == 2
     before = read_labels(cfg.output_dir / "labels.jsonl")
     _forget_labels(cfg.output_dir)
 
-    again = local.run(cfg, backend=backend)
+    again = relabel(cfg, make_backend=lend(backend))
     assert len(backend.requests) == sent, "a stored answer was asked for again"
     assert again.cache_hits == sent and again.cache_misses == 0 and again.done == 2
     after = read_labels(cfg.output_dir / "labels.jsonl")
@@ -104,7 +105,7 @@ def test_a_rerun_without_labels_asks_the_model_nothing(backend, sample_dataset, 
     # More paraphrases: only stage 3's requests change, stages 1 and 2 come from the cache.
     _forget_labels(cfg.output_dir)
     more = load_config(None, overrides | {"diversify": {"k": 4}})
-    third = local.run(more, backend=backend)
+    third = relabel(more, make_backend=lend(backend))
     new = backend.requests[sent:]
     assert new and all(r.id.startswith("diversify/") for r in new)
     assert third.cache_misses == len(new) and third.cache_hits == 2 * len(before)  # stage 1 and 2 of each episode
@@ -120,12 +121,12 @@ def test_a_rerun_without_labels_asks_the_model_nothing(backend, sample_dataset, 
 
 def test_the_backend_is_not_started_when_everything_is_cached(backend, sample_dataset, tmp_path, monkeypatch):
     cfg = load_config(None, {"dataset": str(sample_dataset), "output": str(tmp_path / "out"), "episodes": [2]})
-    local.run(cfg, backend=backend)
+    relabel(cfg, make_backend=lend(backend))
     _forget_labels(cfg.output_dir)
 
     def no_engine(spec):
         raise AssertionError(f"the {spec.backend} engine was started")
 
     monkeypatch.setattr(EngineSpec, "create", no_engine)  # what the run would build its engine with
-    summary = local.run(cfg)
+    summary = relabel(cfg)
     assert summary.done == 1 and summary.load_seconds == 0.0 and summary.cache_misses == 0

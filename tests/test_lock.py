@@ -15,7 +15,8 @@ from typer.testing import CliRunner
 from tread_local.backends.base import Backend
 from tread_local.cli import app
 from tread_local.config import load_config
-from tread_local.executors import local
+from tread_local.executors import relabel
+from tread_local.executors.plan import lend
 from tread_local.lock import LOCK_FILE, OutputLocked, output_lock
 from tread_local.query import Answer, Request
 
@@ -30,7 +31,7 @@ def test_a_second_run_on_the_same_folder_is_refused(sample_dataset, tmp_path):
     cfg = load_config(None, {"dataset": str(sample_dataset), "output": str(out), "episodes": [0]})
     with output_lock(out):
         with pytest.raises(OutputLocked, match=rf"another tread run \(PID {os.getpid()}\)"):
-            local.run(cfg, backend=Untouchable())
+            relabel(cfg, make_backend=lend(Untouchable()))
         result = CliRunner().invoke(app, ["relabel", "--dataset", str(sample_dataset), "--output", str(out)])
         assert result.exit_code == 2 and "is using this output folder" in result.output
         assert not (out / "labels.jsonl").exists()

@@ -14,7 +14,8 @@ from conftest import CountingBackend
 from tread_local.backends.registry import create_backend
 from tread_local.config import load_config
 from tread_local.engine import engine_spec
-from tread_local.executors import local
+from tread_local.executors import relabel
+from tread_local.executors.plan import lend
 from tread_local.labels import STAGES, read_labels
 from tread_local.repair import repair_segments
 from tread_local.sources.lerobot_v3 import open_lerobot_v3
@@ -43,7 +44,7 @@ def backend(config):
 
 @pytest.fixture(scope="module")
 def run(config, backend):
-    summary = local.run(config, backend=backend)
+    summary = relabel(config, make_backend=lend(backend))
     return summary, read_labels(config.output_dir / "labels.jsonl")
 
 
@@ -117,7 +118,7 @@ def test_datasets_hold_exactly_the_source_ranges(run, config):
 def test_rerun_resumes_without_asking_the_model_again(run, config, backend):
     before = (config.output_dir / "labels.jsonl").read_text()
     asked = len(backend.requests)
-    local.run(config, backend=backend)
+    relabel(config, make_backend=lend(backend))
     assert len(backend.requests) == asked
     assert (config.output_dir / "labels.jsonl").read_text() == before
 
@@ -144,7 +145,7 @@ def test_a_killed_run_continues_from_its_labels(run, config, backend, tmp_path):
     (out / "labels.jsonl").write_text("\n".join(lines) + "\n")
     cfg = config.model_copy(update={"output": out})
     asked = len(backend.requests)
-    summary = local.run(cfg, backend=backend)
+    summary = relabel(cfg, make_backend=lend(backend))
     new = backend.requests[asked:]
     assert summary.done == len(labels) and not any(r.id.startswith("decompose/") for r in new)
     resumed = read_labels(out / "labels.jsonl")

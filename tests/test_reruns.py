@@ -14,7 +14,8 @@ from typer.testing import CliRunner
 
 from tread_local.cli import app
 from tread_local.config import load_config
-from tread_local.executors import local
+from tread_local.executors import relabel
+from tread_local.executors.plan import lend
 from tread_local.labels import STAGES, read_labels
 from tread_local.paths import PROMPTS_DIR
 from tread_local.sources import open_source
@@ -22,7 +23,7 @@ from tread_local.sources import open_source
 
 def _run(engine: SchemaAnswers, **sets):
     config = load_config(None, sets)
-    return local.run(config, backend=engine, console=Console(file=io.StringIO()))
+    return relabel(config, make_backend=lend(engine), console=Console(file=io.StringIO()))
 
 
 def _sent_since(backend: SchemaAnswers, before: int) -> set[str]:
@@ -88,7 +89,7 @@ def test_a_stage_run_alone_redoes_only_itself_and_leaves_the_others(sample_datas
     _run(backend, **run)
     sent = len(backend.requests)
     config = load_config(None, run | {"decompose": {"max_subtasks": 4}, "diversify": {"k": 2}})
-    summary = local.run(config, ("diversify",), backend=backend, console=Console(file=io.StringIO()))
+    summary = relabel(config, ("diversify",), make_backend=lend(backend), console=Console(file=io.StringIO()))
     assert _sent_since(backend, sent) == {"diversify"} and summary.total.stages["diversify"].redone == 1
     rec = read_labels(out / "labels.jsonl")[0]
     assert (
@@ -151,7 +152,7 @@ def test_a_run_resolves_its_engine_once(sample_dataset, tmp_path, monkeypatch):
     backend = SchemaAnswers()
     config = load_config(None, {"dataset": str(sample_dataset), "output": str(tmp_path / "out"), "episodes": [0]})
     assert calls == []  # loading a config resolves no engine
-    assert local.run(config, backend=backend, console=Console(file=io.StringIO())).done == 1
+    assert relabel(config, make_backend=lend(backend), console=Console(file=io.StringIO())).done == 1
     assert len(calls) == 1
     worker = ShardWorker(config, open_source(config.dataset), original(config), 0, lambda spec: backend)
     assert len(calls) == 1 and worker.engine.backend is backend
@@ -178,7 +179,7 @@ def test_a_command_classifies_its_source_once(sample_dataset, tmp_path, monkeypa
     out, backend = tmp_path / "out", SchemaAnswers()
     run = {"dataset": str(sample_dataset), "output": str(out), "episodes": [0], "prepare_workers": 0}
     config = load_config(None, run)
-    assert local.run(config, backend=backend, console=Console(file=io.StringIO())).done == 1
+    assert relabel(config, make_backend=lend(backend), console=Console(file=io.StringIO())).done == 1
     assert calls == [sources.SOURCES[0]]  # the relabel run, its export included
     cli = CliRunner()
     for command in (["export"], ["mix", "--no-materialise"], ["eval", "--no-paraphrases"]):

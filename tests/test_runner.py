@@ -16,7 +16,8 @@ from tread_local.cache import CACHE_FILE, RequestCache
 from tread_local.cards import load_card
 from tread_local.cli import app
 from tread_local.config import load_config
-from tread_local.executors import local
+from tread_local.executors import relabel
+from tread_local.executors.plan import lend
 from tread_local.formats.lerobot_v3 import (
     LeRobotV3Dataset,
     SubEpisode,
@@ -98,7 +99,7 @@ def test_preparation_and_the_engine_work_at_the_same_time(sample_dataset, tmp_pa
     cfg = load_config(
         None, {"dataset": str(sample_dataset), "output": str(tmp_path / "out"), "in_flight": 2, "prepare_workers": 0}
     )
-    summary = local.run(cfg, backend=HoldsFirstRequest(lock), export=False)
+    summary = relabel(cfg, make_backend=lend(HoldsFirstRequest(lock)), export=False)
     assert lock.timed_out == []
     assert lock.started_after_held > 0 and summary.done == 4
 
@@ -106,7 +107,7 @@ def test_preparation_and_the_engine_work_at_the_same_time(sample_dataset, tmp_pa
     again = load_config(
         None, {"dataset": str(sample_dataset), "output": str(tmp_path / "plain"), "in_flight": 2, "prepare_workers": 0}
     )
-    local.run(again, backend=SchemaAnswers(), export=False)
+    relabel(again, make_backend=lend(SchemaAnswers()), export=False)
     assert (tmp_path / "out" / "labels.jsonl").read_bytes() == (tmp_path / "plain" / "labels.jsonl").read_bytes()
 
 
@@ -120,7 +121,7 @@ def test_episodes_with_the_same_requests_pay_for_each_answer_once(sample_dataset
     ).root
     engine = SchemaAnswers()
     cfg = load_config(None, {"dataset": str(twins), "output": str(tmp_path / "out"), "in_flight": 4})
-    summary = local.run(cfg, backend=engine, export=False)
+    summary = relabel(cfg, make_backend=lend(engine), export=False)
     ids = [r.id.split("/", 2)[2] + r.id.split("/")[0] for r in engine.requests]  # stage and position, not the episode
     assert summary.done == 2 and len(ids) == len(set(ids)) == summary.cache_misses, ids
     assert summary.cache_hits == summary.cache_misses  # the twin's, every one

@@ -18,7 +18,8 @@ from tread_local.config import RunConfig, SheetSettings, load_config
 from tread_local.engine import run_sampling
 from tread_local.episodes import Episode
 from tread_local.errors import ConfigError
-from tread_local.executors import local
+from tread_local.executors import relabel
+from tread_local.executors.plan import lend
 from tread_local.labels import EpisodeLabels, read_labels
 from tread_local.prompts import load_prompt
 from tread_local.query import Image, Video
@@ -116,7 +117,7 @@ def test_relabel_with_contact_sheets(sample_dataset: Path, tmp_path: Path) -> No
     out = tmp_path / "out"
     backend = SchemaAnswers()
     config = load_config(None, {"dataset": str(sample_dataset), "output": str(out), "segment": {"input": "sheets"}})
-    summary = local.run(config, backend=backend, console=Console(file=io.StringIO()))
+    summary = relabel(config, make_backend=lend(backend), console=Console(file=io.StringIO()))
     assert summary.done == 4 and (out / "D_A" / "meta" / "info.json").exists()
     for rec in read_labels(out / "labels.jsonl").values():
         assert rec.video.fps == 2.0 and rec.provenance["segment"].settings["segment.input"] == "sheets"

@@ -203,16 +203,18 @@ def run_stages(
     stages: Sequence[Stage] = STAGES,
     *,
     engine: Engine,
+    out: Path,
     run_out: Path | None = None,
+    prepare_workers: int | None = None,
     retry_failed: bool = False,
     console: Console | None = None,
     worker: str = "local",
 ) -> StagesReport:
-    """Run the stages over `episodes` (of `source`, the run's selection) into the config's output folder
-    (labels journal, request cache); the caller holds the folder's lock and finishes the run
-    (tread_local/finish.py). `run_out`: the run's output folder, where the source's D lies, when it is not
-    the config's (a Ray shard's)."""
-    out = config.output_dir
+    """Run the stages over `episodes` (of `source`, the run's selection) into `out` (labels journal,
+    request cache); the caller holds the folder's lock and finishes the run (tread_local/finish.py).
+    `run_out`: the run's output folder, where the source's D lies, when it is not `out` (a Ray
+    shard's). `prepare_workers`: preparation processes when the config leaves them to the executor
+    (None there and here: one per CPU core)."""
     out.mkdir(parents=True, exist_ok=True)
     store = LabelStore(out / LABELS_FILE).open()
     cache = RequestCache(out / CACHE_FILE)
@@ -224,6 +226,7 @@ def run_stages(
             run_out or out,
             tuple(stages),
             engine,
+            prepare_workers if config.prepare_workers is None else config.prepare_workers,
             store,
             cache,
             retry_failed,
@@ -244,6 +247,7 @@ class _Scheduler:
         run_out: Path,
         stages: tuple[Stage, ...],
         engine: Engine,
+        workers: int | None,
         store: LabelStore,
         cache: RequestCache,
         retry_failed: bool,
@@ -253,7 +257,7 @@ class _Scheduler:
         self.config, self.stages, self.engine, self.store, self.cache = config, stages, engine, store, cache
         self.retry_failed, self.console = retry_failed, console
         self.spec = engine.spec
-        self.workers = default_prepare_workers() if config.prepare_workers is None else config.prepare_workers
+        self.workers = default_prepare_workers() if workers is None else workers
         self.context = _forkserver() if self.workers else None
         self.episodes = episodes
         camera = run_camera(config, self.episodes)

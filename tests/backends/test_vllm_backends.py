@@ -34,7 +34,8 @@ from tread_local.cache import CACHE_FILE, RequestCache
 from tread_local.cards import card_files, load_card
 from tread_local.cli import app
 from tread_local.config import load_config
-from tread_local.executors import local
+from tread_local.executors import relabel
+from tread_local.executors.plan import lend
 from tread_local.labels import read_labels
 from tread_local.query import Answer, Image, Message, Request, SamplingSettings
 from tread_local.schemas import plan_model
@@ -62,14 +63,14 @@ def server_backend(server, **options) -> dict:
 @pytest.fixture(scope="module")
 def server_run(vllm_server, sample_dataset, tmp_path_factory):
     cfg = run_config(sample_dataset, tmp_path_factory.mktemp("srv") / "out", server_backend(vllm_server), in_flight=2)
-    summary = local.run(cfg)
+    summary = relabel(cfg)
     return summary, read_labels(cfg.output_dir / "labels.jsonl")
 
 
 @pytest.fixture(scope="module")
 def engine_run(vllm_engine, sample_dataset, tmp_path_factory):
     cfg = run_config(sample_dataset, tmp_path_factory.mktemp("eng") / "out", {"name": "vllm"}, in_flight=2)
-    summary = local.run(cfg, backend=vllm_engine)
+    summary = relabel(cfg, make_backend=lend(vllm_engine))
     return summary, read_labels(cfg.output_dir / "labels.jsonl")
 
 
@@ -242,7 +243,7 @@ def test_the_runner_fails_only_the_episode_whose_prompt_is_too_long(vllm_server,
             )
 
     cfg = run_config(sample_dataset, tmp_path / "out", server_backend(vllm_server), episodes=[0, 1])
-    summary = local.run(cfg, backend=Overflowing(load_card(CARD), OpenAIOptions(url=vllm_server.url)))
+    summary = relabel(cfg, make_backend=lend(Overflowing(load_card(CARD), OpenAIOptions(url=vllm_server.url))))
     labels = read_labels(cfg.output_dir / "labels.jsonl")
     assert labels[0].status == "done" and labels[1].status == "failed" and summary.failed == 1
     assert "episode 1" in labels[1].error and "decompose/1/0" in labels[1].error and "too long" in labels[1].error
@@ -256,7 +257,7 @@ def test_a_video_over_the_card_frame_limit_is_subsampled_and_recorded(vllm_serve
     cfg = run_config(
         sample_dataset, tmp_path / "out", server_backend(vllm_server), episodes=[0], model={"card": str(card_path)}
     )
-    summary = local.run(cfg)
+    summary = relabel(cfg)
     rec = read_labels(cfg.output_dir / "labels.jsonl")[0]
     assert summary.done == 1 and rec.video.frames == 6 and rec.video.subsampled
     assert rec.video.fps < rec.video.requested_fps
@@ -267,7 +268,7 @@ def test_contact_sheets_through_vllm(which, vllm_server, vllm_engine, sample_dat
     """segment.input: sheets, few-shot examples and query as timestamped images (8 per prompt at most, the card's)."""
     backend = server_backend(vllm_server) if which == "server" else {"name": "vllm"}
     cfg = run_config(sample_dataset, tmp_path / "out", backend, episodes=[0], segment={"input": "sheets"})
-    summary = local.run(cfg, **({"backend": vllm_engine} if which == "engine" else {}))
+    summary = relabel(cfg, **({"backend": vllm_engine} if which == "engine" else {}))
     rec = read_labels(cfg.output_dir / "labels.jsonl")[0]
     assert summary.done == 1, summary.failures
     assert rec.video.fps == 2.0 and rec.provenance["segment"].settings["segment.input"] == "sheets"
@@ -630,7 +631,7 @@ def test_tread_serve_then_a_server_killed_mid_run_and_restarted(tiny_model, samp
             restart=lambda: _tread_serve(port, logs[1]),
         )
         with caplog.at_level(logging.WARNING, logger="tread_local.backends.openai_client"):
-            summary = local.run(cfg, backend=backend)
+            summary = relabel(cfg, make_backend=lend(backend))
         assert serve.returncode == -signal.SIGKILL and backend.replacement.poll() is None
         backend.replacement.send_signal(signal.SIGTERM)
         assert backend.replacement.wait(120) == 0 and _ends(_server_pid(logs[1])), logs[1].read_text()[-3000:]

@@ -27,7 +27,8 @@ from tread_local.eval.paraphrase import (
     minilm_encoder,
     score_segment,
 )
-from tread_local.executors import local
+from tread_local.executors import relabel
+from tread_local.executors.plan import lend
 from tread_local.labels import read_labels
 
 # --- metrics: hand-made cases -----------------------------------------------------------------
@@ -102,7 +103,7 @@ def test_action_object_rule():
 
 def _relabel(dataset: Path, out: Path, **overrides) -> Path:
     cfg = load_config(None, {"dataset": str(dataset), "output": str(out), **overrides})
-    local.run(cfg, backend=ShiftedTruth(dataset), export=False)
+    relabel(cfg, make_backend=lend(ShiftedTruth(dataset)), export=False)
     return out
 
 

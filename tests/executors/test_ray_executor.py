@@ -33,14 +33,14 @@ from tread_local.cli import app
 from tread_local.config import RunConfig, load_config
 from tread_local.engine import engine_spec
 from tread_local.errors import ConfigError
-from tread_local.executors import local as local_executor
+from tread_local.executors import relabel
+from tread_local.executors.plan import lend
 from tread_local.executors.ray_executor import (
     LostShard,
     ShardPool,
     ShardResult,
     worker_spec,
 )
-from tread_local.executors.ray_executor import run as run_on_ray
 from tread_local.executors.shards import (
     DONE_FILE,
     SHARDS_DIR,
@@ -89,7 +89,7 @@ def _config(dataset: Path, out: Path, **sets) -> RunConfig:
 
 
 def _local_run(config: RunConfig, backend: Backend | None = None) -> None:
-    local_executor.run(config, console=Console(file=io.StringIO()), backend=backend)
+    relabel(config, console=Console(file=io.StringIO()), make_backend=None if backend is None else lend(backend))
 
 
 class KillOnce(SchemaAnswers):
@@ -139,7 +139,7 @@ def test_two_workers_with_the_tiny_model_equal_a_local_run(ray_cluster, sample_d
     local = _config(sample_dataset, tmp_path / "local", **sets)
     _local_run(local)
     on_ray = _config(sample_dataset, tmp_path / "ray", **sets, executor={"kind": "ray", "workers": 2, "shard_size": 2})
-    summary = run_on_ray(on_ray)
+    summary = relabel(on_ray)
     assert summary.done == summary.episodes == 4 and summary.failed == 0
     assert _tree(on_ray.output_dir) == _tree(local.output_dir)  # labels.jsonl, D_A, D_H byte for byte
     assert _keys(on_ray.output_dir) == _keys(local.output_dir)  # shard caches merged: the same answers
@@ -169,7 +169,7 @@ def test_a_killed_workers_shard_is_finished_by_another_and_a_rerun_redoes_no_sha
     on_ray = _config(
         sample_dataset, tmp_path / "ray", in_flight=1, executor={"kind": "ray", "workers": 2, "shard_size": 2}
     )
-    summary = run_on_ray(on_ray, make_backend=lambda spec: KillOnce(marker, at=3))
+    summary = relabel(on_ray, make_backend=lambda spec: KillOnce(marker, at=3))
     killed = json.loads((marker / "killed").read_text())
     assert killed["pid"] in {int(p) for p in (marker / "calls").read_text().split()}  # a worker process died mid-run
     episode = int(killed["requests"][0].split("/")[1])  # "<stage>/<episode>/<i>"
@@ -197,14 +197,14 @@ def test_a_killed_workers_shard_is_finished_by_another_and_a_rerun_redoes_no_sha
     # Rerun: every shard has its done marker, so no worker is even started.
     shards = sorted((on_ray.output_dir / SHARDS_DIR).iterdir())
     marks = {p.name: (p / DONE_FILE).stat().st_mtime_ns for p in shards}
-    again = run_on_ray(on_ray, make_backend=lambda spec: Refuse())
+    again = relabel(on_ray, make_backend=lambda spec: Refuse())
     assert again.workers == [] and again.done == 4
     assert {p.name: (p / DONE_FILE).stat().st_mtime_ns for p in shards} == marks
     assert _tree(on_ray.output_dir) == _tree(local.output_dir)
 
     # A shard whose marker is gone runs again, and finds every answer in its cache.
     (shards[0] / DONE_FILE).unlink()
-    third = run_on_ray(on_ray, make_backend=lambda spec: Refuse())
+    third = relabel(on_ray, make_backend=lambda spec: Refuse())
     assert [w.episodes for w in third.workers] == [0] and (shards[0] / DONE_FILE).exists()
     assert (shards[1] / DONE_FILE).stat().st_mtime_ns == marks[shards[1].name]
     assert _tree(on_ray.output_dir) == _tree(local.output_dir)
@@ -215,7 +215,7 @@ def test_ray_after_a_local_run_asks_nothing_again(ray_cluster, sample_dataset, t
     _local_run(_config(sample_dataset, out, in_flight=1), SchemaAnswers())
     before = _tree(out)
     on_ray = _config(sample_dataset, out, in_flight=1, executor={"kind": "ray", "workers": 2, "shard_size": 3})
-    summary = run_on_ray(on_ray, make_backend=lambda spec: Refuse())  # the local labels seed the shards
+    summary = relabel(on_ray, make_backend=lambda spec: Refuse())  # the local labels seed the shards
     # Which workers took the two shards depends on when each actor came up (the first may take both): none had work.
     assert summary.done == 4 and summary.workers and all(w.episodes == 0 for w in summary.workers)
     assert _tree(out) == before
@@ -224,7 +224,7 @@ def test_ray_after_a_local_run_asks_nothing_again(ray_cluster, sample_dataset, t
     fewer = _config(
         sample_dataset, out, in_flight=1, diversify={"k": 2}, executor={"kind": "ray", "workers": 2, "shard_size": 3}
     )
-    summary = run_on_ray(fewer, make_backend=lambda spec: OnlyDiversify())
+    summary = relabel(fewer, make_backend=lambda spec: OnlyDiversify())
     assert (
         summary.done == 4
         and summary.total.stages["diversify"].redone == 4
@@ -241,7 +241,7 @@ def test_relative_paths_of_the_config_reach_the_workers(ray_cluster, sample_data
     on_ray = _config(
         Path(sample_dataset.name), tmp_path / "out", episodes=[0, 1], executor={"kind": "ray", "workers": 1}
     )
-    summary = run_on_ray(on_ray, make_backend=lambda spec: SchemaAnswers())
+    summary = relabel(on_ray, make_backend=lambda spec: SchemaAnswers())
     assert summary.done == 2 and summary.failed == 0
 
 
@@ -459,7 +459,7 @@ def test_a_pool_of_servers_is_spread_over_the_workers_and_equals_a_local_run(
         backend=_openai([first.url, second.url]),
         executor={"kind": "ray", "workers": 2, "shard_size": 2},
     )
-    summary = run_on_ray(
+    summary = relabel(
         on_ray, console=Console(file=io.StringIO())
     )  # no make_backend: each worker builds its client from the config
     assert summary.done == 4 and summary.failed == 0
@@ -525,7 +525,7 @@ def test_the_run_table_shows_the_workers_engine_start_and_cache_use(ray_cluster,
         sample_dataset, tmp_path / "out", in_flight=1, executor={"kind": "ray", "workers": 2, "shard_size": 2}
     )
     printed = io.StringIO()
-    first = run_on_ray(config, console=Console(file=printed, width=200), make_backend=lambda spec: SlowStart(0.5))
+    first = relabel(config, console=Console(file=printed, width=200), make_backend=lambda spec: SlowStart(0.5))
     assert first.load_seconds >= 0.5 and first.cache_hits == 0 and first.cache_misses > 0
     # The engines start side by side: the row shows the slowest start, not their sum.
     assert _table_row(printed.getvalue(), "engine start").startswith(
@@ -540,6 +540,6 @@ def test_the_run_table_shows_the_workers_engine_start_and_cache_use(ray_cluster,
     (config.output_dir / "labels.jsonl").unlink()
     (shard / DONE_FILE).unlink()
     printed = io.StringIO()
-    again = run_on_ray(config, console=Console(file=printed, width=200), make_backend=lambda spec: Refuse())
+    again = relabel(config, console=Console(file=printed, width=200), make_backend=lambda spec: Refuse())
     assert again.cache_hits > 0 and again.cache_misses == 0 and again.load_seconds == 0.0
     assert _table_row(printed.getvalue(), "request cache") == f"{again.cache_hits} answered from cache, 0 sent"

@@ -17,7 +17,8 @@ from rich.console import Console
 
 from tread_local.config import load_config
 from tread_local.episodes import EpisodeError
-from tread_local.executors import local
+from tread_local.executors import relabel
+from tread_local.executors.plan import lend
 from tread_local.export.language import language_rows
 from tread_local.formats.lerobot_v3 import LeRobotV3Dataset, SubEpisode, write_dataset, write_subepisodes
 from tread_local.formats.lerobot_v3.language import (
@@ -221,7 +222,7 @@ def test_a_source_with_language_columns_keeps_them_and_its_subepisodes_carry_the
 
 def _run(sample_dataset: Path, out: Path, **sets) -> None:
     config = load_config(None, {"dataset": str(sample_dataset), "output": str(out), "episodes": [0, 1, 2], **sets})
-    local.run(config, backend=SchemaAnswers(), console=Console(file=io.StringIO()))
+    relabel(config, make_backend=lend(SchemaAnswers()), console=Console(file=io.StringIO()))
 
 
 def _tree(root: Path) -> dict[str, bytes]:

@@ -15,7 +15,8 @@ from conftest import SchemaAnswers
 
 from tread_local.config import load_config
 from tread_local.errors import TreadError
-from tread_local.executors import local
+from tread_local.executors import relabel
+from tread_local.executors.plan import lend
 from tread_local.export.datasets import sub_episodes
 from tread_local.export.mix import (
     MIXTURE_FILE,
@@ -125,7 +126,7 @@ def test_plan_repeats_d_when_it_needs_more_copies():
 def run(sample_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("mix") / "out"
     cfg = load_config(None, {"dataset": str(sample_dataset), "output": str(out)})
-    summary = local.run(cfg, backend=SchemaAnswers())  # the mixture is under test, not the model
+    summary = relabel(cfg, make_backend=lend(SchemaAnswers()))  # the mixture is under test, not the model
     assert summary.failed == 0
     return cfg, list(read_labels(out / "labels.jsonl").values())
 

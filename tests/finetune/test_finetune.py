@@ -25,7 +25,8 @@ from tread_local.cli import app
 from tread_local.config import load_config
 from tread_local.engine import engine_spec
 from tread_local.errors import ConfigError
-from tread_local.executors import local
+from tread_local.executors import relabel
+from tread_local.executors.plan import lend
 from tread_local.finetune.data import (
     IGNORE,
     FinetuneDataError,
@@ -100,7 +101,7 @@ def test_examples_are_the_runs_requests_and_answers_it_accepts(tiny_model, sampl
     examples = labels_examples(labels, run, card).examples
     assert examples and {e.stage for e in examples} == {"decompose", "segment", "diversify"}
     backend = Replay({e.id: e.answer for e in examples})
-    local.run(run, backend=backend, export=False)
+    relabel(run, make_backend=lend(backend), export=False)
     assert sorted(r.id for r in backend.requests) == sorted(e.id for e in examples)
     by_id = {e.id: e.request for e in examples}
     assert all(same_request(r, by_id[r.id]) for r in backend.requests)
@@ -320,7 +321,7 @@ def test_labels_made_with_an_adapter_say_so(sample_dataset, labels, tmp_path):
         None, {"dataset": str(sample_dataset), "output": str(tmp_path / "out"), "model": {"adapter": str(adapter)}}
     )
     examples = labels_examples(labels, run, load_card(CARD), ["decompose"]).examples
-    local.run(run, backend=Replay({e.id: e.answer for e in examples}), stages=("decompose",), export=False)
+    relabel(run, make_backend=lend(Replay({e.id: e.answer for e in examples})), stages=("decompose",), export=False)
     records = read_labels(tmp_path / "out" / "labels.jsonl")
     assert records and all(r.provenance["decompose"].adapter == str(adapter) for r in records.values())
 

@@ -18,7 +18,8 @@ from conftest import SchemaAnswers
 from rich.console import Console
 
 from tread_local.config import load_config
-from tread_local.executors import local
+from tread_local.executors import relabel
+from tread_local.executors.plan import lend
 from tread_local.formats.lerobot_v3 import LeRobotV3Dataset
 from tread_local.formats.lerobot_v3.language import FrameRow, episode_rows, write_language_dataset
 from tread_local.labels import read_labels
@@ -51,7 +52,7 @@ def read_v61(roots: list[Path], tmp: Path) -> list[dict]:
 
 def _relabel(dataset: Path, out: Path) -> Path:
     sets = {"dataset": str(dataset), "output": str(out), "episodes": EPISODES, "diversify": {"task_rephrasings": 3}}
-    local.run(load_config(None, sets), backend=SchemaAnswers(), console=Console(file=io.StringIO()))
+    relabel(load_config(None, sets), make_backend=lend(SchemaAnswers()), console=Console(file=io.StringIO()))
     return out
 
 

@@ -22,7 +22,8 @@ from typer.testing import CliRunner
 
 from tread_local.cli import app
 from tread_local.config import load_config
-from tread_local.executors import local
+from tread_local.executors import relabel
+from tread_local.executors.plan import lend
 from tread_local.export.mix import build_mixture
 from tread_local.formats.lerobot_v3 import DatasetError, LeRobotV3Dataset
 from tread_local.formats.openpi_norm import NORM_STATS_FILE
@@ -112,7 +113,7 @@ def test_missing_feature_is_a_clear_error(sample_dataset, tmp_path):
 def mixture(sample_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("nsh") / "out"
     cfg = load_config(None, {"dataset": str(sample_dataset), "output": str(out)})
-    assert local.run(cfg, backend=SchemaAnswers()).failed == 0
+    assert relabel(cfg, make_backend=lend(SchemaAnswers())).failed == 0
     records = list(read_labels(out / "labels.jsonl").values())
     return build_mixture(cfg, open_source(cfg.dataset), records, "D_A", "1:2").path
 

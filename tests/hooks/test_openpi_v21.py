@@ -22,7 +22,8 @@ from typer.testing import CliRunner
 from tread_local.cli import app
 from tread_local.config import load_config
 from tread_local.episodes import EpisodeError
-from tread_local.executors import local
+from tread_local.executors import relabel
+from tread_local.executors.plan import lend
 from tread_local.export.mix import MIXTURE_FILE, build_mixture
 from tread_local.formats.lerobot_v3 import (
     DatasetError,
@@ -90,7 +91,7 @@ def check_against(source: LeRobotV3Dataset, info: dict, got: dict[str, np.ndarra
 def mixture(sample_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("opv21") / "out"
     cfg = load_config(None, {"dataset": str(sample_dataset), "output": str(out)})
-    assert local.run(cfg, backend=SchemaAnswers()).failed == 0
+    assert relabel(cfg, make_backend=lend(SchemaAnswers())).failed == 0
     records = list(read_labels(out / "labels.jsonl").values())
     return build_mixture(cfg, open_source(cfg.dataset), records, "D_A", "1:2").path
 

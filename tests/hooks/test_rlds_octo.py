@@ -24,7 +24,8 @@ from typer.testing import CliRunner
 from tread_local.atomic import check_replaceable
 from tread_local.cli import app
 from tread_local.config import load_config
-from tread_local.executors import local
+from tread_local.executors import relabel
+from tread_local.executors.plan import lend
 from tread_local.export.mix import MIXTURE_FILE, Mixture, build_mixture
 from tread_local.formats.lerobot_v3 import LeRobotV3Dataset
 from tread_local.hooks.octo import (
@@ -154,7 +155,7 @@ def run(sample_dataset, tmp_path_factory):
     tokens), episode 2 keeps two (so its keys are filled by cycling)."""
     out = tmp_path_factory.mktemp("octo") / "out"
     cfg = load_config(None, {"dataset": str(sample_dataset), "output": str(out)})
-    assert local.run(cfg, backend=SchemaAnswers()).failed == 0
+    assert relabel(cfg, make_backend=lend(SchemaAnswers())).failed == 0
     records = read_labels(out / "labels.jsonl")
     for record in records.values():  # two paraphrases each, the chosen one and another, whatever the fake answered
         for seg in record.segments:

@@ -14,7 +14,8 @@ from typer.testing import CliRunner
 
 from tread_local.cli import app
 from tread_local.config import load_config
-from tread_local.executors import local
+from tread_local.executors import relabel
+from tread_local.executors.plan import lend
 from tread_local.export.mix import MIXTURE_FILE, Mixture, MixtureDataset, RemixRun, build_mixture
 from tread_local.formats.lerobot_v3 import NewEpisode, write_dataset
 from tread_local.labels import read_labels
@@ -171,7 +172,7 @@ def test_interrupted_run_resumes_to_the_same_weights(synthetic, learned, one_tor
 def mixed(sample_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("remix-cli") / "out"
     cfg = load_config(None, {"dataset": str(sample_dataset), "output": str(out)})
-    assert local.run(cfg, backend=SchemaAnswers()).failed == 0
+    assert relabel(cfg, make_backend=lend(SchemaAnswers())).failed == 0
     return build_mixture(cfg, open_source(cfg.dataset), list(read_labels(out / "labels.jsonl").values()), "D_A", "1:2")
 
 

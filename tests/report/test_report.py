@@ -20,7 +20,8 @@ from typer.testing import CliRunner
 
 from tread_local.cli import app
 from tread_local.config import load_config
-from tread_local.executors import local
+from tread_local.executors import relabel
+from tread_local.executors.plan import lend
 from tread_local.labels import read_labels
 from tread_local.report.media import MediaSettings, preview_indices
 from tread_local.testing.headless_chromium import Chromium
@@ -47,9 +48,9 @@ class Reviewed(ShiftedTruth):
 @pytest.fixture(scope="module")
 def run(sample_dataset, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("report") / "run"
-    local.run(
+    relabel(
         load_config(None, {"dataset": str(sample_dataset), "output": str(out)}),
-        backend=Reviewed(sample_dataset),
+        make_backend=lend(Reviewed(sample_dataset)),
         export=False,
     )
     return out

@@ -21,7 +21,8 @@ from typer.testing import CliRunner
 from tread_local.cli import app
 from tread_local.config import load_config
 from tread_local.episodes import EpisodeError
-from tread_local.executors import local
+from tread_local.executors import relabel
+from tread_local.executors.plan import lend
 from tread_local.export.mix import MIXTURE_FILE, Mixture
 from tread_local.formats.lerobot_v3 import DatasetError, LeRobotV3Dataset
 from tread_local.formats.lerobot_v21 import LeRobotV21Dataset
@@ -299,7 +300,7 @@ def bad_run(v21_dataset: Path, tmp_path_factory: pytest.TempPathFactory):
     pq.write_table(pq.read_table(data_file(root, 5)).slice(0, 0), data_file(root, 5))
     out = tmp / "out"
     config = load_config(None, {"dataset": str(root), "output": str(out)})
-    summary = local.run(config, backend=SchemaAnswers())
+    summary = relabel(config, make_backend=lend(SchemaAnswers()))
     mixed = cli.invoke(app, ["mix", "--dataset", str(root), "--output", str(out), "--with", "D_A"])
     return root, out, summary, read_labels(out / "labels.jsonl"), mixed
 
@@ -413,7 +414,7 @@ def test_image_features_are_converted_once_into_d(v21_image_dataset: Path, tmp_p
     lerobot 0.4.4 reads the source's numbers and frames (lossy video: the codes, and a small mean error)."""
     out = tmp_path / "out"
     config = load_config(None, {"dataset": str(v21_image_dataset), "output": str(out)})
-    summary = local.run(config, backend=SchemaAnswers())
+    summary = relabel(config, make_backend=lend(SchemaAnswers()))
     assert summary.failed == 0
     record = json.loads((out / "D" / SOURCE_MAP_PATH).read_text())
     assert record["options"] == {"video": "encoded"} and len(record["episodes"]) == 3
@@ -459,7 +460,7 @@ def test_openpis_feature_names_are_read_wherever_the_state_or_action_is(v21_imag
     `observation.state` / `action`, so its hook stops with one line."""
     out = tmp_path / "out"
     config = load_config(None, {"dataset": str(v21_image_dataset), "output": str(out)})
-    assert local.run(config, backend=SchemaAnswers()).failed == 0
+    assert relabel(config, make_backend=lend(SchemaAnswers())).failed == 0
     mixed = cli.invoke(app, ["mix", "--dataset", str(v21_image_dataset), "--output", str(out), "--with", "D_A"])
     assert mixed.exit_code == 0, mixed.output
     mixture = next(out.glob("mix_D_A_*"))

@@ -24,7 +24,8 @@ from typer.testing import CliRunner
 
 from tread_local.cli import app
 from tread_local.config import load_config
-from tread_local.executors import local
+from tread_local.executors import relabel
+from tread_local.executors.plan import lend
 from tread_local.export.mix import build_mixture
 from tread_local.formats.lerobot_v3 import LeRobotV3Dataset
 from tread_local.hooks.octo import REPORT_FILE
@@ -102,7 +103,7 @@ def relabelled(source, tmp_path_factory):
     """The source relabelled (the schema's answers), then a D_A 1:1 mixture and `tread hooks octo` on it."""
     out = tmp_path_factory.mktemp("rlds_run") / "out"
     cfg = load_config(None, {"dataset": source["builder"], "output": str(out), "source": {"options": {"fps": 10}}})
-    summary = local.run(cfg, backend=SchemaAnswers())
+    summary = relabel(cfg, make_backend=lend(SchemaAnswers()))
     assert summary.failed == 0
     mix = build_mixture(
         cfg,
@@ -256,7 +257,7 @@ def bad(tmp_path_factory):
         truncate=9,
     )
     cfg = load_config(None, {"dataset": written["builder"], "output": str(tmp / "out")})
-    summary = local.run(cfg, backend=SchemaAnswers())
+    summary = relabel(cfg, make_backend=lend(SchemaAnswers()))
     return written, cfg, summary
 
 

@@ -11,7 +11,8 @@ from conftest import SchemaAnswers
 from tread_local.config import SelectSection, load_config
 from tread_local.episodes import Episode
 from tread_local.errors import ConfigError
-from tread_local.executors import local
+from tread_local.executors import relabel
+from tread_local.executors.plan import lend
 from tread_local.export.mix import build_mixture
 from tread_local.labels import read_labels
 from tread_local.sources import open_source, select_episodes
@@ -82,7 +83,7 @@ def test_the_run_the_summary_and_the_mixture_follow_the_selection(sample_dataset
     out = tmp_path / "out"
     select = {"exclude": ["^push", "triangle"], "per_task": 1, "seed": 3}
     cfg = load_config(None, {"dataset": str(sample_dataset), "output": str(out), "select": select})
-    assert local.run(cfg, backend=SchemaAnswers()).failed == 0
+    assert relabel(cfg, make_backend=lend(SchemaAnswers())).failed == 0
     records = read_labels(out / "labels.jsonl")
     assert sorted(records) == [0, 1]
     summary = json.loads((out / "summary.json").read_text())

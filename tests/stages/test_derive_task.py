@@ -15,7 +15,8 @@ from rich.console import Console
 from tread_local.cards import load_card
 from tread_local.config import RunConfig, load_config
 from tread_local.engine import run_sampling
-from tread_local.executors import local
+from tread_local.executors import relabel
+from tread_local.executors.plan import lend
 from tread_local.formats.lerobot_v3 import write_dataset
 from tread_local.formats.lerobot_v3.language import LANGUAGE_PERSISTENT
 from tread_local.labels import read_labels
@@ -67,7 +68,7 @@ def test_a_placeholder_task_is_said_from_the_video_and_used_downstream(tmp_path:
         "decompose": {"derive_task": "if_short"},
         "diversify": {"task_rephrasings": 2},
     }
-    summary = local.run(load_config(None, sets), backend=backend, console=Console(file=io.StringIO()))
+    summary = relabel(load_config(None, sets), make_backend=lend(backend), console=Console(file=io.StringIO()))
     assert summary.done == 2, summary.failures
     requests = {r.id: r for r in backend.requests}
     derived, plain = requests["decompose/0/0"], requests["decompose/1/0"]

@@ -1,11 +1,11 @@
 """The Ray executor: the run's episodes cut into shards, each run by a Ray actor that holds one
-engine and calls the same `run_stages` as a local run on it; the driver merges the shards and
-finishes the run with the same `finish_run`.
+engine and calls the same `run_stages` as a local run on it; the driver merges the shards, and the
+run's life cycle (tread_local.executors.relabel) finishes the run as it finishes a local one.
 
-    driver (this process, holds <output>/.tread.lock)
+    driver (this process; the life cycle holds <output>/.tread.lock)
       plan shards -> skip those with done.json -> actors (one engine each) pull shards until none
       are left, each streaming its shard into <output>/shards/<id>/ (labels, request cache) ->
-      merge shard labels + caches into <output> -> finish_run: export D_A/D_H, summary.json
+      merge shard labels + caches into <output> -> (the life cycle) export D_A/D_H, summary.json
 
 A shard whose worker dies (SIGKILL, preemption, node lost) goes back to the front of the queue and
 is retried ELSEWHERE: the next free worker that has not lost it takes it (the worker that lost it
@@ -27,17 +27,19 @@ import io
 import os
 import socket
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from rich.console import Console
 
-from tread_local.backends.base import Backend, BackendStopped
-from tread_local.config import RunConfig, absolute_paths
-from tread_local.engine import Engine, EngineSpec, engine_spec
+from tread_local.backends.base import BackendStopped
+from tread_local.config import RunConfig
+from tread_local.engine import Engine, EngineSpec
+from tread_local.episodes import Episode
 from tread_local.errors import ConfigError
+from tread_local.executors.plan import BackendFactory, Executed, Executor, RunPlan
 from tread_local.executors.shards import (
     Shard,
     finished,
@@ -47,17 +49,13 @@ from tread_local.executors.shards import (
     plan_shards,
     seed_shards,
 )
-from tread_local.finish import RunSummary, finish_run
-from tread_local.labels import LABELS_FILE, STAGES, LabelStore, Stage
+from tread_local.labels import LABELS_FILE, LabelStore, Stage
 from tread_local.lock import output_lock
 from tread_local.runner import StagesReport, run_fingerprints, run_stages
-from tread_local.sources import config_source, run_episodes
 from tread_local.sources.base import Source
 
 # Environment a worker needs to find the same weights and stay offline, wherever it runs.
 PASSED_ENV = ("TREAD_HOME", "HF_HOME", "HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE", "VLLM_CPU_KVCACHE_SPACE")
-
-BackendFactory = Callable[[EngineSpec], Backend]
 
 
 @dataclass
@@ -70,43 +68,42 @@ class ShardResult:
 
 class ShardWorker:
     """A Ray actor's body: one engine, started at the first request any shard sends (a shard whose
-    answers are all stored starts nothing), and `run_stages` for each shard it is handed."""
+    answers are all stored starts nothing), and `run_stages` for each shard it is handed. `config`
+    is the run's, read only; the shard's episodes and folders come with each call."""
 
     def __init__(
         self, config: RunConfig, source: Source, spec: EngineSpec, worker: int, make_backend: BackendFactory | None
     ) -> None:
         self.config, self.source, self.worker = config, source, worker
         self.engine = Engine(spec, make_backend)
+        # Preparation processes: the actor's share of its node's CPUs, not every core of the node.
+        self.prepare_workers = max(1, int(config.executor.cpus_per_worker))
+        self._episodes: dict[int, Episode] | None = None  # the source's, read at the first shard
 
     def run_shard(self, shard: Shard, out: str, fingerprints: dict[Stage, str], retry_failed: bool) -> ShardResult:
-        """Run the stages (fingerprints' keys, in order) over the shard; its done marker records the fingerprints."""
-        stages = tuple(fingerprints)
-        folder = shard.folder(Path(out))
-        # Preparation processes: the actor's share of its node's CPUs, not every core of the node.
-        prepare = self.config.prepare_workers
-        config = self.config.model_copy(
-            update={
-                "episodes": list(shard.episodes),
-                "output": folder,
-                "prepare_workers": max(1, int(self.config.executor.cpus_per_worker)) if prepare is None else prepare,
-            }
-        )
+        """Run the stages (fingerprints' keys, in order) over the shard's episodes into its folder
+        under the run's `out`; its done marker records the fingerprints."""
+        stages, run_out = tuple(fingerprints), Path(out)
+        folder = shard.folder(run_out)
         name = f"worker-{self.worker}"  # the same name after Ray restarted the actor
-        by_index = {ep.index: ep for ep in self.source.episodes(config.camera, Path(out))}
+        if self._episodes is None:
+            self._episodes = {ep.index: ep for ep in self.source.episodes(self.config.camera, run_out)}
         with output_lock(folder):
             report = run_stages(
-                config,
+                self.config,
                 self.source,
-                [by_index[i] for i in shard.episodes],
+                [self._episodes[i] for i in shard.episodes],
                 stages,
                 engine=self.engine,
-                run_out=Path(out),
+                out=folder,
+                run_out=run_out,
+                prepare_workers=self.prepare_workers,
                 retry_failed=retry_failed,
                 console=Console(file=io.StringIO(), width=200),
                 worker=name,
             )  # its progress goes nowhere
             LabelStore(folder / LABELS_FILE).compact()
-        mark_finished(shard, Path(out), fingerprints)
+        mark_finished(shard, run_out, fingerprints)
         return ShardResult(shard.id, name, os.getpid(), report)
 
     def pid(self) -> int:
@@ -262,15 +259,9 @@ class ShardPool:
 
 
 def _run_shards(
-    config: RunConfig,
-    source: Source,
-    spec: EngineSpec,
-    todo: list[Shard],
-    fingerprints: dict[Stage, str],
-    retry_failed: bool,
-    make_backend: BackendFactory | None,
-    console: Console,
+    plan: RunPlan, todo: list[Shard], fingerprints: dict[Stage, str], make_backend: BackendFactory | None
 ) -> tuple[list[ShardResult], list[LostShard], float]:
+    config, spec, console = plan.config, plan.spec, plan.console
     ray, started = _init_ray(config)
     ex = config.executor
     gpus = _gpus(config, spec, ray)
@@ -295,14 +286,14 @@ def _run_shards(
             f"({resources.get('CPU', 0):g} CPUs, {resources.get('GPU', 0):g} GPUs); running {max(fit, 1)}"
         )
     count = max(1, min(ex.workers, len(todo), fit))
-    actors = [actor_class.remote(config, source, worker_spec(spec, n), n, make_backend) for n in range(count)]
-    out = str(config.output_dir)
+    actors = [actor_class.remote(config, plan.source, worker_spec(spec, n), n, make_backend) for n in range(count)]
+    out = str(plan.out)
     try:
         t0 = time.perf_counter()
         pool = ShardPool(
             ray,
             actors,
-            lambda actor, shard: actor.run_shard.remote(shard, out, fingerprints, retry_failed),
+            lambda actor, shard: actor.run_shard.remote(shard, out, fingerprints, plan.retry_failed),
             ex.max_retries,
         )
         results, lost = pool.drain(todo)
@@ -324,35 +315,20 @@ def _per_worker(results: list[ShardResult]) -> list[StagesReport]:
     return [workers[name] for name in sorted(workers)]
 
 
-def run(
-    config: RunConfig,
-    stages: Sequence[Stage] = STAGES,
-    *,
-    where: str = "config",
-    export: bool = True,
-    retry_failed: bool = False,
-    console: Console | None = None,
-    make_backend: BackendFactory | None = None,
-) -> RunSummary:
-    """Relabel on Ray (config.executor), then merge and finish the run; returns its summary.
-    `make_backend(spec)` builds each worker's engine (default: the registry, like a local run;
-    it is pickled to the workers). The engine is resolved here, once, and handed to the workers."""
-    config = absolute_paths(config)  # the workers' working folder is not this one
-    out, console = config.output_dir, console or Console(stderr=True)
-    spec = engine_spec(config, where)  # the config's engine checked before any actor starts
-    source = config_source(config, where)  # handed to the actors as it is
-    with output_lock(out):  # held to the end, the merge included
-        LabelStore(out / LABELS_FILE).compact()  # what a killed local run left in the journal
-        episodes = run_episodes(config, source)
-        fingerprints = run_fingerprints(config, spec, episodes, stages)
-        shards = plan_shards([ep.index for ep in episodes], config.executor.shard_size)
-        todo = [s for s in shards if not finished(s, out, fingerprints, retry_failed)]
+class RayExecutor(Executor):
+    """Shards of the plan's episodes on Ray actors, then merged into the run's folder; the actors'
+    engines are built by `make_backend(spec)` (pickled to them), or by the registry like a local
+    run's."""
+
+    elsewhere = True  # the workers' working folder is not this one
+
+    def execute(self, plan: RunPlan, make_backend: BackendFactory | None) -> Executed:
+        out, config = plan.out, plan.config
+        fingerprints = run_fingerprints(config, plan.spec, plan.episodes, plan.stages)
+        shards = plan_shards([ep.index for ep in plan.episodes], config.executor.shard_size)
+        todo = [s for s in shards if not finished(s, out, fingerprints, plan.retry_failed)]
         seed_shards(todo, out)
-        results, lost, wall = (
-            _run_shards(config, source, spec, todo, fingerprints, retry_failed, make_backend, console)
-            if todo
-            else ([], [], 0.0)
-        )
+        results, lost, wall = _run_shards(plan, todo, fingerprints, make_backend) if todo else ([], [], 0.0)
         merge_labels(shards, out)
         merge_caches(todo, out)
         shards_run = {
@@ -362,18 +338,7 @@ def run(
         }
         workers = _per_worker(results)
         wall -= max((w.load_seconds for w in workers), default=0.0)  # the engines start side by side
-        summary = finish_run(
-            config,
-            source,
-            episodes,
-            workers,
-            max(wall, 0.0),
-            export=export,
-            console=console,
-            extra={"shards": shards_run},
-        )
-    console.print(
-        f"ray executor: {len(results)} of {len(shards)} shards run ({len(shards) - len(todo)} finished before)"
-        + (f"; {len(lost)} lost with their worker and run again elsewhere" if lost else "")
-    )
-    return summary
+        note = f"ray executor: {len(results)} of {len(shards)} shards run ({len(shards) - len(todo)} finished before)"
+        if lost:
+            note += f"; {len(lost)} lost with their worker and run again elsewhere"
+        return Executed(workers, max(wall, 0.0), {"shards": shards_run}, note)
