@@ -26,10 +26,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from rich.console import Console, ConsoleOptions, RenderResult
+from rich.table import Table
 
 from tread_local.backends.qwen_inputs import conversation
 from tread_local.cards import ModelCard
 from tread_local.query import Answer, Image, Message, Request, Video
+from tread_local.show import unwrapped
 
 CACHE_FILE = "cache.sqlite"
 
@@ -93,9 +96,24 @@ def request_key(request: Request, identity: dict[str, Any], digests: dict[int, s
 
 @dataclass
 class CacheStats:
+    path: Path  # the cache file
     entries: int
     resent: int  # answers whose request reached a backend more than once
     runs: list[tuple[str, int, int]]  # (started, hits, misses) per run, oldest first
+
+    @property
+    def bytes(self) -> int:  # the file's size now (once the cache is closed: with its write-ahead log merged)
+        return self.path.stat().st_size
+
+    def __rich_console__(self, console: Console, options: ConsoleOptions) -> RenderResult:
+        """What `tread cache stats` prints (with crop=False: a path stays one line, whatever the terminal's width)."""
+        yield unwrapped(
+            f"{self.path}: {self.entries} stored answers ({self.resent} sent more than once), {self.bytes} B"
+        )
+        table = Table("run started", "hits", "misses")
+        for started, hits, misses in self.runs:
+            table.add_row(started, str(hits), str(misses))
+        yield table
 
 
 class RequestCache:
@@ -172,7 +190,7 @@ class RequestCache:
     def stats(self) -> CacheStats:
         entries, resent = self._db.execute("SELECT COUNT(*), COUNT(*) FILTER (WHERE sent > 1) FROM answers").fetchone()
         runs = self._db.execute("SELECT started, hits, misses FROM runs ORDER BY started").fetchall()
-        return CacheStats(entries, resent, [tuple(r) for r in runs])
+        return CacheStats(self.path, entries, resent, [tuple(r) for r in runs])
 
     def close(self) -> None:
         if any(self._counts):

@@ -8,6 +8,7 @@ from typing import Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from rich.table import Table
 
 from tread_local.backends.options import CardBackend
 from tread_local.errors import TreadError
@@ -110,30 +111,36 @@ class ModelCard(BaseModel):
         except json.JSONDecodeError as e:
             raise CardError(f"card {self.name!r}: {config} is not JSON ({e})") from None
 
+    def __rich__(self) -> Table:
+        """The card's settings, one table, as `tread model list` shows it."""
+
+        def pixels(p: PixelBudget) -> str:
+            return f"{p.min_pixels:,}-{p.max_pixels:,} pixels per frame"
+
+        v, s, o = self.video, self.sampling, self.structured_outputs
+        rows = [
+            ("description", self.description),
+            ("weights", self.weights + (f" @ {self.revision}" if self.revision else "")),
+            ("adapter", self.adapter or "none"),
+            ("backend", f"{self.backend}, tensor parallel {self.tensor_parallel}"),
+            ("dtype", self.dtype),
+            ("context", f"{self.max_model_len:,} tokens"),
+            ("image", pixels(self.image)),
+            ("video", f"{v.fps:g} fps, {v.min_frames}-{v.max_frames} frames, {pixels(v.pixels)}"),
+            ("per prompt", f"images {self.media_per_prompt.images}, videos {self.media_per_prompt.videos}"),
+            ("decoding", f"temperature {s.temperature:g}, top_p {s.top_p:g}, max_tokens {s.max_tokens}, seed {s.seed}"),
+            ("grammar", f"{o.backend}" + (", no whitespace outside strings" if o.disable_any_whitespace else "")),
+        ]
+        default = " (the default card)" if self.name == TINY_CARD else ""
+        table = Table(title=f"{self.name}{default}", title_justify="left", show_header=False)
+        table.add_column(no_wrap=True)
+        table.add_column(overflow="fold")
+        for name, value in rows:
+            table.add_row(name, value)
+        return table
+
 
 TINY_CARD = "tiny-qwen2.5-vl"
-
-
-def card_rows(card: ModelCard) -> list[tuple[str, str]]:
-    """A card's settings as (name, value) lines, for `tread model list`."""
-
-    def pixels(p: PixelBudget) -> str:
-        return f"{p.min_pixels:,}-{p.max_pixels:,} pixels per frame"
-
-    v, s, o = card.video, card.sampling, card.structured_outputs
-    return [
-        ("description", card.description),
-        ("weights", card.weights + (f" @ {card.revision}" if card.revision else "")),
-        ("adapter", card.adapter or "none"),
-        ("backend", f"{card.backend}, tensor parallel {card.tensor_parallel}"),
-        ("dtype", card.dtype),
-        ("context", f"{card.max_model_len:,} tokens"),
-        ("image", pixels(card.image)),
-        ("video", f"{v.fps:g} fps, {v.min_frames}-{v.max_frames} frames, {pixels(v.pixels)}"),
-        ("per prompt", f"images {card.media_per_prompt.images}, videos {card.media_per_prompt.videos}"),
-        ("decoding", f"temperature {s.temperature:g}, top_p {s.top_p:g}, max_tokens {s.max_tokens}, seed {s.seed}"),
-        ("grammar", f"{o.backend}" + (", no whitespace outside strings" if o.disable_any_whitespace else "")),
-    ]
 
 
 class CardError(TreadError, ValueError):

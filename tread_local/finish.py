@@ -69,6 +69,52 @@ class RunSummary:
             "throughput": {"workers": [w.to_dict() for w in self.workers], "total": self.total.to_dict()},
         }
 
+    def __rich__(self) -> Table:
+        """The run table `tread relabel` prints."""
+        table = Table(title="tread relabel", show_header=False)
+        table.add_row("episodes", f"{self.episodes} ({self.done} done, {self.failed} failed)")
+        if self.total.waiting:
+            table.add_row(
+                "not run",
+                f"{self.total.waiting} episodes lack an earlier stage the requested ones need "
+                "(decompose before segment, segment before diversify): run it first, or tread relabel",
+            )
+        table.add_row("segments", str(self.segments))
+        table.add_row("repairs", ", ".join(f"{k} {v}" for k, v in sorted(self.repairs.items())) or "none")
+        table.add_row("asked again", ", ".join(f"{k} {v}" for k, v in sorted(self.retried.items())) or "none")
+        started = [w.load_seconds for w in self.workers if w.load_seconds > 0]
+        side_by_side = f" (the slowest of {len(started)} engines, started side by side)" if len(started) > 1 else ""
+        table.add_row("engine start", f"{max(started, default=0.0):.1f} s{side_by_side}")
+        table.add_row("request cache", f"{self.cache_hits} answered from cache, {self.cache_misses} sent")
+        total = self.total
+        for name in STAGES:
+            c: StageCounts = total.stages[name]
+            p, h, o = self.tokens.get(name, (0, 0, 0))
+            cached = f" ({h} cached)" if h else ""
+            redone = f"redone for {c.redone} episodes whose labels had other settings; " if c.redone else ""
+            table.add_row(
+                name,
+                f"{redone}{c.requests} requests ({c.hits} from cache, {c.sent} sent; answering "
+                f"{c.engine_seconds:.1f} s, summed over requests), "
+                f"tokens {p} in{cached} / {o} out (all runs)",
+            )
+        rows = self.workers if len(self.workers) > 1 else []  # one worker: the total says it all
+        for w in [*rows, total] if total.episodes else []:
+            name = "throughput" if w is total else f"throughput {w.worker}"
+            rates = w.to_dict()
+            table.add_row(
+                name,
+                f"{w.episodes} episodes in {w.seconds:.1f} s: {rates['episodes_per_s']:.2f} episodes/s, "
+                f"{rates['tokens_per_s']:.0f} tokens/s, engine busy {w.utilisation:.0%} of {w.slots} slots",
+            )
+        for x in self.exports:
+            table.add_row(
+                x.name, f"{x.path}: {x.episodes} episodes, {x.frames} frames, {x.size_ratio:.1%} of source size"
+            )
+        if self.exports:
+            table.add_row("export", f"{self.export_seconds:.1f} s")
+        return table
+
 
 def total_of(workers: Sequence[StagesReport], wall: float) -> StagesReport:
     """All workers side by side over the run's wall time: their counts added, their slots summed, the
@@ -111,7 +157,7 @@ def finish_run(
     selection = {"episodes": config.episodes, **config.select.model_dump(), "selected": len(wanted)}
     dump_json(out / SUMMARY_FILE, summary.to_dict() | {"selection": selection} | (extra or {}))
     console = console or Console(stderr=True)
-    console.print(summary_table(summary))
+    console.print(summary)
     for ep, stage, err in summary.failures:
         console.print(f"[red]failed[/red] episode {ep} ({stage}): {err}", highlight=False, soft_wrap=True)
     return summary
@@ -133,47 +179,3 @@ def _count(summary: RunSummary, records: Iterator[EpisodeLabels]) -> None:
             tokens[name][1] += used.cached_tokens
             tokens[name][2] += used.completion_tokens
     summary.tokens = {name: (p, h, c) for name, (p, h, c) in tokens.items()}
-
-
-def summary_table(summary: RunSummary) -> Table:
-    table = Table(title="tread relabel", show_header=False)
-    table.add_row("episodes", f"{summary.episodes} ({summary.done} done, {summary.failed} failed)")
-    if summary.total.waiting:
-        table.add_row(
-            "not run",
-            f"{summary.total.waiting} episodes lack an earlier stage the requested ones need "
-            "(decompose before segment, segment before diversify): run it first, or tread relabel",
-        )
-    table.add_row("segments", str(summary.segments))
-    table.add_row("repairs", ", ".join(f"{k} {v}" for k, v in sorted(summary.repairs.items())) or "none")
-    table.add_row("asked again", ", ".join(f"{k} {v}" for k, v in sorted(summary.retried.items())) or "none")
-    started = [w.load_seconds for w in summary.workers if w.load_seconds > 0]
-    side_by_side = f" (the slowest of {len(started)} engines, started side by side)" if len(started) > 1 else ""
-    table.add_row("engine start", f"{max(started, default=0.0):.1f} s{side_by_side}")
-    table.add_row("request cache", f"{summary.cache_hits} answered from cache, {summary.cache_misses} sent")
-    total = summary.total
-    for name in STAGES:
-        c: StageCounts = total.stages[name]
-        p, h, o = summary.tokens.get(name, (0, 0, 0))
-        cached = f" ({h} cached)" if h else ""
-        redone = f"redone for {c.redone} episodes whose labels had other settings; " if c.redone else ""
-        table.add_row(
-            name,
-            f"{redone}{c.requests} requests ({c.hits} from cache, {c.sent} sent; answering {c.engine_seconds:.1f} s, "
-            "summed over requests), "
-            f"tokens {p} in{cached} / {o} out (all runs)",
-        )
-    rows = summary.workers if len(summary.workers) > 1 else []  # one worker: the total says it all
-    for w in [*rows, total] if total.episodes else []:
-        name = "throughput" if w is total else f"throughput {w.worker}"
-        rates = w.to_dict()
-        table.add_row(
-            name,
-            f"{w.episodes} episodes in {w.seconds:.1f} s: {rates['episodes_per_s']:.2f} episodes/s, "
-            f"{rates['tokens_per_s']:.0f} tokens/s, engine busy {w.utilisation:.0%} of {w.slots} slots",
-        )
-    for x in summary.exports:
-        table.add_row(x.name, f"{x.path}: {x.episodes} episodes, {x.frames} frames, {x.size_ratio:.1%} of source size")
-    if summary.exports:
-        table.add_row("export", f"{summary.export_seconds:.1f} s")
-    return table

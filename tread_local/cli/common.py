@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Annotated, Any, ParamSpec, TypeVar
 
 import typer
-from rich.console import Console
+from rich.console import Console, RichCast
 
 from tread_local.backends.base import BackendStopped
 from tread_local.config import RunConfig, load_config, parse_override
@@ -73,8 +73,9 @@ def _config(
     return load_config(config, overrides)
 
 
-def _say(text: str) -> None:
-    """Print a message as it is: paths and numbers not recoloured, long lines not broken."""
+def _say(text: str | RichCast) -> None:
+    """Print a message (or a result whose __rich__ gives one) as it is: paths and numbers not recoloured, long
+    lines not broken."""
     console.print(text, highlight=False, soft_wrap=True)
 
 

@@ -39,25 +39,13 @@ def eval_cmd(
 ) -> None:
     """Measure a run's labels against ground truth, beside uniform and kinematic baselines (no VLM calls)."""
     from tread_local.eval.run import run_eval
-    from tread_local.eval.tables import (
-        paraphrase_table,
-        repairs_table,
-        segmentation_table,
-        summary_lines,
-    )
     from tread_local.sources import config_source
 
     cfg = _config(config, dataset, output, None, set_)
     source = config_source(cfg, str(config or "config"))
-    record, path = run_eval(cfg, source, ground_truth, json_out, paraphrases=paraphrases)
-    out = Console()
-    out.print(segmentation_table(record))
-    for line in summary_lines(record):
-        out.print(line, highlight=False, soft_wrap=True)
-    out.print(repairs_table(record))
-    if (table := paraphrase_table(record)) is not None:
-        out.print(table)
-    _say(f"eval: {path}")
+    result = run_eval(cfg, source, ground_truth, json_out, paraphrases=paraphrases)
+    Console().print(result, crop=False)
+    _say(f"eval: {result.path}")
 
 
 @app.command("report")
@@ -86,12 +74,7 @@ def report_cmd(
     result = report_run(
         cfg, source, report_dir, ground_truth, paraphrases=paraphrases, media=MediaSettings(previews=previews)
     )
-    for index, why in result.media_errors.items():
-        _say(f"[yellow]warning:[/yellow] episode {index}: no pictures: {why}")
-    _say(
-        f"report: {result.index} ({result.episodes} episodes, {result.files} files, {result.bytes} bytes, "
-        f"{result.seconds:.1f} s); open it in a browser from disk"
-    )
+    _say(result)
 
 
 @app.command("sample-data")
@@ -141,16 +124,10 @@ def convert_libero_cmd(
     ] = True,
 ) -> None:
     """Write LIBERO HDF5 demos as a LeRobot v3.0 dataset (two cameras, state, action; task = instruction)."""
-    from tread_local.sources.copy import SOURCE_MAP_PATH
     from tread_local.sources.libero_hdf5 import convert_libero
 
     result = convert_libero(source, output, fps=fps, unflip=unflip)
-    for _, error in result.skipped:
-        _say(f"[red]skipped[/red] {error}")
-    _say(
-        f"LeRobot v3.0 dataset: {result.root} ({len(result.source_episodes)} episodes, {result.frames} frames, "
-        f"{len(result.skipped)} skipped; which demo each episode is: {result.root / SOURCE_MAP_PATH})"
-    )
+    _say(result)
     if result.skipped:
         raise typer.Exit(1)
 

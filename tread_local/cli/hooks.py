@@ -112,12 +112,8 @@ def hooks_openpi_cmd(
         wrist_key=wrist_key,
         settings=settings,
     )
-    d = result.dataset
     print(result.instructions, end="")
-    _say(
-        f"written: {d.root} ({d.episodes} episodes, {d.frames} frames, {d.videos_encoded} videos encoded, "
-        f"{d.videos_linked} hard-linked, {d.bytes} bytes, {d.seconds:.1f} s), {result.norm_stats}, {result.config_file}"
-    )
+    _say(result)
 
 
 @hooks_app.command("octo")
@@ -146,7 +142,7 @@ def hooks_octo_cmd(
     ] = False,
 ) -> None:
     """Write <mixture>/rlds/ (D and D_A/D_H as RLDS), octo_finetune_config.py and octo_report.json; print how to run Octo."""  # noqa: E501 - typer help text: a line break would show in --help
-    from tread_local.hooks.octo import OCTO_MAX_TOKENS, run_instructions, write_octo_hook
+    from tread_local.hooks.octo import run_instructions, write_octo_hook
 
     settings = OctoSettings(
         steps=steps,
@@ -159,23 +155,7 @@ def hooks_octo_cmd(
     result = write_octo_hook(
         mixture, settings, tokenizer=t5_tokenizer, image_format=image_format, all_paraphrases=all_paraphrases
     )
-    report = result.report
     for w in result.too_long:
-        where = f"episode {w.episode}" + (
-            f" (source episode {w.source_episode}, segment {w.segment})" if w.segment is not None else ""
-        )
-        _say(
-            f"[yellow]warning:[/yellow] {w.dataset} {where} {w.key}: {w.tokens} T5 tokens > Octo's "
-            f"{OCTO_MAX_TOKENS} (cut when training): {w.text!r}"
-        )
+        _say(w)
     print(run_instructions(result.mixdir))
-    for d in report.datasets:
-        _say(
-            f"RLDS {d.domain}: {d.builder_dir} ({d.episodes} episodes, {d.steps} train steps, {d.val_episodes} "
-            f"episode{'s' * (d.val_episodes != 1)} and {d.val_steps} steps held out as val, {d.bytes} "
-            f"bytes, weight {d.weight:.4f}; language keys {', '.join(d.language_keys)})"
-        )
-    _say(
-        f"written: {result.config_file}, {result.report_file} ({len(result.too_long)} instructions over "
-        f"{OCTO_MAX_TOKENS} tokens by {report.token_counter}; export {report.export_seconds} s)"
-    )
+    _say(result)

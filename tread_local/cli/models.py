@@ -9,7 +9,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from tread_local.cards import TINY_CARD, ModelCard, all_cards, card_rows, load_card
+from tread_local.cards import ModelCard, all_cards, load_card
 from tread_local.cli.common import (
     _fail,
     _say,
@@ -89,13 +89,7 @@ def model_list(
         return
     out = Console()
     for c in cards:
-        default = " (the default card)" if c.name == TINY_CARD else ""
-        table = Table(title=f"{c.name}{default}", title_justify="left", show_header=False)
-        table.add_column(no_wrap=True)
-        table.add_column(overflow="fold")
-        for name, value in card_rows(c):
-            table.add_row(name, value)
-        out.print(table)
+        out.print(c)
 
 
 def _print_budgets(cards: list[ModelCard]) -> None:

@@ -8,7 +8,6 @@ from typing import Annotated
 
 import typer
 from rich.console import Console
-from rich.table import Table
 
 from tread_local.cards import load_card
 from tread_local.cli.common import (
@@ -68,9 +67,7 @@ def export_cmd(
     with _labelled(cfg, "export") as store:
         results = export_datasets(cfg, source, store.records())
     for x in results:
-        console.print(
-            f"{x.name}: {x.path} ({x.episodes} episodes, {x.frames} frames, {x.size_ratio:.1%} of source size)"
-        )
+        console.print(x)
 
 
 @app.command("demo")
@@ -109,10 +106,4 @@ def cache_stats(
     cache = RequestCache(path)
     stats = cache.stats()
     cache.close()
-    title = f"{path}: {stats.entries} stored answers ({stats.resent} sent more than once), {path.stat().st_size} B"
-    table = Table("run started", "hits", "misses")
-    for started, hits, misses in stats.runs:
-        table.add_row(started, str(hits), str(misses))
-    out = Console()
-    out.print(title, highlight=False, soft_wrap=True)  # a path stays one line, whatever the terminal's width
-    out.print(table)
+    Console().print(stats, crop=False)

@@ -67,17 +67,7 @@ def mix_cmd(
             step=step,
             smoothing=smoothing,
         )
-    mixture = result.mixture
-    weights = ", ".join(f"{k} {v:.4f}" for k, v in mixture.weights.items())
-    _say(f"mixture: {result.mixture_file} (ratio {mixture.ratio} of frames; weights {weights})")
-    if not (cfg.output_dir / with_ / "meta" / "info.json").is_file():
-        _say(f"note: {cfg.output_dir / with_} is not written yet; run `tread export` for the weights' datasets")
-    if (m := mixture.materialised) is not None:
-        _say(
-            f"dataset: {m.path} ({m.episodes} episodes, {m.frames} frames; effective ratio "
-            f"{m.effective_ratio} vs requested {m.requested_ratio}, share error {m.share_error:.4f} <= bound "
-            f"{m.share_error_bound:.4f})"
-        )
+    _say(result)
 
 
 @app.command("remix")
@@ -111,18 +101,7 @@ def remix_cmd(
     cfg = load_remix_config(config, dict(parse_override(s) for s in set_ or []))
     out = output or default_output(mixture)
     result = run_remix(mixture, cfg, out, materialise=materialise, console=console)
-    m, run = result.mixture, result.mixture.remix
-    weights = ", ".join(f"{k} {v:.4f}" for k, v in m.weights.items())
-    initial = ", ".join(f"{k} {v:.4f}" for k, v in run.initial_weights.items())
-    seconds = ", ".join(f"{k} {v:.1f} s" for k, v in run.seconds.items())
-    _say(f"Re-Mix weights: {weights} (initial {initial}; {run.reference_steps} + {run.proxy_steps} steps; {seconds})")
-    _say(f"mixture: {result.mixture_dir / 'mixture.json'}; trajectory: {run.trajectory}")
-    if m.materialised is not None:
-        _say(
-            f"dataset: {m.materialised.path} ({m.materialised.episodes} episodes, {m.materialised.frames} frames; "
-            f"share error {m.materialised.share_error:.4f} <= bound {m.materialised.share_error_bound:.4f}); "
-            f"train on it: tread hooks lerobot --mixture {result.mixture_dir}"
-        )
+    _say(result)
 
 
 @finetune_app.command("train")

@@ -37,6 +37,12 @@ class ExportResult:
     def to_dict(self) -> dict[str, object]:
         return {**asdict(self), "path": str(self.path), "size_ratio": self.size_ratio}
 
+    def __rich__(self) -> str:  # as `tread export` prints it
+        return (
+            f"{self.name}: {self.path} ({self.episodes} episodes, {self.frames} frames, {self.size_ratio:.1%} of "
+            "source size)"
+        )
+
 
 def variant_plans(
     records: Iterable[EpisodeLabels], variants: Sequence[str] = tuple(VARIANTS)

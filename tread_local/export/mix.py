@@ -412,6 +412,21 @@ class MixResult:
     def mixture_file(self) -> Path:
         return self.path / MIXTURE_FILE
 
+    def __rich__(self) -> str:
+        """What `tread mix` prints: console markup, one line each (print it with soft_wrap=True)."""
+        mixture, augmented = self.mixture, self.path.parent / self.mixture.variant  # the run's D_A or D_H
+        weights = ", ".join(f"{k} {v:.4f}" for k, v in mixture.weights.items())
+        lines = [f"mixture: {self.mixture_file} (ratio {mixture.ratio} of frames; weights {weights})"]
+        if not (augmented / "meta" / "info.json").is_file():
+            lines.append(f"note: {augmented} is not written yet; run `tread export` for the weights' datasets")
+        if (m := mixture.materialised) is not None:
+            lines.append(
+                f"dataset: {m.path} ({m.episodes} episodes, {m.frames} frames; effective ratio "
+                f"{m.effective_ratio} vs requested {m.requested_ratio}, share error {m.share_error:.4f} <= bound "
+                f"{m.share_error_bound:.4f})"
+            )
+        return "\n".join(lines)
+
 
 def _d_of(config: RunConfig, source: Source, out: Path):  # -> (LeRobot v3.0 root of D, source episode -> index there)
     copy = source.d_copy(out, config.export.video_mode)  # as export_datasets: D_A/D_H point into <out>/D, or the source

@@ -138,6 +138,15 @@ class OverLimit(_Model):
     text: str
     tokens: int
 
+    def __rich__(self) -> str:  # the warning `tread hooks octo` prints
+        where = f"episode {self.episode}" + (
+            f" (source episode {self.source_episode}, segment {self.segment})" if self.segment is not None else ""
+        )
+        return (
+            f"[yellow]warning:[/yellow] {self.dataset} {where} {self.key}: {self.tokens} T5 tokens > Octo's "
+            f"{OCTO_MAX_TOKENS} (cut when training): {self.text!r}"
+        )
+
 
 class OctoDataset(_Model):
     """One RLDS export of the report: RldsResult's fields, its domain and its sample weight."""
@@ -186,6 +195,22 @@ class OctoHookResult:
     @property
     def too_long(self) -> list[OverLimit]:
         return self.report.instructions_over_limit
+
+    def __rich__(self) -> str:
+        """What `tread hooks octo` prints to stderr after the run instructions: console markup, one line each
+        (print it with soft_wrap=True)."""
+        report = self.report
+        lines = [
+            f"RLDS {d.domain}: {d.builder_dir} ({d.episodes} episodes, {d.steps} train steps, {d.val_episodes} "
+            f"episode{'s' * (d.val_episodes != 1)} and {d.val_steps} steps held out as val, {d.bytes} "
+            f"bytes, weight {d.weight:.4f}; language keys {', '.join(d.language_keys)})"
+            for d in report.datasets
+        ]
+        lines.append(
+            f"written: {self.config_file}, {self.report_file} ({len(self.too_long)} instructions over "
+            f"{OCTO_MAX_TOKENS} tokens by {report.token_counter}; export {report.export_seconds} s)"
+        )
+        return "\n".join(lines)
 
 
 def _d_episodes(mixture: Mixture) -> set[int] | None:

@@ -125,6 +125,14 @@ class OpenpiExport:
     instructions: str
     cameras: dict[str, str]  # openpi key (image, wrist_image) -> dataset feature
 
+    def __rich__(self) -> str:
+        """What `tread hooks openpi` prints to stderr (the instructions go to stdout as they are)."""
+        d = self.dataset
+        return (
+            f"written: {d.root} ({d.episodes} episodes, {d.frames} frames, {d.videos_encoded} videos encoded, "
+            f"{d.videos_linked} hard-linked, {d.bytes} bytes, {d.seconds:.1f} s), {self.norm_stats}, {self.config_file}"
+        )
+
 
 def _pick_cameras(dataset: LeRobotV3Dataset, image_key: str | None, wrist_key: str | None) -> dict[str, str]:
     where = f"{dataset.root / 'meta/info.json'}: field 'features'"

@@ -105,6 +105,25 @@ class RemixResult:
     mixture: Mixture
     trajectory: list[dict[str, Any]]
 
+    def __rich__(self) -> str:
+        """What `tread remix` prints: console markup, one line each (print it with soft_wrap=True)."""
+        m, run = self.mixture, self.mixture.remix
+        weights = ", ".join(f"{k} {v:.4f}" for k, v in m.weights.items())
+        initial = ", ".join(f"{k} {v:.4f}" for k, v in run.initial_weights.items())
+        seconds = ", ".join(f"{k} {v:.1f} s" for k, v in run.seconds.items())
+        lines = [
+            f"Re-Mix weights: {weights} (initial {initial}; {run.reference_steps} + {run.proxy_steps} steps; "
+            f"{seconds})",
+            f"mixture: {self.mixture_dir / 'mixture.json'}; trajectory: {run.trajectory}",
+        ]
+        if m.materialised is not None:
+            lines.append(
+                f"dataset: {m.materialised.path} ({m.materialised.episodes} episodes, {m.materialised.frames} frames; "
+                f"share error {m.materialised.share_error:.4f} <= bound {m.materialised.share_error_bound:.4f}); "
+                f"train on it: tread hooks lerobot --mixture {self.mixture_dir}"
+            )
+        return "\n".join(lines)
+
 
 def _lr(step: int, s: TrainSettings, total: int) -> float:
     if step < s.warmup_steps:

@@ -64,6 +64,19 @@ class ReportResult:
     seconds: float
     media_errors: dict[int, str] = field(default_factory=dict)  # episode -> why its frames are missing
 
+    def __rich__(self) -> str:
+        """What `tread report` prints: console markup, one line each (print it with soft_wrap=True)."""
+        warnings = [
+            f"[yellow]warning:[/yellow] episode {i}: no pictures: {why}" for i, why in self.media_errors.items()
+        ]
+        return "\n".join(
+            [
+                *warnings,
+                f"report: {self.index} ({self.episodes} episodes, {self.files} files, {self.bytes} bytes, "
+                f"{self.seconds:.1f} s); open it in a browser from disk",
+            ]
+        )
+
 
 def _environment() -> jinja2.Environment:
     env = jinja2.Environment(

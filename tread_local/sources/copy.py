@@ -29,6 +29,16 @@ class Conversion:
     frames: int
     reused: bool  # an existing complete copy was kept
 
+    def __rich__(self) -> str:
+        """What `tread convert libero` prints: console markup, one line each (print it with soft_wrap=True)."""
+        return "\n".join(
+            [
+                *(f"[red]skipped[/red] {error}" for _, error in self.skipped),
+                f"LeRobot v3.0 dataset: {self.root} ({len(self.source_episodes)} episodes, {self.frames} frames, "
+                f"{len(self.skipped)} skipped; which demo each episode is: {self.root / SOURCE_MAP_PATH})",
+            ]
+        )
+
     def index_of(self, source_episode: int) -> int:
         """The copy's episode index of a source episode; DatasetError if it was skipped."""
         if source_episode not in self._positions:
