@@ -25,6 +25,9 @@ from tread_local.query import Answer, Request
 cli = CliRunner()
 
 
+DRY = ("--set", "backend.name=dryrun")  # the input is under test, not the model
+
+
 def relabel(*args: str):
     return cli.invoke(app, ["relabel", *args])
 
@@ -54,7 +57,7 @@ def test_folder_that_is_not_a_dataset(tmp_path):
 
 def test_unknown_camera_names_the_field_and_the_choices(sample_dataset, tmp_path):
     line = one_line_error(
-        relabel("--dataset", str(sample_dataset), "--output", str(tmp_path / "o"), "--set", "camera=top")
+        relabel("--dataset", str(sample_dataset), "--output", str(tmp_path / "o"), "--set", "camera=top", *DRY)
     )
     assert "'top'" in line and "observation.images.image" in line
 
@@ -101,6 +104,50 @@ def test_missing_weights_say_how_to_build_them(sample_dataset, tmp_path, monkeyp
     monkeypatch.setenv("TREAD_HOME", str(tmp_path / "empty_home"))
     line = one_line_error(relabel("--dataset", str(sample_dataset), "--output", str(tmp_path / "o")))
     assert "build-tiny" in line
+    assert not (tmp_path / "o").exists()  # found before the run made anything, not at its first request
+
+
+def _garbage_hdf5(tmp_path: Path, sample: Path) -> list[str]:
+    (tmp_path / "fake.hdf5").write_text("not HDF5")
+    return ["--dataset", str(tmp_path / "fake.hdf5")]
+
+
+def _info_without_fps(tmp_path: Path, sample: Path) -> list[str]:
+    (tmp_path / "bad" / "meta").mkdir(parents=True)
+    (tmp_path / "bad" / "meta" / "info.json").write_text('{"codebase_version": "v3.0"}')
+    return ["--dataset", str(tmp_path / "bad")]
+
+
+@pytest.mark.parametrize(
+    "make, sets, says",
+    [
+        (_garbage_hdf5, [], "not an HDF5 file"),
+        (_info_without_fps, [], "field 'fps'"),
+        (None, ["camera=top"], "unknown camera key 'top'"),
+        (None, ["executor.kind=ray", "executor.address=127.0.0.1:{port}"], "field 'executor.address'"),
+    ],
+    ids=["garbage hdf5", "info.json without fps", "unknown camera", "no ray cluster"],
+)
+def test_a_run_that_cannot_start_leaves_no_output_folder(sample_dataset, tmp_path, make, sets, says):
+    """Bad input found before the stages start: one line, exit 2, and no `<dataset>.tread` with a lock or a
+    cache in it (the default output folder, beside the dataset, of a copy of the sample data here)."""
+    data = tmp_path / "data"
+    data.mkdir()
+    args = make(data, sample_dataset) if make else ["--dataset", str(shutil.copytree(sample_dataset, data / "s"))]
+    before = sorted(p.name for p in data.iterdir())
+    sets = [x for s in sets for x in ("--set", s.format(port=free_port()))]
+    line = one_line_error(relabel(*args, *DRY, *sets))
+    assert says in line
+    assert sorted(p.name for p in data.iterdir()) == before
+
+
+@pytest.mark.parametrize("inside", [".", "labels"], ids=["the dataset", "a folder inside it"])
+def test_an_output_folder_in_the_dataset_is_refused_before_anything_is_written(sample_dataset, tmp_path, inside):
+    data = Path(shutil.copytree(sample_dataset, tmp_path / "s"))
+    before = sorted(p.relative_to(data) for p in data.rglob("*"))
+    line = one_line_error(relabel("--dataset", str(data), "--output", str(data / inside), *DRY))
+    assert "field 'output'" in line and "outside it" in line
+    assert sorted(p.relative_to(data) for p in data.rglob("*")) == before
 
 
 @pytest.fixture

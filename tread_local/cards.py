@@ -95,6 +95,18 @@ class ModelCard(BaseModel):
             return str(Path(w).expanduser())
         return w
 
+    def weights_folder(self) -> Path | None:
+        """The weights on this machine: their local folder, or the hub id's snapshot in the local
+        Hugging Face cache (nothing is downloaded); None when they are not here."""
+        weights = self.weights_path()
+        if weights.startswith("/"):
+            folder = Path(weights)
+            return folder if (folder / "config.json").is_file() else None
+        from huggingface_hub import try_to_load_from_cache
+
+        found = try_to_load_from_cache(weights, "config.json", revision=self.revision)
+        return Path(found).parent if isinstance(found, str) else None
+
     def adapter_path(self) -> Path | None:
         return None if self.adapter is None else Path(self.adapter.replace("$TREAD_HOME", str(home()))).expanduser()
 

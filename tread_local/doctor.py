@@ -135,19 +135,6 @@ def _disk() -> Check:
     return Check("TREAD_HOME", "ok", f"{folder} ({_size(free)} free on its disk)")
 
 
-def weights_folder(card: ModelCard) -> Path | None:
-    """The card's weights on this machine: its local folder, or its hub id's snapshot in the local
-    Hugging Face cache (nothing is downloaded); None when they are not here."""
-    weights = card.weights_path()
-    if weights.startswith("/"):
-        folder = Path(weights)
-        return folder if (folder / "config.json").is_file() else None
-    from huggingface_hub import try_to_load_from_cache
-
-    found = try_to_load_from_cache(weights, "config.json", revision=card.revision)
-    return Path(found).parent if isinstance(found, str) else None
-
-
 def kv_bytes_per_token(config: dict[str, Any], dtype: str) -> int:
     """Keys and values of one token over every layer of the language model (config.json)."""
     text = config.get("text_config", config)
@@ -169,7 +156,7 @@ def memory_needed(card: ModelCard, folder: Path) -> int:
 
 
 def _card(card: ModelCard, devices: list[Gpu]) -> Check:
-    folder = weights_folder(card)
+    folder = card.weights_folder()
     if folder is None:
         return Check(f"card {card.name}", "missing", weights_error(card, FileNotFoundError(card.weights_path())))
     config = json.loads((folder / "config.json").read_text())

@@ -11,11 +11,11 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from tread_local.backends.base import Backend
+from tread_local.backends.base import Backend, BackendError
 from tread_local.backends.options import OPTIONS, BackendName, BackendOptions
 from tread_local.backends.registry import create_backend
 from tread_local.cache import model_identity
-from tread_local.cards import CardError, ModelCard, load_card
+from tread_local.cards import CardError, ModelCard, load_card, weights_error
 from tread_local.config import RunConfig
 from tread_local.errors import ConfigError, validation_lines
 from tread_local.query import SamplingSettings
@@ -30,6 +30,12 @@ class EngineSpec:
 
     def create(self) -> Backend:
         return create_backend(self.backend, self.card, self.options)
+
+    def check_weights(self) -> None:
+        """Raise BackendError (how to get them) when the backend runs the model here and its weights
+        are not on this machine: before a run creates anything, not at its first request."""
+        if OPTIONS[self.backend].runs_model and self.card.weights_folder() is None:
+            raise BackendError(weights_error(self.card, FileNotFoundError(self.card.weights_path())))
 
     def identity(self) -> dict[str, Any]:
         """What decides the answers besides the request (request cache keys, stage fingerprints):

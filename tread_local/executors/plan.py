@@ -84,6 +84,10 @@ class Executor(ABC):
     # makes the config's paths absolute before it resolves the run.
     elsewhere: ClassVar[bool] = False
 
+    def check(self, config: RunConfig) -> None:  # noqa: B027 - an executor with nothing of its own to check
+        """Raise ConfigError for what is wrong with the config's executor settings, before the run
+        creates anything."""
+
     @abstractmethod
     def execute(self, plan: RunPlan, make_backend: BackendFactory | None) -> Executed:
         """Run the plan's stages over its episodes into `plan.out` (labels, request cache); the life

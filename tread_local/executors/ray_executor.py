@@ -142,16 +142,18 @@ def _init_ray(config: RunConfig) -> tuple[Any, bool]:
     if config.executor.address is None:
         ray.init(include_dashboard=False, log_to_driver=False, configure_logging=False)
         return ray, True
-    address = config.executor.address
     try:
-        _listening(address)  # Ray itself waits minutes for a host:port where nothing answers
-        ray.init(address=address, log_to_driver=False, configure_logging=False)
+        ray.init(address=config.executor.address, log_to_driver=False, configure_logging=False)
     except (OSError, ValueError) as e:  # ConnectionError for "auto" with no cluster, or an address Ray cannot read
-        raise ConfigError(
-            f"field 'executor.address': no Ray cluster at {address!r} ({str(e).splitlines()[0]}); "
-            "start one (`ray start --head`), or leave the field out to run on a cluster started for the run"
-        ) from None
+        raise _no_cluster(config.executor.address, e) from None
     return ray, True
+
+
+def _no_cluster(address: str, error: Exception) -> ConfigError:
+    return ConfigError(
+        f"field 'executor.address': no Ray cluster at {address!r} ({str(error).splitlines()[0]}); "
+        "start one (`ray start --head`), or leave the field out to run on a cluster started for the run"
+    )
 
 
 def _listening(address: str, timeout_s: float = 10.0) -> None:
@@ -321,6 +323,15 @@ class RayExecutor(Executor):
     run's."""
 
     elsewhere = True  # the workers' working folder is not this one
+
+    def check(self, config: RunConfig) -> None:
+        """A cluster address where nothing answers (Ray itself would wait minutes for it)."""
+        address = config.executor.address
+        if address is not None:
+            try:
+                _listening(address)
+            except OSError as e:
+                raise _no_cluster(address, e) from None
 
     def execute(self, plan: RunPlan, make_backend: BackendFactory | None) -> Executed:
         out, config = plan.out, plan.config

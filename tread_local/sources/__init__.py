@@ -64,6 +64,18 @@ def config_source(config: RunConfig, where: str = "config") -> Source:
     return open_source(config.dataset, config.source.options, where)
 
 
+def check_output(config: RunConfig, source: Source) -> None:
+    """Refuse an output folder that is the dataset or lies inside it: a run writes its lock, cache,
+    labels and datasets there."""
+    out, data = config.output_dir.resolve(), Path(source.path).resolve()
+    if out == data or data in out.parents:
+        where = "the dataset" if out == data else f"inside the dataset {source.path}"
+        raise ConfigError(
+            f"field 'output': {config.output_dir} is {where}; a run writes its labels and datasets there: choose a "
+            "folder outside it (default: <dataset>.tread beside the dataset)"
+        )
+
+
 def run_episodes(config: RunConfig, source: Source) -> list[Episode]:
     """The episodes of `source` a run config names (`episodes`, in its order; default: all), then those its
     `select` section keeps, metadata only."""
