@@ -132,6 +132,36 @@ def test_a_stage_run_before_the_one_it_needs_says_so(sample_dataset, tmp_path):
     assert summary["throughput"]["total"]["waiting"] == 2 and summary["throughput"]["total"]["episodes"] == 0
 
 
+def test_episodes_the_source_changed_under_their_labels_are_relabelled(tmp_path):
+    """The dataset was replaced after a finished run (another seed: other instructions and lengths at the same
+    indices): a rerun redoes those episodes instead of keeping the old labels as done, says how many, and exports
+    what the new episodes hold."""
+    from tread_local.sample_data import generate_sample_dataset
+
+    data, out = tmp_path / "sample", tmp_path / "out"
+    generate_sample_dataset(data, episodes=3, seed=0)
+    backend, printed = SchemaAnswers(), io.StringIO()
+    first = _run(backend, dataset=str(data), output=str(out))
+    assert first.done == 3 and first.total.changed == 0
+    generate_sample_dataset(data, episodes=3, seed=5)
+    episodes = {ep.index: ep for ep in open_source(data).episodes(None, out)}
+    differ = [i for i, rec in read_labels(out / "labels.jsonl").items() if rec.length != episodes[i].length]
+    assert differ  # the draw made other episodes of the same indices
+    again = relabel(
+        load_config(None, {"dataset": str(data), "output": str(out)}),
+        make_backend=lend(backend),
+        console=Console(file=printed, width=200),
+    )
+    assert again.total.changed >= len(differ) and again.failed == 0 and again.done == 3
+    labels = read_labels(out / "labels.jsonl")
+    assert {i: (r.instruction, r.length) for i, r in labels.items()} == {
+        i: (ep.instruction, ep.length) for i, ep in episodes.items()
+    }
+    assert f"{again.total.changed} episodes differ from their labels" in printed.getvalue()
+    unchanged = _run(backend, dataset=str(data), output=str(out))
+    assert unchanged.total.changed == 0 and unchanged.cache_misses == 0
+
+
 def test_a_run_resolves_its_engine_once(sample_dataset, tmp_path, monkeypatch):
     """The run's engine spec (card, backend, options, sampling) is resolved once, where the run starts, and
     handed down: every module that imported engine_spec is counted, a Ray worker is handed its spec."""

@@ -79,6 +79,12 @@ class RunSummary:
                 f"{self.total.waiting} episodes lack an earlier stage the requested ones need "
                 "(decompose before segment, segment before diversify): run it first, or tread relabel",
             )
+        if self.total.changed:
+            table.add_row(
+                "source changed",
+                f"{self.total.changed} episodes differ from their labels (instruction, length or fps): relabelled, "
+                "unchanged requests answered from the request cache",
+            )
         table.add_row("segments", str(self.segments))
         table.add_row("repairs", ", ".join(f"{k} {v}" for k, v in sorted(self.repairs.items())) or "none")
         table.add_row("asked again", ", ".join(f"{k} {v}" for k, v in sorted(self.retried.items())) or "none")

@@ -81,6 +81,7 @@ class StagesReport:
     # Episodes a requested stage could not run for: an earlier stage it needs has not (stage 1 before
     # stage 2, stage 2 before stage 3), and was not requested.
     waiting: int = 0
+    changed: int = 0  # episodes whose labels describe another episode (instruction, length or fps differ): redone
     seconds: float = 0.0  # wall time of the streaming, the engine's start excluded
     load_seconds: float = 0.0  # the engine's start, when this call started it
     slots: int = 1  # engine slots the utilisation is over: min(in_flight, the backend's capacity)
@@ -119,6 +120,7 @@ class StagesReport:
         """Another call's counts added to these (one worker's shards)."""
         self.episodes += other.episodes
         self.waiting += other.waiting
+        self.changed += other.changed
         self.seconds += other.seconds
         self.load_seconds += other.load_seconds
         self.tokens += other.tokens
@@ -139,6 +141,7 @@ class StagesReport:
             "worker": self.worker,
             "episodes": self.episodes,
             "waiting": self.waiting,
+            "changed": self.changed,
             "seconds": self.seconds,
             "load_seconds": self.load_seconds,
             "episodes_per_s": per_s(self.episodes),
@@ -348,7 +351,15 @@ class _Scheduler:
         """The run's episodes that have work, opened in order; the others are counted done."""
         for episode in self.episodes:
             record = self.store.get(episode.index)
-            fresh = record is None or (self.retry_failed and record.status == "failed")
+            # Labels of another episode at this index (the source changed since they were made): redone whole,
+            # the requests that did not change answered from the request cache.
+            stale = record is not None and (record.instruction, record.fps, record.length) != (
+                episode.instruction,
+                episode.fps,
+                episode.length,
+            )
+            self.report.changed += stale
+            fresh = record is None or stale or (self.retry_failed and record.status == "failed")
             if fresh:
                 record = EpisodeLabels(
                     episode_index=episode.index, instruction=episode.instruction, fps=episode.fps, length=episode.length
