@@ -268,7 +268,7 @@ def test_contact_sheets_through_vllm(which, vllm_server, vllm_engine, sample_dat
     """segment.input: sheets, few-shot examples and query as timestamped images (8 per prompt at most, the card's)."""
     backend = server_backend(vllm_server) if which == "server" else {"name": "vllm"}
     cfg = run_config(sample_dataset, tmp_path / "out", backend, episodes=[0], segment={"input": "sheets"})
-    summary = relabel(cfg, **({"backend": vllm_engine} if which == "engine" else {}))
+    summary = relabel(cfg, **({"make_backend": lend(vllm_engine)} if which == "engine" else {}))
     rec = read_labels(cfg.output_dir / "labels.jsonl")[0]
     assert summary.done == 1, summary.failures
     assert rec.video.fps == 2.0 and rec.provenance["segment"].settings["segment.input"] == "sheets"
