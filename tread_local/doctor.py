@@ -18,6 +18,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+from rich.table import Table
+
 from tread_local import __version__
 from tread_local.cards import TINY_CARD, ModelCard, all_cards, weights_error
 from tread_local.paths import home
@@ -192,7 +194,30 @@ ENVIRONMENT = (
 )
 
 
-def run_checks() -> list[Check]:
+@dataclass(frozen=True)
+class Report:
+    """What `tread doctor` found: its checks, in the order they are shown."""
+
+    checks: list[Check]
+
+    @property
+    def blocking(self) -> bool:
+        """No relabel run can work here."""
+        return any(c.blocking for c in self.checks)
+
+    def __rich__(self) -> Table:
+        table = Table("check", "state", "detail", title="tread doctor", title_justify="left")
+        table.columns[0].no_wrap = True
+        table.columns[2].overflow = "fold"
+        for c in self.checks:
+            table.add_row(c.what, f"[{COLOURS[c.state]}]{c.state}[/]", c.detail)
+        return table
+
+
+COLOURS: dict[State, str] = {"ok": "green", "missing": "yellow", "problem": "red", "info": "blue"}
+
+
+def run_checks() -> Report:
     devices = gpus() if _version("torch") else []
     rows = [*_software(devices), _disk()]
     rows.append(
@@ -213,4 +238,4 @@ def run_checks() -> list[Check]:
                 blocking=True,
             )
         )
-    return rows + cards
+    return Report(rows + cards)

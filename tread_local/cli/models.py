@@ -145,15 +145,9 @@ def doctor_cmd() -> None:
     weights and whether they fit the GPUs. Exit code 1 when no relabel run can work here."""
     from tread_local.doctor import run_checks
 
-    rows = run_checks()
-    table = Table("check", "state", "detail", title="tread doctor", title_justify="left")
-    table.columns[0].no_wrap = True
-    table.columns[2].overflow = "fold"
-    colour = {"ok": "green", "missing": "yellow", "problem": "red", "info": "blue"}
-    for r in rows:
-        table.add_row(r.what, f"[{colour[r.state]}]{r.state}[/]", r.detail)
-    Console().print(table)
-    raise typer.Exit(1 if any(r.blocking for r in rows) else 0)
+    report = run_checks()
+    Console().print(report)
+    raise typer.Exit(1 if report.blocking else 0)
 
 
 @model_app.command("build-tiny")
