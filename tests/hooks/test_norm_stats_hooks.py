@@ -90,7 +90,8 @@ def test_norm_stats_of_the_sample_dataset(sample_dataset, tmp_path):
 
     root = tmp_path / "d"
     shutil.copytree(sample_dataset, root)  # the session's sample dataset stays untouched
-    path, stats = write_norm_stats(root)
+    written = write_norm_stats(root)
+    path, stats = written.path, written.stats
     assert path == root / NORM_STATS_FILE and stats["state"].count == sum(
         m.length for m in LeRobotV3Dataset(root).episodes
     )

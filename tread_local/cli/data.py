@@ -7,7 +7,6 @@ from typing import Annotated
 
 import typer
 from rich.console import Console
-from rich.table import Table
 
 from tread_local.cli.common import (
     ConfigOpt,
@@ -143,18 +142,6 @@ def stats_cmd(
     ] = None,
 ) -> None:
     """Write openpi's norm_stats.json (state, actions: mean, std, q01, q99 per dimension) and print it."""
-    from tread_local.formats.lerobot_v3 import LeRobotV3Dataset
-    from tread_local.formats.openpi_norm import openpi_features
     from tread_local.hooks.norm_stats import write_norm_stats
 
-    path, stats = write_norm_stats(dataset, output)
-    sources = ", ".join(
-        f"{k} = {v}" for k, v in (openpi_features(LeRobotV3Dataset(dataset).numeric_keys) or {}).items()
-    )
-    table = Table("key", "dim", "mean", "std", "q01", "q99")
-    for key, s in stats.items():
-        for i in range(len(s.mean)):
-            table.add_row(key, str(i), *(f"{float(getattr(s, n)[i]):.6g}" for n in ("mean", "std", "q01", "q99")))
-    out = Console()
-    out.print(f"{path} ({stats['state'].count} frames; {sources})", highlight=False, soft_wrap=True)
-    out.print(table)
+    Console().print(write_norm_stats(dataset, output), crop=False)

@@ -9,15 +9,19 @@ streamed in batches (``tread_local.formats.stats``), so memory does not grow wit
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from rich.console import Console, ConsoleOptions, RenderResult
+from rich.table import Table
 
 from tread_local.atomic import write_atomic
 from tread_local.formats.features import either, feature_for
 from tread_local.formats.lerobot_v3 import DatasetError, LeRobotV3Dataset
 from tread_local.formats.openpi_norm import NORM_STATS_FILE, OPENPI_ROLES, NormStats, openpi_features, serialize
 from tread_local.formats.stats import moments_of, quantiles
+from tread_local.show import unwrapped
 
 
 def compute_norm_stats(root: str | Path) -> dict[str, NormStats]:
@@ -52,10 +56,31 @@ def compute_norm_stats(root: str | Path) -> dict[str, NormStats]:
     return {key: NormStats.from_stats(moments[feature].stats() | exact[feature]) for key, feature in keys.items()}
 
 
-def write_norm_stats(root: str | Path, out: str | Path | None = None) -> tuple[Path, dict[str, NormStats]]:
+@dataclass(frozen=True)
+class NormStatsFile:
+    """A norm_stats.json written: where, its stats, and the dataset feature each openpi key was read from."""
+
+    path: Path
+    stats: dict[str, NormStats]
+    sources: dict[str, str]  # openpi key -> the dataset's feature
+
+    def __rich_console__(self, console: Console, options: ConsoleOptions) -> RenderResult:
+        sources = ", ".join(f"{k} = {v}" for k, v in self.sources.items())
+        yield unwrapped(f"{self.path} ({self.stats['state'].count} frames; {sources})")
+        yield self._table()
+
+    def _table(self) -> Table:
+        table = Table("key", "dim", "mean", "std", "q01", "q99")
+        for key, s in self.stats.items():
+            for i in range(len(s.mean)):
+                table.add_row(key, str(i), *(f"{float(getattr(s, n)[i]):.6g}" for n in ("mean", "std", "q01", "q99")))
+        return table
+
+
+def write_norm_stats(root: str | Path, out: str | Path | None = None) -> NormStatsFile:
     """Compute the stats of the dataset at `root` and write them atomically to `out`
-    (default `<root>/norm_stats.json`); returns the path and the stats."""
+    (default `<root>/norm_stats.json`)."""
     stats = compute_norm_stats(root)
     path = Path(out) if out is not None else Path(root) / NORM_STATS_FILE
     write_atomic(path, serialize(stats))
-    return path, stats
+    return NormStatsFile(path, stats, openpi_features(LeRobotV3Dataset(root).numeric_keys) or {})
