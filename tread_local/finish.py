@@ -9,7 +9,7 @@ from collections import Counter
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 
-from rich.console import Console
+from rich.console import Console, ConsoleOptions, RenderResult
 from rich.table import Table
 
 from tread_local.atomic import dump_json
@@ -18,6 +18,7 @@ from tread_local.episodes import Episode
 from tread_local.export.datasets import ExportResult, export_datasets
 from tread_local.labels import LABELS_FILE, STAGES, EpisodeLabels, LabelStore
 from tread_local.runner import StageCounts, StagesReport
+from tread_local.show import unwrapped
 from tread_local.sources.base import Source
 
 SUMMARY_FILE = "summary.json"
@@ -69,8 +70,13 @@ class RunSummary:
             "throughput": {"workers": [w.to_dict() for w in self.workers], "total": self.total.to_dict()},
         }
 
-    def __rich__(self) -> Table:
-        """The run table `tread relabel` prints."""
+    def __rich_console__(self, console: Console, options: ConsoleOptions) -> RenderResult:
+        """What `tread relabel` prints: the run table, then a line per failed episode."""
+        yield self._table()
+        for ep, stage, err in self.failures:
+            yield unwrapped(f"[red]failed[/red] episode {ep} ({stage}): {err}")
+
+    def _table(self) -> Table:
         table = Table(title="tread relabel", show_header=False)
         table.add_row("episodes", f"{self.episodes} ({self.done} done, {self.failed} failed)")
         if self.total.waiting:
@@ -163,9 +169,7 @@ def finish_run(
     selection = {"episodes": config.episodes, **config.select.model_dump(), "selected": len(wanted)}
     dump_json(out / SUMMARY_FILE, summary.to_dict() | {"selection": selection} | (extra or {}))
     console = console or Console(stderr=True)
-    console.print(summary)
-    for ep, stage, err in summary.failures:
-        console.print(f"[red]failed[/red] episode {ep} ({stage}): {err}", highlight=False, soft_wrap=True)
+    console.print(summary, crop=False)
     return summary
 
 
