@@ -48,6 +48,15 @@ def tiny_model(tread_home: Path) -> Path:
 
 
 @pytest.fixture(scope="session")
+def tiny_qwen3_vl(tread_home: Path) -> Path:
+    """The tiny Qwen3-VL, in the tiny-qwen3-vl card's weights folder."""
+    from tread_local.cards import load_card
+    from tread_local.tiny import build_tiny
+
+    return build_tiny(Path(load_card("tiny-qwen3-vl").weights_path()), card="tiny-qwen3-vl")
+
+
+@pytest.fixture(scope="session")
 def sample_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from tread_local.sample_data import generate_sample_dataset
 

@@ -1,5 +1,5 @@
 """Token budgets of the model cards (tread_local/budget.py, `tread model list --budget`), measured
-with Qwen2.5-VL's real processor and vocabulary and no weights."""
+with each family's real processor and vocabulary and no weights."""
 
 from __future__ import annotations
 
@@ -16,6 +16,7 @@ from tread_local.budget import LIBERO_SHAPES, WORST_LABEL, BudgetCounter, Episod
 from tread_local.cards import TINY_CARD, all_cards, load_card
 from tread_local.cli import app
 from tread_local.config import DecomposeSection, DiversifySection, RunConfig
+from tread_local.families import family
 from tread_local.query import SamplingSettings
 from tread_local.schemas import LABEL_PATTERN
 
@@ -58,7 +59,7 @@ def test_every_card_fits_the_largest_settings_a_run_allows(counter: BudgetCounte
         segment={"time_resolution_s": 0.001},
     )
     longest = EpisodeShape(256, 256, 20.0, 60.0)
-    budgets = BudgetCounter(config, counter.processor).measure(card, (longest,))
+    budgets = BudgetCounter(config, counter.processors).measure(card, (longest,))
     misfits = [f"{b.stage}: prompt {b.prompt_tokens} + answer {b.answer_tokens}" for b in budgets if not b.fits]
     assert not misfits, (
         f"{card.name} (max_model_len {card.max_model_len}, max_tokens {card.sampling.max_tokens}): {misfits}"
@@ -91,7 +92,7 @@ def test_a_card_that_cannot_hold_an_answer_or_a_long_episode_does_not_fit(counte
 def test_the_runs_own_max_tokens_decides_whether_an_answer_fits(counter: BudgetCounter):
     card, shape = load_card("qwen2.5-vl-7b-instruct"), EpisodeShape(128, 128, 20.0, 10.0)
     config = RunConfig(dataset=Path("budget"), sampling={"max_tokens": 512})
-    budgets = {b.stage: b for b in BudgetCounter(config, counter.processor).measure(card, (shape,))}
+    budgets = {b.stage: b for b in BudgetCounter(config, counter.processors).measure(card, (shape,))}
     assert budgets["decompose"].max_tokens == 512 and not budgets["decompose"].answer_fits
     assert budgets["diversify"].answer_fits
 
@@ -125,20 +126,22 @@ def test_model_list_budget_prints_a_table_per_card(monkeypatch):
 
 @pytest.mark.parametrize("card", [c for c in all_cards()], ids=lambda c: c.name)
 def test_frames_are_resized_as_qwen_vl_utils_smart_resize(counter: BudgetCounter, card):
-    """What the engines send is sized by transformers' Qwen2-VL processors with the card's budgets;
+    """What the engines send is sized by transformers' Qwen2-VL image processor with the card's budgets;
     that is qwen-vl-utils' smart_resize (the reference), for LIBERO's and common camera sizes."""
     import numpy as np
     from qwen_vl_utils.vision_process import smart_resize
 
     from tread_local.backends.qwen_inputs import pixel_size
 
-    for budget in (card.image, card.video.pixels):
+    spec = family(card.family)
+    # Qwen3-VL's video budget is the whole clip's (qwen_inputs.processor_kwargs): its frames are not images
+    for budget in (card.image,) if spec.clip_pixel_budget else (card.image, card.video.pixels):
         for height, width in ((128, 128), (256, 256), (480, 640), (224, 400)):
             image = np.zeros((height, width, 3), np.uint8)
-            grid = counter.processor.image_processor(images=[image], size=pixel_size(budget), return_tensors="np")[
-                "image_grid_thw"
-            ][0]
+            grid = counter.processor(card.family).image_processor(
+                images=[image], size=pixel_size(budget), return_tensors="np"
+            )["image_grid_thw"][0]
             expected = smart_resize(
-                height, width, factor=28, min_pixels=budget.min_pixels, max_pixels=budget.max_pixels
+                height, width, factor=spec.merged_patch, min_pixels=budget.min_pixels, max_pixels=budget.max_pixels
             )
-            assert (int(grid[1]) * 14, int(grid[2]) * 14) == expected, (card.name, height, width)
+            assert (int(grid[1]) * spec.patch_size, int(grid[2]) * spec.patch_size) == expected, (card.name, height)

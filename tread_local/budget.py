@@ -1,7 +1,7 @@
 """Token budgets of the model cards, measured without weights (`tread model list --budget`).
 
 For each card and LIBERO-like episode shape: the exact prompt tokens of each stage's request, as
-Qwen2.5-VL's processor (tread_local.tiny.qwen_processor: the real vocabulary, chat template and
+the card's family's processor (tread_local.tiny.qwen_processor: the real vocabulary, chat template and
 image/video processors, no model) builds them with the card's pixel budgets and video settings, and
 the most tokens an answer that the stage's schema allows can take. A card fits when every answer can
 end within its max_tokens and every prompt with its longest answer leaves CONTEXT_MARGIN of
@@ -26,6 +26,7 @@ from tread_local.cards import ModelCard
 from tread_local.config import RunConfig
 from tread_local.engine import run_sampling
 from tread_local.episodes import Episode
+from tread_local.families import FamilyName
 from tread_local.labels import EpisodeLabels, Segment, Stage
 from tread_local.query import Request
 from tread_local.schemas import time_grid
@@ -96,17 +97,25 @@ def _episode(shape: EpisodeShape) -> Episode:
 
 
 class BudgetCounter:
-    """Measures cards on episode shapes with one processor (building it takes seconds)."""
+    """Measures cards on episode shapes with one processor per family (building one takes seconds).
+    `processors` (family name -> processor) may be another counter's, to build them once."""
 
-    def __init__(self, config: RunConfig | None = None, processor: Any = None) -> None:
-        from tread_local.tiny import qwen_processor
-
+    def __init__(self, config: RunConfig | None = None, processors: dict[str, Any] | None = None) -> None:
         self.config = config or RunConfig(dataset=Path("budget"))
-        self.processor = processor or qwen_processor()
+        self.processors = {} if processors is None else processors
         self._stages: dict[ModelCard, dict[Stage, StageRunner]] = {}
 
+    def processor(self, family_name: FamilyName) -> Any:
+        """The family's processor, built on first use."""
+        from tread_local.tiny import qwen_processor
+
+        if family_name not in self.processors:
+            self.processors[family_name] = qwen_processor(family_name)
+        return self.processors[family_name]
+
     def tokens(self, text: str) -> int:
-        return len(self.processor.tokenizer(text, add_special_tokens=False)["input_ids"])
+        """Tokens of answer text: every family shares Qwen2's vocabulary (tread_local.families)."""
+        return len(self.processor("qwen2_5_vl").tokenizer(text, add_special_tokens=False)["input_ids"])
 
     def _answer_tokens(self, answer: dict[str, Any]) -> int:
         # As the decoder writes it: no whitespace outside strings (the cards' disable_any_whitespace).
@@ -114,9 +123,10 @@ class BudgetCounter:
 
     def _prompt_tokens(self, card: ModelCard, requests: list[Request]) -> int:
         counts = []
+        processor = self.processor(card.family)
         for request in requests:
             chat = conversation(request)
-            inputs = model_inputs(self.processor, card, [chat], [prompt_text(self.processor, chat)])
+            inputs = model_inputs(processor, card, [chat], [prompt_text(processor, chat)])
             counts.append(int(inputs["input_ids"].shape[1]))
         return max(counts)
 

@@ -12,12 +12,14 @@ from rich.table import Table
 
 from tread_local.backends.options import CardBackend
 from tread_local.errors import TreadError
+from tread_local.families import FamilyName, family
 from tread_local.paths import MODEL_CARDS_DIR, home
 from tread_local.query import SamplingSettings
 
 
 class PixelBudget(BaseModel):
-    """Pixels per frame given to the vision tower (Qwen2.5-VL resizes to multiples of 28)."""
+    """Pixels per image or frame given to the vision tower (sizes round to multiples of 28 for Qwen2.5-VL,
+    32 for Qwen3-VL)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -65,7 +67,7 @@ class ModelCard(BaseModel):
 
     name: str
     description: str
-    family: Literal["qwen2_5_vl"] = "qwen2_5_vl"
+    family: FamilyName = "qwen2_5_vl"  # tread_local.families: processors, chat template, transformers class
     weights: str  # a hub id (resolved from the local hub cache only) or a local folder; "~" and $TREAD_HOME expand
     revision: str | None = None
     # A LoRA adapter folder (peft; what `tread finetune train` writes) applied on top of `weights`:
@@ -120,6 +122,7 @@ class ModelCard(BaseModel):
         v, s, o = self.video, self.sampling, self.structured_outputs
         rows = [
             ("description", self.description),
+            ("family", family(self.family).title),
             ("weights", self.weights + (f" @ {self.revision}" if self.revision else "")),
             ("adapter", self.adapter or "none"),
             ("backend", f"{self.backend}, tensor parallel {self.tensor_parallel}"),
@@ -179,11 +182,14 @@ def weights_error(card: ModelCard, error: Exception) -> str:
         problem = f"cannot load the model in {weights} ({type(error).__name__}: {error})"
     else:  # the engines' own messages talk about repo ids and connections here
         problem = f"no model at {weights}"
-    if card.name == TINY_CARD:
-        hint = f"(re)build it with `tread model build-tiny {weights}` (seconds, offline)"
+    from tread_local.tiny import TINY_MODELS
+
+    if card.name in TINY_MODELS:
+        hint = f"(re)build it with `tread model build-tiny --card {card.name} {weights}` (seconds, offline)"
     else:
         hint = (
-            "put a Qwen2.5-VL checkpoint (config.json, *.safetensors, tokenizer and processor files) there or "
+            f"put a {family(card.family).title} checkpoint (config.json, *.safetensors, tokenizer and processor "
+            "files) there or "
             "point the card's `weights` at one; a hub id must already be in the local Hugging Face cache "
             "($HF_HOME/hub), as nothing is downloaded"
         )

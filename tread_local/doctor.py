@@ -19,8 +19,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 from tread_local import __version__
-from tread_local.cards import TINY_CARD, ModelCard, all_cards, weights_error
+from tread_local.cards import ModelCard, all_cards, weights_error
 from tread_local.paths import home
+from tread_local.tiny import TINY_MODELS
 
 State = Literal["ok", "missing", "problem", "info"]
 GIB = 2**30
@@ -178,7 +179,7 @@ def _card(card: ModelCard, devices: list[Gpu]) -> Check:
     if config.get("model_type") != card.family:
         return Check(f"card {card.name}", "problem", f"{detail}; the card is for {card.family}")
     if not devices:
-        return Check(f"card {card.name}", "ok" if card.name == TINY_CARD else "info", f"{detail}; no GPU here")
+        return Check(f"card {card.name}", "ok" if card.name in TINY_MODELS else "info", f"{detail}; no GPU here")
     usable = sorted((g.memory_bytes for g in devices), reverse=True)[: card.tensor_parallel]
     have = GPU_SHARE * sum(usable)
     if len(usable) < card.tensor_parallel or need > have:

@@ -1,4 +1,5 @@
-"""The transformers engine: Qwen2.5-VL in this process, answers constrained to the request's schema.
+"""The transformers engine: the card's model (any family of tread_local.families) in this process,
+answers constrained to the request's schema.
 
 Slow but dependency-light; it runs the tiny test model on a CPU and real checkpoints wherever
 vLLM is not available. Grammar-constrained decoding uses lm-format-enforcer (see grammar.py),
@@ -17,24 +18,21 @@ from concurrent.futures import Future
 from typing import Any
 
 import torch
-from transformers import (
-    AutoProcessor,
-    GenerationConfig,
-    Qwen2_5_VLForConditionalGeneration,
-)
+from transformers import AutoProcessor, GenerationConfig
 
 from tread_local.backends.base import Backend, BackendError, take_queued
 from tread_local.backends.grammar import AllowedTokens, GrammarError, JsonGrammar
 from tread_local.backends.options import TransformersOptions
 from tread_local.backends.qwen_inputs import conversation, model_inputs, prompt_text
 from tread_local.cards import CardError, ModelCard, weights_error
+from tread_local.families import family
 from tread_local.query import Answer, Request
 
 log = logging.getLogger(__name__)
 
 
 class TransformersBackend(Backend):
-    """Qwen2.5-VL through `transformers`, in one thread of this process: the requests submitted are
+    """The card's model through `transformers`, in one thread of this process: the requests submitted are
     generated in order, up to `batch_size` of the same sampling settings together."""
 
     capacity = 1  # one model: a batch's time is shared out among its requests
@@ -49,7 +47,8 @@ class TransformersBackend(Backend):
         weights = card.weights_path()
         try:
             self._processor = AutoProcessor.from_pretrained(weights, revision=card.revision, local_files_only=True)
-            model = Qwen2_5_VLForConditionalGeneration.from_pretrained(
+            model_cls = family(card.family).model_cls()
+            model = model_cls.from_pretrained(
                 weights, revision=card.revision, dtype=getattr(torch, card.dtype), local_files_only=True
             )
         except (OSError, ValueError) as e:

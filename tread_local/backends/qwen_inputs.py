@@ -1,5 +1,6 @@
-"""A Request as Qwen2.5-VL takes it: the chat conversation, its images and videos, pixel budgets
-and video metadata. Shared by the engines, so that every backend sees the same inputs."""
+"""A Request as the Qwen VL processors take it: the chat conversation, its images and videos, pixel budgets
+and video metadata (Qwen3-VL writes each temporal patch's time into the prompt from it). Shared by the
+engines, so that every backend sees the same inputs."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import numpy as np
 
 from tread_local.backends.base import BackendError
 from tread_local.cards import ModelCard, PixelBudget
+from tread_local.families import family
 from tread_local.query import Image, Request, Video
 
 FPS_TOLERANCE = 1e-3  # relative; Video.fps may be rounded (to 6 decimals by tread_local.video)
@@ -81,24 +83,32 @@ def pixel_size(budget: PixelBudget) -> dict[str, int]:
 
 
 def processor_kwargs(card: ModelCard) -> dict[str, dict[str, Any]]:
-    """The card's pixel budgets as the Qwen2.5-VL processor's images/videos kwargs.
+    """The card's pixel budgets as its family's processor's images/videos kwargs.
 
-    Frames are sampled by tread-local (see tread_local.video), never again by the processor; the
-    card's video budget is per frame (the reference's extra cap on the whole clip only bites
-    beyond max_model_len anyway)."""
-    return {
-        "images_kwargs": {"size": pixel_size(card.image)},
-        "videos_kwargs": {
-            "size": pixel_size(card.video.pixels),
-            "do_sample_frames": False,
-            "cap_pixels_per_frame": False,
-        },
-    }
+    Frames are sampled by tread-local (see tread_local.video), never again by the processor. The card's
+    video budget is per frame. Qwen2.5-VL's processor takes it as it is (the reference's extra cap on the
+    whole clip only bites beyond max_model_len anyway); Qwen3-VL's `size` is the whole clip's, so there the
+    per-frame ceiling is the processor's own per-frame cap (qwen-vl-utils' rule: `max_video_tokens` tokens a
+    frame, floored at 1.05 x shortest_edge) under a clip budget of max_frames such frames. Its min_pixels
+    bounds the whole clip there, so frames smaller than it are not upscaled as Qwen2.5-VL's are."""
+    videos: dict[str, Any] = {"size": pixel_size(card.video.pixels), "do_sample_frames": False}
+    spec = family(card.family)
+    if spec.clip_pixel_budget:
+        pixels = card.video.pixels
+        videos |= {
+            "size": {"shortest_edge": pixels.min_pixels, "longest_edge": pixels.max_pixels * card.video.max_frames},
+            "cap_pixels_per_frame": True,
+            "max_video_tokens": pixels.max_pixels // spec.merged_patch**2,
+        }
+    else:
+        videos["cap_pixels_per_frame"] = False
+    return {"images_kwargs": {"size": pixel_size(card.image)}, "videos_kwargs": videos}
 
 
 def video_metadata(video: Video) -> dict[str, Any]:
     """transformers' VideoMetadata for frames the caller sampled from an episode: the processor's
-    fps (frames / duration) then sets Qwen's temporal position ids."""
+    fps (frames / duration) then sets Qwen2.5-VL's temporal position ids, and Qwen3-VL's timestamps are the
+    frames' own times (frame index / the episode's fps)."""
     height, width = video.frames.shape[1:3]
     return {
         "total_num_frames": video.total_frames,
@@ -121,6 +131,9 @@ def model_inputs(processor: Any, card: ModelCard, chats: list[Conversation], tex
     images = [image for c in chats for image in c.images]
     videos = [video for c in chats for video in c.videos]
     kwargs = processor_kwargs(card)
+    if "max_video_tokens" in kwargs["videos_kwargs"]:
+        # transformers 5.19's Qwen3-VL video processor takes the per-frame cap from itself, not from the call
+        processor.video_processor.max_video_tokens = kwargs["videos_kwargs"]["max_video_tokens"]
     return processor(
         text=texts,
         images=images or None,

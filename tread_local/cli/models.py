@@ -9,7 +9,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from tread_local.cards import ModelCard, all_cards, load_card
+from tread_local.cards import TINY_CARD, ModelCard, all_cards, load_card
 from tread_local.cli.common import (
     _fail,
     _say,
@@ -96,7 +96,7 @@ def _print_budgets(cards: list[ModelCard]) -> None:
     from tread_local.budget import CONTEXT_MARGIN, BudgetCounter
 
     counter = BudgetCounter()
-    sheets = BudgetCounter(RunConfig(dataset=Path("budget"), segment={"input": "sheets"}), counter.processor)
+    sheets = BudgetCounter(RunConfig(dataset=Path("budget"), segment={"input": "sheets"}), counter.processors)
     out = Console()
     misfits = []
     for card in cards:
@@ -162,13 +162,18 @@ def model_build_tiny(
     out_dir: Annotated[
         Path | None,
         typer.Argument(
-            help="Folder for the checkpoint (default: the tiny card's weights path); empty, or a build to replace."
+            help="Folder for the checkpoint (default: the card's weights path); empty, or a build to replace."
         ),
     ] = None,
+    card: Annotated[
+        str, typer.Option("--card", help="The tiny card whose model to build: tiny-qwen2.5-vl or tiny-qwen3-vl.")
+    ] = TINY_CARD,
     seed: Annotated[int, typer.Option(help="Random seed of the weights.")] = 0,
 ) -> None:
-    """Write a tiny random Qwen2.5-VL (real Qwen2 vocabulary and processors); nothing is downloaded."""
-    from tread_local.tiny import build_tiny
+    """Write a tiny random model of a tiny card's family (real vocabulary, chat template and processors);
+    nothing is downloaded."""
+    from tread_local.tiny import build_tiny, tiny_model
 
-    target = out_dir or Path(load_card("tiny-qwen2.5-vl").weights_path())
-    console.print(f"tiny model: {build_tiny(target, seed=seed)}")
+    tiny_model(card)  # a card with no tiny model: one line, before its weights path is looked at
+    target = out_dir or Path(load_card(card).weights_path())
+    console.print(f"tiny model: {build_tiny(target, seed=seed, card=card)}")
