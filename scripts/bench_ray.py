@@ -5,6 +5,12 @@ is the baseline. Engine start (per worker) is excluded from the per-worker rates
 the Ray cluster's own start (once, about 5 s) is in no row.
 
     .venv/bin/python scripts/bench_ray.py [--episodes 8] [--shard-size 2] [--cpus 2]
+        [--engine tiny|dryrun] [--fan-out N] [--dataset PATH]
+
+`--engine dryrun` answers at once in each worker (the executor's own cost: actors, shards, merge);
+`--fan-out N` relabels N episodes pointing at the generated ones' videos and rows (made in seconds,
+as scripts/bench_scale.py makes its datasets); `--dataset` relabels a dataset already made (the
+same one for two trees: PYTHONPATH=<other tree> runs this script on another checkout's code).
 
 On a 2-core machine two workers share the cores that one worker already uses, so the 2-worker
 ratio measures the executor's overhead (actor start, per-shard preparation pool, merge), not a speed-up.
@@ -39,17 +45,22 @@ def main() -> None:
     ap.add_argument("--shard-size", type=int, default=2)
     ap.add_argument("--in-flight", type=int, default=2)
     ap.add_argument("--cpus", type=int, default=os.cpu_count() or 2, help="CPUs of the local Ray cluster")
+    ap.add_argument("--engine", choices=("tiny", "dryrun"), default="tiny")
+    ap.add_argument("--fan-out", type=int, default=None, help="relabel this many episodes made from the generated ones")
+    ap.add_argument("--dataset", type=Path, default=None, help="relabel this dataset instead of generating one")
     args = ap.parse_args()
-    build_tiny(Path(load_card("tiny-qwen2.5-vl").weights_path()))
+    if args.engine == "tiny":
+        build_tiny(Path(load_card("tiny-qwen2.5-vl").weights_path()))
     quiet = Console(stderr=True, quiet=True)
     rows: list[tuple[str, float, RunSummary]] = []
     with tempfile.TemporaryDirectory() as tmp:
-        dataset = generate_sample_dataset(Path(tmp) / "sample", episodes=args.episodes)
-        base = {
-            "dataset": str(dataset),
-            "in_flight": args.in_flight,
-            "backend": {"name": "transformers", "options": {"threads": 1}},
-        }
+        dataset = args.dataset or generate_sample_dataset(Path(tmp) / "sample", episodes=args.episodes)
+        if args.fan_out and not args.dataset:
+            from bench_scale import _big_dataset
+
+            dataset = _big_dataset(dataset, Path(tmp) / "fanned", args.fan_out)
+        engine = {"name": "transformers", "options": {"threads": 1}} if args.engine == "tiny" else {"name": "dryrun"}
+        base = {"dataset": str(dataset), "in_flight": args.in_flight, "backend": engine}
         t0 = time.perf_counter()
         here = relabel(load_config(None, {**base, "output": str(Path(tmp) / "local")}), console=quiet)
         rows.append(("local (1 process)", time.perf_counter() - t0, here))
@@ -66,7 +77,8 @@ def main() -> None:
         same = [(Path(tmp) / d / "labels.jsonl").read_bytes() for d in ("local", "ray1", "ray2")]
 
     table = Table(
-        title=f"bench_ray: {args.episodes} sample episodes, tiny model, shards of {args.shard_size}, {args.cpus} CPUs"
+        title=f"bench_ray: {rows[0][2].episodes} episodes ({dataset}), {args.engine} engine, shards of "
+        f"{args.shard_size}, {args.cpus} CPUs"
     )
     for col in (
         "executor",
