@@ -17,7 +17,7 @@ PACKAGE = Path(tread_local.__file__).parent
 # data writers, for the tests and the benchmarks) may import anything and nothing of the package imports it.
 LAYERS: list[tuple[str, set[str]]] = [
     ("vocabulary", {"errors", "paths", "atomic", "query", "episodes", "schemas", "lock", "backends.options", "show"}),
-    ("data", {"cards", "prompts", "formats", "kinematics.signals", "kinematics.changepoints", "tf_child"}),
+    ("data", {"families", "cards", "prompts", "formats", "kinematics.signals", "kinematics.changepoints", "tf_child"}),
     ("engines", {"backends"}),
     ("settings", {"config", "video", "repair", "labels", "cache"}),
 ]

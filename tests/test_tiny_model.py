@@ -175,3 +175,10 @@ def test_build_tiny_replaces_only_a_build_of_its_own(tiny_model: Path, tmp_path:
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mine"]  # no temporary folder or lock beside it
     result = cli.invoke(app, ["model", "build-tiny", str(tiny_model)])  # its own build, complete: kept as it is
     assert result.exit_code == 0 and str(tiny_model) in result.output.replace("\n", ""), result.output
+
+
+def test_every_tiny_card_has_a_model_to_build() -> None:
+    from tread_local.cards import TINY_CARDS, load_card
+
+    assert set(tiny.TINY_MODELS) == set(TINY_CARDS)
+    assert all(load_card(name).family == tiny.TINY_MODELS[name].family for name in TINY_CARDS)

@@ -156,6 +156,7 @@ class ModelCard(BaseModel):
 
 
 TINY_CARD = "tiny-qwen2.5-vl"
+TINY_CARDS = (TINY_CARD, "tiny-qwen3-vl")  # the cards whose random models tread builds (tread_local/tiny.py)
 
 
 class CardError(TreadError, ValueError):
@@ -194,9 +195,7 @@ def weights_error(card: ModelCard, error: Exception) -> str:
         problem = f"cannot load the model in {weights} ({type(error).__name__}: {error})"
     else:  # the engines' own messages talk about repo ids and connections here
         problem = f"no model at {weights}"
-    from tread_local.tiny import TINY_MODELS
-
-    if card.name in TINY_MODELS:
+    if card.name in TINY_CARDS:
         hint = f"(re)build it with `tread model build-tiny --card {card.name} {weights}` (seconds, offline)"
     else:
         hint = (

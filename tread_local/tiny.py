@@ -30,7 +30,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict
 
 from tread_local.atomic import FolderKind, check_replaceable, staged_dir
-from tread_local.cards import TINY_CARD, CardError
+from tread_local.cards import TINY_CARD, TINY_CARDS, CardError
 from tread_local.families import FIRST_ADDED_ID, Family, FamilyName, family
 
 MARKER = "tread-tiny.json"  # written last: its presence with matching settings means "complete"
@@ -110,7 +110,7 @@ TINY_MODELS: dict[str, TinyModel] = {
             "fullatt_block_indexes": [1],
         },
     ),
-    "tiny-qwen3-vl": TinyModel(
+    TINY_CARDS[1]: TinyModel(
         family="qwen3_vl",
         config_class="Qwen3VLConfig",
         text_config={

@@ -47,7 +47,7 @@ def _stage_command(stages: tuple[Stage, ...], export: bool, doc: str):  # typer 
     return command
 
 
-app.command("relabel")(_stage_command(STAGES, True, "Run all three stages and write labels.jsonl, D_A and D_H."))
+app.command("relabel")(_stage_command(STAGES, True, "Run all three stages and write labels.jsonl, D_A, D_H and D_L."))
 app.command("decompose")(_stage_command(("decompose",), False, "Stage 1 only: sub-task plans."))
 app.command("segment")(_stage_command(("segment",), False, "Stage 2 only: sub-task start/end times (needs stage 1)."))
 app.command("diversify")(_stage_command(("diversify",), False, "Stage 3 only: paraphrases (needs stage 2)."))
@@ -58,7 +58,7 @@ app.command("diversify")(_stage_command(("diversify",), False, "Stage 3 only: pa
 def export_cmd(
     config: ConfigOpt = None, dataset: DatasetOpt = None, output: OutputOpt = None, set_: SetOpt = None
 ) -> None:
-    """Write D_A and D_H from an existing labels.jsonl (no VLM calls)."""
+    """Write D_A, D_H and D_L from an existing labels.jsonl (no VLM calls)."""
     from tread_local.export.datasets import export_datasets
     from tread_local.sources import config_source
 
