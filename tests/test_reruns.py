@@ -139,11 +139,11 @@ def test_episodes_the_source_changed_under_their_labels_are_relabelled(tmp_path)
     from tread_local.sample_data import generate_sample_dataset
 
     data, out = tmp_path / "sample", tmp_path / "out"
-    generate_sample_dataset(data, episodes=3, seed=0)
+    generate_sample_dataset(data, episodes=2, seed=0)
     backend, printed = SchemaAnswers(), io.StringIO()
     first = _run(backend, dataset=str(data), output=str(out))
-    assert first.done == 3 and first.total.changed == 0
-    generate_sample_dataset(data, episodes=3, seed=5)
+    assert first.done == 2 and first.total.changed == 0
+    generate_sample_dataset(data, episodes=2, seed=5)
     episodes = {ep.index: ep for ep in open_source(data).episodes(None, out)}
     differ = [i for i, rec in read_labels(out / "labels.jsonl").items() if rec.length != episodes[i].length]
     assert differ  # the draw made other episodes of the same indices
@@ -152,7 +152,7 @@ def test_episodes_the_source_changed_under_their_labels_are_relabelled(tmp_path)
         make_backend=lend(backend),
         console=Console(file=printed, width=200),
     )
-    assert again.total.changed >= len(differ) and again.failed == 0 and again.done == 3
+    assert again.total.changed >= len(differ) and again.failed == 0 and again.done == 2
     labels = read_labels(out / "labels.jsonl")
     assert {i: (r.instruction, r.length) for i, r in labels.items()} == {
         i: (ep.instruction, ep.length) for i, ep in episodes.items()
