@@ -12,8 +12,8 @@ from typer.testing import CliRunner
 
 from tread_local.backends.hf import TransformersBackend
 from tread_local.backends.options import TransformersOptions
-from tread_local.budget import LIBERO_SHAPES, WORST_LABEL, BudgetCounter, EpisodeShape
-from tread_local.cards import TINY_CARD, all_cards, load_card
+from tread_local.budget import LIBERO_SHAPES, PROMPT_BLIND, WORST_LABEL, BudgetCounter, EpisodeShape
+from tread_local.cards import TINY_CARD, ModelCard, all_cards, load_card
 from tread_local.cli import app
 from tread_local.config import DecomposeSection, DiversifySection, RunConfig
 from tread_local.families import family
@@ -49,8 +49,8 @@ def _largest(section: type, field: str) -> int:
     return bound
 
 
-@pytest.mark.parametrize("card", [c for c in all_cards()], ids=lambda c: c.name)
-def test_every_card_fits_the_largest_settings_a_run_allows(counter: BudgetCounter, card):
+@pytest.fixture(scope="module")
+def largest(counter: BudgetCounter) -> BudgetCounter:
     """The most sub-tasks and paraphrases the config accepts, on a millisecond time grid."""
     config = RunConfig(
         dataset=Path("budget"),
@@ -58,8 +58,13 @@ def test_every_card_fits_the_largest_settings_a_run_allows(counter: BudgetCounte
         diversify={"k": _largest(DiversifySection, "k")},
         segment={"time_resolution_s": 0.001},
     )
+    return BudgetCounter(config, counter.processors)
+
+
+@pytest.mark.parametrize("card", [c for c in all_cards()], ids=lambda c: c.name)
+def test_every_card_fits_the_largest_settings_a_run_allows(largest: BudgetCounter, card):
     longest = EpisodeShape(256, 256, 20.0, 60.0)
-    budgets = BudgetCounter(config, counter.processors).measure(card, (longest,))
+    budgets = largest.measure(card, (longest,))
     misfits = [f"{b.stage}: prompt {b.prompt_tokens} + answer {b.answer_tokens}" for b in budgets if not b.fits]
     assert not misfits, (
         f"{card.name} (max_model_len {card.max_model_len}, max_tokens {card.sampling.max_tokens}): {misfits}"
@@ -87,6 +92,21 @@ def test_a_card_that_cannot_hold_an_answer_or_a_long_episode_does_not_fit(counte
     assert not budgets["decompose", 10.0].answer_fits and not budgets["segment", 10.0].answer_fits
     assert budgets["diversify", 10.0].fits
     assert not budgets["segment", 60.0].context_fits and budgets["segment", 10.0].context_fits
+
+
+def test_cards_alike_but_for_fields_no_prompt_reads_are_counted_once(counter: BudgetCounter):
+    """A family's sizes share their prompts (`--budget` counts them once); a field the prompts read keeps cards
+    apart, and every field the counter ignores is a card's."""
+    card, shape = load_card("qwen2.5-vl-7b-instruct"), EpisodeShape(128, 128, 20.0, 10.0)
+    counted = counter.stage_prompt_tokens(card, shape)
+    twin = card.model_copy(
+        update={"name": "twin", "weights": "/elsewhere", "max_model_len": 4096, "tensor_parallel": 2}
+    )
+    assert counter.stage_prompt_tokens(twin, shape) is counted
+    slower = card.model_copy(update={"video": card.video.model_copy(update={"fps": 1.0})})
+    assert counter.stage_prompt_tokens(slower, shape)["segment"] < counted["segment"]
+    assert counter.stage_prompt_tokens(slower, shape)["decompose"] == counted["decompose"]
+    assert set(ModelCard.model_fields) > PROMPT_BLIND
 
 
 def test_the_runs_own_max_tokens_decides_whether_an_answer_fits(counter: BudgetCounter):
@@ -124,7 +144,11 @@ def test_model_list_budget_prints_a_table_per_card(monkeypatch):
     assert "NO" not in result.output
 
 
-@pytest.mark.parametrize("card", [c for c in all_cards()], ids=lambda c: c.name)
+# One card per family and pixel budgets: the others resize alike.
+BUDGETS = {(c.family, c.image, c.video.pixels): c for c in all_cards()}.values()
+
+
+@pytest.mark.parametrize("card", BUDGETS, ids=lambda c: c.name)
 def test_frames_are_resized_as_qwen_vl_utils_smart_resize(counter: BudgetCounter, card):
     """What the engines send is sized by transformers' Qwen2-VL image processor with the card's budgets;
     that is qwen-vl-utils' smart_resize (the reference), for LIBERO's and common camera sizes."""

@@ -17,7 +17,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -32,6 +32,9 @@ from tread_local.query import Request
 from tread_local.schemas import time_grid
 from tread_local.stages import STAGE_CLASSES, StageContext, StageRunner
 
+if TYPE_CHECKING:
+    from rich.console import Console, ConsoleOptions, RenderResult
+
 CONTEXT_MARGIN = 0.10
 # 80 characters (LABEL_PATTERN's most), each a token of its own: Qwen2's pre-tokenizer splits digits
 # one by one and a run of punctuation from the digits around it. tests/test_budget.py checks both.
@@ -40,6 +43,24 @@ WORST_LABEL = "A" + "0(" * 39 + "0"
 INSTRUCTION = "pick up the black bowl between the plate and the ramekin and place it on the plate"
 CAMERA = "observation.images.image"
 END_TOKENS = 1  # <|im_end|> ends every answer and counts in max_tokens
+# A card's fields that no prompt depends on: cards equal in all the others (a family's sizes, most often) have
+# the same prompts, counted once. A field not named here keeps cards apart, so a new one is counted per card.
+PROMPT_BLIND = frozenset(
+    {
+        "name",
+        "description",
+        "weights",
+        "revision",
+        "adapter",
+        "dtype",
+        "max_model_len",
+        "backend",
+        "structured_outputs",
+        "sampling",
+        "tensor_parallel",
+        "cpu_kv_cache_gib",
+    }
+)
 
 
 @dataclass(frozen=True)
@@ -104,6 +125,7 @@ class BudgetCounter:
         self.config = config or RunConfig(dataset=Path("budget"))
         self.processors = {} if processors is None else processors
         self._stages: dict[ModelCard, dict[Stage, StageRunner]] = {}
+        self._counted: dict[tuple[str, EpisodeShape], dict[Stage, int]] = {}
 
     def processor(self, family_name: FamilyName) -> Any:
         """The family's processor, built on first use."""
@@ -170,9 +192,14 @@ class BudgetCounter:
         episode, labels = _episode(shape), self._labels(shape)
         return {name: stage.requests(episode, labels) for name, stage in self._stages[card].items()}
 
-    def prompt_tokens(self, card: ModelCard, shape: EpisodeShape, stage: Stage) -> int:
-        """The longest prompt of one stage's requests for an episode of `shape`."""
-        return self._prompt_tokens(card, self.requests(card, shape)[stage])
+    def stage_prompt_tokens(self, card: ModelCard, shape: EpisodeShape) -> dict[Stage, int]:
+        """Each stage's longest prompt for an episode of `shape`, counted once for cards alike but in PROMPT_BLIND."""
+        key = (card.model_dump_json(exclude=set(PROMPT_BLIND)), shape)
+        if key not in self._counted:
+            self._counted[key] = {
+                name: self._prompt_tokens(card, requests) for name, requests in self.requests(card, shape).items()
+            }
+        return self._counted[key]
 
     def measure(self, card: ModelCard, shapes: tuple[EpisodeShape, ...] = LIBERO_SHAPES) -> list[StageBudget]:
         return [
@@ -180,10 +207,89 @@ class BudgetCounter:
                 card,
                 name,
                 shape,
-                self._prompt_tokens(card, requests),
+                prompt_tokens,
                 self._answer_tokens(self._worst_answer(name, shape)),
                 run_sampling(card, self.config).max_tokens,
             )
             for shape in shapes
-            for name, requests in self.requests(card, shape).items()
+            for name, prompt_tokens in self.stage_prompt_tokens(card, shape).items()
         ]
+
+
+@dataclass(frozen=True)
+class CardBudget:
+    """One card's budgets on each shape, with stage 2's prompt tokens when it reads contact sheets."""
+
+    card: ModelCard
+    budgets: list[StageBudget]
+    sheets: dict[EpisodeShape, int]
+
+    @property
+    def fits(self) -> bool:
+        return all(b.fits for b in self.budgets)
+
+    def __rich_console__(self, console: Console, options: ConsoleOptions) -> RenderResult:
+        from rich.table import Table
+
+        card = self.card
+        table = Table(
+            "episode",
+            "decompose",
+            "segment",
+            "diversify",
+            "free context",
+            "fits",
+            "segment, sheets",
+            title=f"{card.name}: max_model_len {card.max_model_len:,}, max_tokens {card.sampling.max_tokens:,}",
+            title_justify="left",
+        )
+        for shape, sheet_tokens in self.sheets.items():
+            row = [b for b in self.budgets if b.shape == shape]
+            free = min(b.context_left for b in row)
+            table.add_row(
+                str(shape),
+                *(
+                    f"{b.prompt_tokens:,} + {b.answer_tokens:,}" + ("" if b.answer_fits else " [red](> max_tokens)[/]")
+                    for b in row
+                ),
+                f"{free:,} ({free / card.max_model_len:.0%})",
+                "yes" if all(b.fits for b in row) else "[red]NO[/]",
+                f"{sheet_tokens:,}",
+            )
+        yield table
+
+
+@dataclass(frozen=True)
+class BudgetReport:
+    """`tread model list --budget`: a table per card and what the columns mean."""
+
+    cards: list[CardBudget]
+
+    @property
+    def misfits(self) -> list[str]:
+        return [c.card.name for c in self.cards if not c.fits]
+
+    def __rich_console__(self, console: Console, options: ConsoleOptions) -> RenderResult:
+        yield from self.cards
+        yield (
+            "Tokens of each stage's prompt + its longest answer. A card fits when every answer the schemas allow ends "
+            f"within max_tokens and every prompt with its longest answer leaves {CONTEXT_MARGIN:.0%} of max_model_len "
+            "free. Labels are the costliest the schema allows (80 tokens each); run settings are the defaults. "
+            "'segment, sheets': stage 2's prompt tokens with segment.input: sheets (contact sheets instead of video)."
+        )
+
+
+def budget_report(cards: list[ModelCard], shapes: tuple[EpisodeShape, ...] = LIBERO_SHAPES) -> BudgetReport:
+    """Every card's budgets on `shapes`, with the default run settings and with contact sheets."""
+    counter = BudgetCounter()
+    sheets = BudgetCounter(RunConfig(dataset=Path("budget"), segment={"input": "sheets"}), counter.processors)
+    return BudgetReport(
+        [
+            CardBudget(
+                card,
+                counter.measure(card, shapes),
+                {shape: sheets.stage_prompt_tokens(card, shape)["segment"] for shape in shapes},
+            )
+            for card in cards
+        ]
+    )

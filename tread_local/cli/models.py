@@ -7,7 +7,6 @@ from typing import Annotated
 
 import typer
 from rich.console import Console
-from rich.table import Table
 
 from tread_local.cards import TINY_CARD, ModelCard, all_cards, load_card
 from tread_local.cli.common import (
@@ -18,7 +17,6 @@ from tread_local.cli.common import (
     console,
     model_app,
 )
-from tread_local.config import RunConfig
 from tread_local.errors import TreadError
 
 
@@ -93,49 +91,12 @@ def model_list(
 
 
 def _print_budgets(cards: list[ModelCard]) -> None:
-    from tread_local.budget import CONTEXT_MARGIN, BudgetCounter
+    from tread_local.budget import budget_report
 
-    counter = BudgetCounter()
-    sheets = BudgetCounter(RunConfig(dataset=Path("budget"), segment={"input": "sheets"}), counter.processors)
-    out = Console()
-    misfits = []
-    for card in cards:
-        table = Table(
-            "episode",
-            "decompose",
-            "segment",
-            "diversify",
-            "free context",
-            "fits",
-            "segment, sheets",
-            title=f"{card.name}: max_model_len {card.max_model_len:,}, max_tokens {card.sampling.max_tokens:,}",
-            title_justify="left",
-        )
-        budgets = counter.measure(card)
-        for shape in dict.fromkeys(b.shape for b in budgets):
-            row = [b for b in budgets if b.shape == shape]
-            free = min(b.context_left for b in row)
-            fits = all(b.fits for b in row)
-            misfits += [] if fits else [card.name]
-            table.add_row(
-                str(shape),
-                *(
-                    f"{b.prompt_tokens:,} + {b.answer_tokens:,}" + ("" if b.answer_fits else " [red](> max_tokens)[/]")
-                    for b in row
-                ),
-                f"{free:,} ({free / card.max_model_len:.0%})",
-                "yes" if fits else "[red]NO[/]",
-                f"{sheets.prompt_tokens(card, shape, 'segment'):,}",
-            )
-        out.print(table)
-    out.print(
-        "Tokens of each stage's prompt + its longest answer. A card fits when every answer the schemas allow ends "
-        f"within max_tokens and every prompt with its longest answer leaves {CONTEXT_MARGIN:.0%} of max_model_len "
-        "free. Labels are the costliest the schema allows (80 tokens each); run settings are the defaults. "
-        "'segment, sheets': stage 2's prompt tokens with segment.input: sheets (contact sheets instead of video)."
-    )
-    if misfits:
-        _say(f"[red]does not fit:[/red] {', '.join(dict.fromkeys(misfits))}")
+    report = budget_report(cards)
+    Console().print(report)
+    if report.misfits:
+        _say(f"[red]does not fit:[/red] {', '.join(report.misfits)}")
         raise typer.Exit(1)
 
 
