@@ -1,6 +1,8 @@
-"""Crash safety: a real `tread relabel` (tiny model, greedy) is SIGKILLed at several points, each
-rerun resuming the last one's output folder; the final labels and datasets must be byte for byte
-those of an uninterrupted run, with no stored answer asked for again and no temporary left."""
+"""Crash safety: a real `tread relabel` is SIGKILLed at several points, each rerun resuming the last one's output
+folder; the final labels and datasets must be byte for byte those of an uninterrupted run, with no stored answer
+asked for again and no temporary left. The killed runs' engine is the dry run at the tiny model's pace (an answer
+in 0.3 s, one at a time): what a kill can break is the runner's, the cache's and the export's, none of it the
+model's, and ten tiny-model starts cost minutes. Ctrl-C is sent to a run of the tiny model itself."""
 
 from __future__ import annotations
 
@@ -24,19 +26,17 @@ EPISODES = 4  # in the sample dataset (conftest)
 VOLATILE = {"summary.json", "cache.sqlite", "cache.sqlite-wal", "cache.sqlite-shm", ".tread.lock"}
 
 
-def _command(dataset: Path, out: Path) -> list[str]:
-    return [
-        TREAD,
-        "relabel",
-        "--dataset",
-        str(dataset),
-        "--output",
-        str(out),
-        "--set",
-        "in_flight=2",
-        "--set",
-        "backend.options={threads: 1}",
+def _command(dataset: Path, out: Path, *settings: str) -> list[str]:
+    """`tread relabel` on the tiny model (one torch thread), or with `settings` instead."""
+    settings = settings or ("backend.options={threads: 1}",)
+    return [TREAD, "relabel", "--dataset", str(dataset), "--output", str(out), "--set", "in_flight=2"] + [
+        a for setting in settings for a in ("--set", setting)
     ]
+
+
+def _paced(dataset: Path, out: Path) -> list[str]:
+    """The dry run answering as the tiny model does on this CPU: each request 0.3 s, one at a time."""
+    return _command(dataset, out, "backend.name=dryrun", "backend.options={latency_s: 0.3, slots: 1}")
 
 
 def _stored(out: Path) -> int:
@@ -84,7 +84,7 @@ def _run_until(cmd: list[str], out: Path, condition: Callable[[Path, int], bool]
     process = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env)
     if condition is not None:
         if condition is KILL_POINTS[0][1]:
-            time.sleep(1.0)  # well inside the imports and the model load
+            time.sleep(1.0)  # well inside the imports
         while process.poll() is None and not condition(out, n0):
             time.sleep(0.001)
         if process.poll() is None:
@@ -108,16 +108,16 @@ def _keys(out: Path) -> set[str]:
         return {k for (k,) in db.execute("SELECT key FROM answers")}
 
 
-def test_sigkill_at_every_point_then_rerun_gives_the_uninterrupted_outputs(sample_dataset, tiny_model, tmp_path):
+def test_sigkill_at_every_point_then_rerun_gives_the_uninterrupted_outputs(sample_dataset, tmp_path):
     reference = tmp_path / "reference"
-    assert _run_until(_command(sample_dataset, reference), reference, None) == 0
+    assert _run_until(_paced(sample_dataset, reference), reference, None) == 0
 
     out = tmp_path / "killed"
     killed_at = []
     for name, condition in KILL_POINTS:
-        if _run_until(_command(sample_dataset, out), out, condition) == -signal.SIGKILL:
+        if _run_until(_paced(sample_dataset, out), out, condition) == -signal.SIGKILL:
             killed_at.append(name)
-    assert _run_until(_command(sample_dataset, out), out, None) == 0
+    assert _run_until(_paced(sample_dataset, out), out, None) == 0
 
     # The kill points are reached in a real run, so most land; the ones that found the run already
     # past them are named here, and every kill point must have been hit at least this well.

@@ -330,3 +330,18 @@ def test_pattern_fast_path_matches_the_library(backend: TransformersBackend, pre
     parser.config = grammar._config
     slow = walk(backend, lambda ids: torch.tensor(library.get_allowed_tokens(ids).allowed_tokens), prefix)
     assert fast == slow and fast
+
+
+def test_backends_on_one_tokenizer_share_its_grammar(backend: TransformersBackend, tiny_model: Path) -> None:
+    """Indexing the vocabulary takes seconds: a backend loaded again in this process reuses the grammar, and a
+    tokenizer that differs (one more added token) gets its own."""
+    from transformers import AutoTokenizer
+
+    from tread_local.backends.grammar import json_grammar
+
+    again = AutoTokenizer.from_pretrained(tiny_model)
+    assert json_grammar(again, backend._end_id) is backend._grammar
+    again.add_tokens(["<|tread_probe|>"], special_tokens=True)
+    other = json_grammar(again, backend._end_id)
+    assert other is not backend._grammar
+    assert json_grammar(again, backend._end_id) is other

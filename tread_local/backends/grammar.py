@@ -105,6 +105,22 @@ class JsonGrammar:
         return self._patterns[string.pattern]
 
 
+_GRAMMARS: dict[tuple[int, int], JsonGrammar] = {}
+
+
+def json_grammar(tokenizer: Any, end_token_id: int) -> JsonGrammar:
+    """This process's JsonGrammar for the tokenizer: building one takes seconds, so backends loaded again on the
+    same tokenizer (another run in this process, an adapter, a merged checkpoint) share it. Tokenizers are the
+    same when their whole definition is (vocabulary, merges, decoder, added tokens: tokenizers' own JSON)."""
+    backend = getattr(tokenizer, "backend_tokenizer", None)
+    if backend is None:  # not a fast tokenizer: nothing cheap identifies it
+        return JsonGrammar(tokenizer, end_token_id)
+    key = (hash(backend.to_str()), end_token_id)
+    if key not in _GRAMMARS:
+        _GRAMMARS[key] = JsonGrammar(tokenizer, end_token_id)
+    return _GRAMMARS[key]
+
+
 def _answer_tokens(tokenizer: Any) -> list[tuple[int, str]]:
     """(id, text) of every token that may appear in an answer (see the module docstring)."""
     added = set(tokenizer.added_tokens_decoder)

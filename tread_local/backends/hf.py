@@ -21,7 +21,7 @@ import torch
 from transformers import AutoProcessor, GenerationConfig
 
 from tread_local.backends.base import Backend, BackendError, take_queued
-from tread_local.backends.grammar import AllowedTokens, GrammarError, JsonGrammar
+from tread_local.backends.grammar import AllowedTokens, GrammarError, json_grammar
 from tread_local.backends.options import TransformersOptions
 from tread_local.backends.qwen_inputs import conversation, model_inputs, prompt_text
 from tread_local.cards import CardError, ModelCard, weights_error
@@ -64,7 +64,7 @@ class TransformersBackend(Backend):
         self._end_id = self._tokenizer.eos_token_id
         model.generation_config = GenerationConfig(eos_token_id=self._end_id, pad_token_id=self._tokenizer.pad_token_id)
         self._model = model.to(self.device).eval()
-        self._grammar = JsonGrammar(self._tokenizer, end_token_id=self._end_id)
+        self._grammar = json_grammar(self._tokenizer, self._end_id)
         self._queue: queue.SimpleQueue[list[tuple[Request, Future[Answer]]] | None] = queue.SimpleQueue()
         self._thread = threading.Thread(target=self._serve, name="transformers-engine", daemon=True)
         self._thread.start()
