@@ -140,16 +140,39 @@ def test_the_copy_holds_the_chosen_features(source, tmp_path) -> None:
             assert read_codes(dataset.decode_frames(e, key, range(n))) == [frame_code(c, e, t) for t in range(n)]
 
 
-def test_the_copy_is_kept_while_the_source_and_settings_are_unchanged(source, tmp_path) -> None:
-    first = open_source(source["builder"]).d_copy(tmp_path, "hardlink")
-    assert not first.reused
-    assert open_source(source["builder"]).d_copy(tmp_path, "hardlink").reused
-    assert not open_source(source["builder"], {"images": ["observation/image"]}).d_copy(tmp_path, "hardlink").reused
+class _Converts(Exception):
+    """Raised instead of starting the conversion's TensorFlow child."""
+
+
+def test_the_copy_is_kept_while_the_source_and_settings_are_unchanged(source, tmp_path, monkeypatch) -> None:
+    """One real conversion (one camera chosen), kept while nothing changed; what would start another (other
+    options, a touched source file, a copy marked unfinished) is seen as the child is about to start."""
+    one_camera = {"images": ["observation/image"]}
+    assert not open_source(source["builder"], one_camera).d_copy(tmp_path, "hardlink").reused
     assert LeRobotV3Dataset(tmp_path / "D").video_keys == ("observation.images.image",)
+    assert open_source(source["builder"], one_camera).d_copy(tmp_path, "hardlink").reused
+    source_map = tmp_path / "D" / SOURCE_MAP_PATH
+    record = source_map.read_bytes()
+
+    def child(*args: object) -> None:
+        raise _Converts
+
+    monkeypatch.setattr("tread_local.sources.rlds.run_tf_child", child)
+
+    def converts(options: dict | None = None) -> bool:
+        try:
+            open_source(source["builder"], options).d_copy(tmp_path, "hardlink")
+        except _Converts:
+            source_map.write_bytes(record)  # the copy as it was: each case on its own
+            return True
+        return False
+
+    assert converts()  # other options: both cameras
+    source_map.unlink()  # as a conversion killed before its end leaves it
+    assert converts(one_camera)
+    assert not converts(one_camera)
     os.utime(source["files"][0])  # touched: a changed source
-    assert not open_source(source["builder"]).d_copy(tmp_path, "hardlink").reused
-    (tmp_path / "D" / SOURCE_MAP_PATH).unlink()  # as a conversion killed before its end leaves it
-    assert not open_source(source["builder"]).d_copy(tmp_path, "hardlink").reused
+    assert converts(one_camera)
 
 
 def test_rlds_input_is_relabelled_with_the_source_numbering(relabelled) -> None:
