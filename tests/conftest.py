@@ -1,6 +1,6 @@
 """Session-wide fixtures (the tiny model and the sample dataset are built once per test session), the vLLM tests'
-xdist group, and what the test files share: stand-in backends, damage to a dataset, checks of a command's error, of
-generated Python and of a v2.1 copy read by lerobot 0.3.3."""
+xdist group, and what the test files share: stand-in backends, a run of some of the sample episodes, damage to a
+dataset, checks of a command's error, of generated Python and of a v2.1 copy read by lerobot 0.3.3."""
 
 from __future__ import annotations
 
@@ -151,6 +151,24 @@ class SchemaAnswers(Backend):
     def submit(self, request: Request) -> Future[Answer]:
         self.requests.append(request)
         return answered(Answer(request.id, answer_text(request), 1, 1, 0.0))
+
+
+# A run of the 4 sample episodes that relabels two of them, episodes 1 and 3 (not the first ones), chosen by
+# `episodes` or by the paper's `select` (patterns leaving out "put ..." and "push ...", episodes 0 and 2).
+SUBSET = [1, 3]
+SUBSET_SELECTIONS = {"episodes": {"episodes": SUBSET}, "select": {"select": {"exclude": ["^put", "^push"]}}}
+
+
+def relabel_subset(dataset: Path, out: Path, how: str = "episodes"):
+    """Relabel SUBSET of the sample `dataset` into `out`, chosen as SUBSET_SELECTIONS[how] says, with SchemaAnswers;
+    the run's config."""
+    from tread_local.config import load_config
+    from tread_local.executors import relabel
+    from tread_local.executors.plan import lend
+
+    cfg = load_config(None, {"dataset": str(dataset), "output": str(out), **SUBSET_SELECTIONS[how]})
+    assert relabel(cfg, make_backend=lend(SchemaAnswers())).failed == 0
+    return cfg
 
 
 SHIFT_S = 0.2  # the oracle's every inner boundary is this late

@@ -3,6 +3,7 @@ back by the real lerobot LeRobotDataset with the source's frames, actions and ta
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import random
@@ -11,7 +12,7 @@ from collections import Counter
 
 import numpy as np
 import pytest
-from conftest import SchemaAnswers
+from conftest import SUBSET, SchemaAnswers, relabel_subset
 
 from tread_local.config import load_config
 from tread_local.errors import TreadError
@@ -21,6 +22,7 @@ from tread_local.export.datasets import sub_episodes
 from tread_local.export.mix import (
     MIXTURE_FILE,
     MixError,
+    Mixture,
     build_mixture,
     mix_spec,
     parse_ratio,
@@ -303,3 +305,64 @@ def test_cli_mix(run, tmp_path):
     assert ok.exit_code == 0, ok.output
     mixture = json.loads((cfg.output_dir / "mix_D_H_1-1.1" / MIXTURE_FILE).read_text())
     assert mixture["weights"] == pytest.approx({"D": 1 / 2.1, "D_H": 1.1 / 2.1})
+
+
+# ------------------------------------------------------------------ a run of some of the episodes
+
+
+@pytest.fixture(scope="module")
+def subset(sample_dataset, tmp_path_factory):
+    """A run that relabelled SUBSET, by `select`, and its D_H mixture's file (weights only)."""
+    out = tmp_path_factory.mktemp("mix-subset") / "out"
+    cfg = relabel_subset(sample_dataset, out, "select")
+    records = list(read_labels(out / "labels.jsonl").values())
+    return cfg, build_mixture(cfg, open_source(cfg.dataset), records, "D_H", "1:2", materialise=False).mixture_file
+
+
+def test_a_mixture_file_of_format_1_still_reads(run, subset, tmp_path):
+    """A tread-mixture/1 file (no `episode_indices`) reads: its D is a materialised mixture's D episodes, or every
+    episode of D's dataset; where a weights-only one held only some, which ones is unknown: one line naming the file
+    and the field."""
+    mixtures = {}
+    for name, (cfg, _) in (("all", run), ("subset", subset)):
+        records = list(read_labels(cfg.output_dir / "labels.jsonl").values())
+        mixtures[name] = build_mixture(cfg, open_source(cfg.dataset), records, "D_A", "1:3").mixture
+    for (name, mixture), materialised in itertools.product(mixtures.items(), (True, False)):
+        old = mixture.model_dump(mode="json") | {"format": "tread-mixture/1"}
+        for d in old["datasets"]:
+            del d["episode_indices"]
+        old["materialised"] = old["materialised"] if materialised else None
+        path = tmp_path / f"{name}-{materialised}.json"
+        path.write_text(json.dumps(old))
+        loaded = Mixture.load(path)
+        x = loaded.dataset("D_A")
+        assert [m.index for m in loaded.episodes_in("D_A", path)] == list(range(x.episodes))
+        if name == "subset" and not materialised:
+            with pytest.raises(MixError) as e:
+                loaded.episodes_in("D", path)
+            assert str(e.value).startswith(f"{path}: field 'datasets[D].episode_indices': missing, and the mixture's 2")
+            assert "\n" not in str(e.value)
+        else:
+            assert [m.index for m in loaded.episodes_in("D", path)] == (SUBSET if name == "subset" else [0, 1, 2, 3])
+
+
+def test_bad_episode_indices_are_one_line_naming_the_field(subset, tmp_path):
+    _, mixture_file = subset
+    good = json.loads(mixture_file.read_text())
+    path = tmp_path / MIXTURE_FILE
+    for indices, phrase in (
+        ([1, 1], "field 'datasets.0.episode_indices': Value error, an episode is listed twice"),
+        ([1], "field 'datasets.0.episode_indices': Value error, 1 episodes, but field 'episodes' says 2"),
+        ([1, -3], "field 'datasets.0.episode_indices.1'"),
+    ):
+        path.write_text(
+            json.dumps({**good, "datasets": [{**good["datasets"][0], "episode_indices": indices}, good["datasets"][1]]})
+        )
+        with pytest.raises(MixError) as e:
+            Mixture.load(path)
+        assert str(e.value).startswith(f"{path}: {phrase}") and "\n" not in str(e.value), e.value
+    path.write_text(
+        json.dumps({**good, "datasets": [{**good["datasets"][0], "episode_indices": [1, 7]}, good["datasets"][1]]})
+    )
+    with pytest.raises(MixError, match=r"field 'datasets\[D\]\.episode_indices': episodes \[7\] are not in "):
+        Mixture.load(path).episodes_in("D", path)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import SchemaAnswers
+from conftest import SUBSET, SchemaAnswers, relabel_subset
 from typer.testing import CliRunner
 
 from tread_local.atomic import check_replaceable
@@ -517,6 +517,27 @@ def test_undecodable_video_fails_in_the_child_and_keeps_the_old_export(run, tmp_
     assert (
         sorted(p.name for p in (tmp_path / "rlds").iterdir()) == ["tread_d"] and (old / "marker").read_text() == "old"
     )
+
+
+def test_a_weights_only_mixture_of_a_subset_run_exports_its_d_episodes(sample_dataset, tmp_path):
+    """The mixture the Octo section recommends (`tread mix --with D_H --no-materialise`) of a run that relabelled some
+    episodes (the paper's `select`): D's RLDS export holds those episodes, whole (by their frames: no other two of the
+    sample's episodes have as many), and the val split holds out one of them. Not read back with TensorFlow here (a
+    second child process): the hook's own checks and the tests above do that."""
+    out = tmp_path / "out"
+    cfg = relabel_subset(sample_dataset, out, "select")
+    records = list(read_labels(out / "labels.jsonl").values())
+    mix = build_mixture(cfg, open_source(cfg.dataset), records, "D_H", "1:2", materialise=False)
+    result = CliRunner().invoke(app, ["hooks", "octo", "--mixture", str(mix.path)])
+    assert result.exit_code == 0, result.output
+    report = json.loads((mix.path / REPORT_FILE).read_text())
+    d, d_h = report["datasets"]
+    lengths = [m.length for m in LeRobotV3Dataset(sample_dataset).episodes]
+    assert (d["domain"], d["episodes"], d["steps"] + d["val_steps"]) == ("D", 2, sum(lengths[i] for i in SUBSET))
+    assert [a + b for i, a in enumerate(lengths) for b in lengths[i + 1 :]].count(sum(lengths[i] for i in SUBSET)) == 1
+    segments = [s for rec in records for s in rec.segments]
+    assert (d_h["episodes"], d_h["steps"] + d_h["val_steps"]) == (len(segments), d["steps"] + d["val_steps"])
+    assert len(report["val_source_episodes"]) == 1 and set(report["val_source_episodes"]) <= set(SUBSET)
 
 
 def test_cli_bad_mixture_is_one_line(tmp_path):

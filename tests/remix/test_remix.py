@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from conftest import SchemaAnswers
+from conftest import SUBSET, SchemaAnswers, relabel_subset
 from typer.testing import CliRunner
 
 from tread_local.cli import app
@@ -17,8 +17,9 @@ from tread_local.config import load_config
 from tread_local.executors import relabel
 from tread_local.executors.plan import lend
 from tread_local.export.mix import MIXTURE_FILE, Mixture, MixtureDataset, RemixRun, build_mixture
-from tread_local.formats.lerobot_v3 import NewEpisode, write_dataset
+from tread_local.formats.lerobot_v3 import LeRobotV3Dataset, NewEpisode, write_dataset
 from tread_local.labels import read_labels
+from tread_local.remix.data import DataSettings, load_mixture_data
 from tread_local.remix.train import RemixConfig, run_remix
 from tread_local.remix.update import domain_means, proxy_objective, running_mean, update_weights
 from tread_local.sources import open_source
@@ -216,3 +217,22 @@ def test_cli_bad_input_is_one_line_exit_2(mixed, tmp_path, extra, phrase):
     result = CliRunner().invoke(app, args + ([] if extra == ["--mixture-missing"] else extra))
     assert result.exit_code == 2 and phrase in result.output, result.output
     assert len(result.output.strip().splitlines()) == 1 and not (tmp_path / "run").exists()
+
+
+def test_remix_trains_on_the_d_episodes_the_run_selected(sample_dataset, tmp_path, one_torch_thread):
+    """Re-Mix on a weights-only mixture of a run that relabelled some episodes: its D is those episodes' frames, and
+    the mixture it writes records them as the initial one does."""
+    out = tmp_path / "out"
+    cfg = relabel_subset(sample_dataset, out, "episodes")
+    records = list(read_labels(out / "labels.jsonl").values())
+    mix = build_mixture(cfg, open_source(cfg.dataset), records, "D_H", "1:2", materialise=False)
+    initial = Mixture.load(mix.mixture_file)
+    data = load_mixture_data(initial, mix.mixture_file, DataSettings(image_size=8), _fake_encoder)
+    source = LeRobotV3Dataset(sample_dataset)
+    actions = np.concatenate([source.read_arrays(i)["action"] for i in SUBSET]).astype(np.float64)
+    d = data.domains[0]
+    assert (d.name, d.episodes, len(d.actions)) == ("D", len(SUBSET), len(actions))
+    want = (actions - actions.mean(0)) / np.where(actions.std(0) > 1e-6, actions.std(0), 1.0)
+    np.testing.assert_allclose(d.actions.numpy(), want, rtol=1e-5, atol=1e-5)
+    result = run_remix(mix.path, _tiny(reference_steps=2, proxy_steps=2), tmp_path / "run", encoder=_fake_encoder)
+    assert result.mixture.dataset("D").episode_indices == SUBSET == initial.dataset("D").episode_indices

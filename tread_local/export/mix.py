@@ -50,19 +50,30 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    NonNegativeInt,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from tread_local.atomic import FolderKind, dump_json
 from tread_local.config import RunConfig
 from tread_local.errors import TreadError, first_problem
 from tread_local.export.datasets import VARIANTS, sub_episodes
-from tread_local.formats.lerobot_v3 import INFO_PATH, LeRobotV3Dataset, SubEpisode, write_subepisodes
+from tread_local.formats.lerobot_v3 import INFO_PATH, EpisodeMeta, LeRobotV3Dataset, SubEpisode, write_subepisodes
 from tread_local.hooks.settings import REMIX_SMOOTHING, REMIX_STEP_SIZE
 from tread_local.labels import EpisodeLabels
 from tread_local.sources import run_episodes
 from tread_local.sources.base import Source
 
 MIXTURE_FILE = "mixture.json"
+# mixture.json's format: /2 records D's episodes (`datasets[D].episode_indices`); /1, which did not, is still read
+MIXTURE_FORMAT = "tread-mixture/2"
 # What a materialised mixture replaces: a mixture's folder (mixture.json, the hooks' files beside it), or a dataset
 MIXTURE = FolderKind("a tread mixture", (MIXTURE_FILE, INFO_PATH))
 
@@ -288,9 +299,21 @@ class MixtureDataset(_Model):
     name: str  # "D" or the variant
     path: Path  # the LeRobot v3.0 dataset
     episodes: int
+    # The episodes of `path` the mixture holds, as that dataset numbers them (D: the run's selected episodes, as
+    # `tread mix` writes it); None: every episode of `path` (D_A / D_H, each written for its run)
+    episode_indices: list[NonNegativeInt] | None = None
     frames: int
     weight: float = Field(gt=0)  # the probability that a sampled frame comes from this dataset
     frame_weight: float = Field(gt=0)  # weight / frames: per frame, over the concatenated datasets
+
+    @field_validator("episode_indices")
+    @classmethod
+    def _one_each(cls, value: list[int] | None, info: ValidationInfo) -> list[int] | None:
+        if value is not None and len(set(value)) != len(value):
+            raise ValueError("an episode is listed twice")
+        if value is not None and "episodes" in info.data and len(value) != info.data["episodes"]:
+            raise ValueError(f"{len(value)} episodes, but field 'episodes' says {info.data['episodes']}")
+        return value
 
 
 class Remix(_Model):
@@ -363,7 +386,7 @@ class MixtureUsage(_Model):
 class Mixture(_Model):
     """What mixture.json holds: written by `build_mixture`, read by the training hooks (`Mixture.load`)."""
 
-    format: Literal["tread-mixture/1"] = "tread-mixture/1"
+    format: Literal["tread-mixture/1", "tread-mixture/2"] = MIXTURE_FORMAT
     variant: Literal["D_A", "D_H"]
     unit: Literal["frames"] = "frames"
     ratio: str  # the requested D:D_X
@@ -381,12 +404,60 @@ class Mixture(_Model):
             raise ValueError(f"need D and {info.data['variant']}, got {', '.join(names) or 'none'}")
         return value
 
+    @field_validator("materialised")
+    @classmethod
+    def _same_d(cls, value: Materialised | None, info: ValidationInfo) -> Materialised | None:
+        d = next((x for x in info.data.get("datasets", ()) if x.name == "D"), None)
+        if value is not None and d is not None and d.episode_indices is not None:
+            held = [e for domain, e, _, _ in value.episodes_of if domain == "D"][: d.episodes]
+            if held != d.episode_indices:
+                raise ValueError(
+                    f"its D episodes {held[:8]} are not datasets[D].episode_indices {d.episode_indices[:8]}"
+                )
+        return value
+
+    @model_validator(mode="after")
+    def _d_of_format_1(self) -> Mixture:
+        """tread-mixture/1 kept D's episodes only in a materialised mixture (`episodes_of`, the copies after them)."""
+        d = self.dataset("D")
+        if d.episode_indices is None and self.materialised is not None:
+            d.episode_indices = [e for domain, e, _, _ in self.materialised.episodes_of if domain == "D"][: d.episodes]
+        return self
+
     @property
     def domains(self) -> tuple[str, str]:
         return "D", self.variant
 
     def dataset(self, name: str) -> MixtureDataset:
         return next(d for d in self.datasets if d.name == name)
+
+    def episodes_in(self, name: str, where: Path, error: type[TreadError] = MixError) -> list[EpisodeMeta]:
+        """The episodes of dataset `name` that the mixture holds, in order: its `episode_indices`, else every episode
+        of the dataset. What every reader of a mixture trains on; `error` (a one-line message naming `where`, the
+        mixture file, and the field) where the dataset lacks one of them or their count or frames are not the
+        mixture's (a weights-only tread-mixture/1 file of some of D's episodes does not say which)."""
+        entry = self.dataset(name)
+        field = f"{where}: field 'datasets[{name}]"
+        dataset = LeRobotV3Dataset(entry.path)
+        indices = entry.episode_indices
+        if indices is None:
+            held = list(dataset.episodes)
+            if len(held) != entry.episodes:
+                raise error(
+                    f"{field}.episode_indices': missing, and the mixture's {entry.episodes} episodes are not the "
+                    f"{len(held)} of {entry.path}: run `tread mix` again (it records them)"
+                )
+        else:
+            known = {meta.index for meta in dataset.episodes}
+            if missing := [i for i in indices if i not in known]:
+                raise error(f"{field}.episode_indices': episodes {missing[:5]} are not in {entry.path}")
+            held = [dataset.episode(i) for i in indices]
+        if (frames := sum(meta.length for meta in held)) != entry.frames:
+            raise error(
+                f"{field}.frames': {entry.frames}, but its episodes of {entry.path} hold {frames} frames (has {name} "
+                "changed since `tread mix`? run it again)"
+            )
+        return held
 
     @classmethod
     def load(cls, path: Path, error: type[TreadError] = MixError) -> Mixture:
@@ -450,8 +521,9 @@ def build_mixture(
 ) -> MixResult:
     """Write `<out>/mix_<variant>_<ratio>[_remix]/` (mixture.json, and the dataset if `materialise`).
 
-    D is every episode of `source` that the run relabels (`config.episodes`, `config.select`), each with
-    its first task as instruction; D_X is `sub_episodes(records, variant)`. With `losses`, the
+    D is every episode of `source` that the run relabels (`config.episodes`, `config.select`), each with its first
+    task as instruction, recorded in mixture.json (`datasets[D].episode_indices`); D_X is
+    `sub_episodes(records, variant)`. With `losses`, the
     weights (and the materialised dataset) are Re-Mix's update of the ratio's weights. Everything
     is checked before anything is written; the dataset and mixture.json are each written atomically.
     """
@@ -507,6 +579,7 @@ def build_mixture(
                 name=k,
                 path=paths[k],
                 episodes=episodes[k],
+                episode_indices=[item.source_episode for item in d_items] if k == "D" else None,
                 frames=frames[k],
                 weight=weights[k],
                 frame_weight=weights[k] / frames[k],

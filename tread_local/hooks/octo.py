@@ -3,7 +3,8 @@
 Writes, next to the mixture (``MIXDIR`` holds mixture.json from ``tread mix``):
 
 * ``MIXDIR/rlds/tread_d/1.0.0`` and ``MIXDIR/rlds/tread_d_a/1.0.0`` (or ``tread_d_h``): the RLDS exports
-  of D and the mixture's variant (tread_local/hooks/rlds.py), replaced as a whole, atomically. Their
+  of D's episodes in the mixture (``Mixture.episodes_in``: the run's selection) and of the mixture's variant
+  (tread_local/hooks/rlds.py), replaced as a whole, atomically. Their
   ``val`` splits are held out: ``val_fraction`` (5%) of the source episodes both datasets hold, drawn
   with ``val_seed``, each with all its sub-episodes, so nothing validated on was trained on in either;
 * ``MIXDIR/octo_finetune_config.py``: an Octo config file in the style of octo's
@@ -213,14 +214,6 @@ class OctoHookResult:
         return "\n".join(lines)
 
 
-def _d_episodes(mixture: Mixture) -> set[int] | None:
-    """D's episodes when the mixture names them (materialised: `episodes_of`), else None (all)."""
-    m = mixture.materialised
-    if m is None:
-        return None
-    return {src for domain, src, _, _ in m.episodes_of if domain == "D"}
-
-
 def _too_long(counter: TokenCounter, name: str, episodes: Sequence, keys: Sequence[str]) -> list[OverLimit]:
     found, seen = [], {}
     for e in episodes:
@@ -260,7 +253,6 @@ def write_octo_hook(
     if not labels_path.is_file():
         raise OctoHookError(f"{labels_path}: the run's labels (paraphrases for {variant}) are missing")
     records: list[EpisodeLabels] = list(read_labels(labels_path).values())
-    only = _d_episodes(mixture)
     counter = t5_counter(tokenizer)
 
     # Everything that can be checked without TensorFlow, before anything is written.
@@ -272,6 +264,9 @@ def write_octo_hook(
             hint = "run `tread export`" if k != "D" else "the source dataset moved?"
             raise OctoHookError(f"{root}: {k} is not a LeRobot v3.0 dataset ({hint})")
         name = f"tread_{k.lower()}"
+        only = None  # D_A / D_H: every episode, checked against the labels; D: the mixture's (the run's selection)
+        if k == "D":
+            only = {meta.index for meta in mixture.episodes_in(k, mixdir / MIXTURE_FILE, OctoHookError)}
         try:
             jobs[k] = prepare_rlds(
                 root,
@@ -282,7 +277,7 @@ def write_octo_hook(
                 primary=primary,
                 wrist=wrist,
                 image_format=image_format,
-                only=only if k == "D" else None,
+                only=only,
                 all_paraphrases=all_paraphrases,
                 origin=mixture.dataset("D").path,
             )

@@ -1,8 +1,7 @@
 """Samples (frame, state, instruction, action) of each domain of a mixture.json, held in memory.
 
-D's episodes are those the mixture holds: from its materialised dataset's `episodes_of` when it has one (the
-first `datasets[D].episodes` D entries: the copies come after), else every episode of D's dataset, which must
-then be as many as mixture.json says. D_A / D_H are their own datasets (every episode). Each episode's frames of
+D's episodes are those the mixture holds (`Mixture.episodes_in`: `datasets[D].episode_indices`, the run's selection,
+materialised or not). D_A / D_H are their own datasets (every episode). Each episode's frames of
 one camera are decoded once (every `frame_stride`-th frame), resized to `image_size` x `image_size` and kept as
 uint8; each episode's instruction is its first task, embedded once per distinct text. Actions (and states) are
 normalised per domain to mean 0, std 1 (upstream: each dataset by its own statistics, NormalizationType.GAUSSIAN).
@@ -85,20 +84,10 @@ class MixtureData:
 
 def domain_episodes(mixture: Mixture, mixture_file: Path) -> dict[str, list[tuple[int, int, int]]]:
     """Per domain: (episode index in its dataset, start frame, end frame) of the episodes the mixture holds."""
-    out: dict[str, list[tuple[int, int, int]]] = {}
-    for entry in mixture.datasets:
-        ds = LeRobotV3Dataset(entry.path)
-        if entry.name == "D" and mixture.materialised is not None:
-            items = [(e, s, t) for d, e, s, t in mixture.materialised.episodes_of if d == "D"][: entry.episodes]
-        else:
-            items = [(m.index, 0, m.length) for m in ds.episodes]
-        if len(items) != entry.episodes:
-            raise RemixDataError(
-                f"{mixture_file}: field 'datasets.{entry.name}.episodes': {entry.episodes}, but {entry.path} holds "
-                f"{len(items)}; rebuild the mixture with `tread mix` (materialised, it records D's episodes)"
-            )
-        out[entry.name] = items
-    return out
+    return {
+        entry.name: [(m.index, 0, m.length) for m in mixture.episodes_in(entry.name, mixture_file, RemixDataError)]
+        for entry in mixture.datasets
+    }
 
 
 def _resize(frames: np.ndarray, size: int) -> torch.Tensor:
