@@ -19,9 +19,8 @@ from tread_local.export.datasets import ExportResult, export_datasets
 from tread_local.labels import LABELS_FILE, STAGES, EpisodeLabels, LabelStore
 from tread_local.runner import StageCounts, StagesReport
 from tread_local.show import unwrapped
+from tread_local.sources import SUMMARY_FILE, selection_record
 from tread_local.sources.base import Source
-
-SUMMARY_FILE = "summary.json"
 
 
 @dataclass
@@ -166,7 +165,7 @@ def finish_run(
         summary.exports = export_datasets(config, source, records())
         summary.export_seconds = time.perf_counter() - t0
     # how the run's episodes were chosen (`episodes`, `select`): labels.jsonl may hold others, from earlier runs
-    selection = {"episodes": config.episodes, **config.select.model_dump(), "selected": len(wanted)}
+    selection = selection_record(config, len(wanted))
     dump_json(out / SUMMARY_FILE, summary.to_dict() | {"selection": selection} | (extra or {}))
     console = console or Console(stderr=True)
     console.print(summary, crop=False)

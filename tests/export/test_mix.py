@@ -9,11 +9,14 @@ import math
 import random
 import shutil
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import SUBSET, SchemaAnswers, relabel_subset
+from conftest import SUBSET, SUBSET_SELECTIONS, SchemaAnswers, one_line_error, relabel_subset
+from typer.testing import CliRunner
 
+from tread_local.cli import app
 from tread_local.config import load_config
 from tread_local.errors import TreadError
 from tread_local.executors import relabel
@@ -317,6 +320,44 @@ def subset(sample_dataset, tmp_path_factory):
     cfg = relabel_subset(sample_dataset, out, "select")
     records = list(read_labels(out / "labels.jsonl").values())
     return cfg, build_mixture(cfg, open_source(cfg.dataset), records, "D_H", "1:2", materialise=False).mixture_file
+
+
+@pytest.mark.parametrize("how", list(SUBSET_SELECTIONS))
+def test_mix_without_config_mixes_the_episodes_the_run_selected(sample_dataset, tmp_path, how):
+    """`tread mix --dataset --output` on a run of some episodes (by `episodes`, or the paper's `select`) writes the
+    mixture.json that `tread mix --config` does: D is the relabelled episodes, recorded by index."""
+    out = tmp_path / "out"
+    relabel_subset(sample_dataset, out, how)
+    config = tmp_path / "run.yaml"
+    config.write_text(json.dumps({"dataset": str(sample_dataset), "output": str(out), **SUBSET_SELECTIONS[how]}))
+    written = {}
+    for args in (["--config", str(config)], ["--dataset", str(sample_dataset), "--output", str(out)]):
+        result = CliRunner().invoke(app, ["mix", *args, "--with", "D_H", "--no-materialise"])
+        assert result.exit_code == 0 and "warning" not in result.output, result.output
+        written[args[0]] = (out / "mix_D_H_1-2" / MIXTURE_FILE).read_text()
+    assert written["--dataset"] == written["--config"]
+    d = Mixture.load(out / "mix_D_H_1-2" / MIXTURE_FILE).dataset("D")
+    source = LeRobotV3Dataset(sample_dataset)
+    assert (d.episodes, d.episode_indices) == (2, SUBSET)
+    assert d.frames == sum(source.episode(i).length for i in SUBSET)
+
+
+def test_mix_warns_where_the_run_recorded_no_selection(subset, tmp_path):
+    """Without summary.json (a run that never finished), D is every episode, with one line saying so; a malformed
+    record is a one-line error naming the file and the field."""
+    cfg, _ = subset
+    out = Path(shutil.copytree(cfg.output_dir, tmp_path / "out"))
+    summary = json.loads((out / "summary.json").read_text())
+    args = ["mix", "--dataset", str(cfg.dataset), "--output", str(out), "--with", "D_A", "--no-materialise"]
+    (out / "summary.json").write_text(json.dumps({**summary, "selection": {**summary["selection"], "per_task": 0}}))
+    assert "summary.json: field 'selection.per_task'" in one_line_error(CliRunner().invoke(app, args))
+    (out / "summary.json").unlink()
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    warnings = [line for line in result.output.splitlines() if line.startswith("warning:")]
+    assert len(warnings) == 1 and "summary.json: no record of the run's episode selection" in warnings[0], warnings
+    assert "2 of them unlabelled (e.g. [0, 2])" in warnings[0]
+    assert Mixture.load(out / "mix_D_A_1-2" / MIXTURE_FILE).dataset("D").episode_indices == [0, 1, 2, 3]
 
 
 def test_a_mixture_file_of_format_1_still_reads(run, subset, tmp_path):

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import SchemaAnswers
+from conftest import SUBSET, SchemaAnswers, relabel_subset
 from typer.testing import CliRunner
 
 from tread_local.cli import app
@@ -330,3 +330,19 @@ def test_the_flag_check_rejects_flags_lerobot_lacks():
             _check_flags([*good, bad], classes, registered)
     with pytest.raises(AssertionError, match="lerobot registers"):
         _check_flags(["--policy.type=pi0fast"], classes, registered)  # lerobot <= 0.3's name
+
+
+def test_the_train_script_reads_the_d_episodes_the_run_selected(sample_dataset, tmp_path):
+    """`tread mix` (no --config) of a run that relabelled some episodes, then `tread hooks lerobot`: the dataset the
+    script trains on holds D's selected episodes, with their instructions, and no other episode of D."""
+    out = tmp_path / "out"
+    relabel_subset(sample_dataset, out, "episodes")
+    mixed = CliRunner().invoke(app, ["mix", "--dataset", str(sample_dataset), "--output", str(out), "--with", "D_A"])
+    assert mixed.exit_code == 0, mixed.output
+    result = CliRunner().invoke(app, ["hooks", "lerobot", "--mixture", str(out / "mix_D_A_1-2")])
+    assert result.exit_code == 0, result.output
+    args = dict(a[2:].split("=", 1) for a in script_args((out / "mix_D_A_1-2" / "train_pi0_fast.sh").read_text()))
+    source = LeRobotV3Dataset(sample_dataset)
+    instructions = {m.tasks for m in source.episodes}
+    trained = [(m.tasks, m.length) for m in LeRobotV3Dataset(args["dataset.root"]).episodes if m.tasks in instructions]
+    assert trained == [(source.episode(i).tasks, source.episode(i).length) for i in SUBSET]

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import HORIZON, SchemaAnswers, _openpi_stubs, read_v21
+from conftest import HORIZON, SUBSET, SchemaAnswers, _openpi_stubs, read_v21, relabel_subset
 from typer.testing import CliRunner
 
 from tread_local.cli import app
@@ -401,3 +401,23 @@ def test_cli_hooks_openpi(mixture, lossless):
         ]
         == "yuv420p"
     )
+
+
+def test_the_v21_copy_holds_the_d_episodes_the_run_selected(sample_dataset, tmp_path):
+    """`tread mix` (no --config) of a run that relabelled some episodes (the paper's `select`), then `tread hooks
+    openpi`: its v2.1 copy holds D's selected episodes, with their instructions, and no other episode of D."""
+    out = tmp_path / "out"
+    relabel_subset(sample_dataset, out, "select")
+    args = ["mix", "--dataset", str(sample_dataset), "--output", str(out), "--with", "D_H", "--ratio", "1:1"]
+    mixed = CliRunner().invoke(app, args)
+    assert mixed.exit_code == 0, mixed.output
+    mixdir = out / "mix_D_H_1-1"
+    result = CliRunner().invoke(app, ["hooks", "openpi", "--mixture", str(mixdir)])
+    assert result.exit_code == 0, result.output
+    lines = (mixdir / "openpi" / "tread" / mixdir.name / "meta" / "episodes.jsonl").read_text().splitlines()
+    episodes = [json.loads(line) for line in lines]
+    source = LeRobotV3Dataset(sample_dataset)
+    instructions = {m.tasks for m in source.episodes}
+    trained = [(tuple(e["tasks"]), e["length"]) for e in episodes if tuple(e["tasks"]) in instructions]
+    assert trained == [(source.episode(i).tasks, source.episode(i).length) for i in SUBSET]
+    assert len(episodes) == len(LeRobotV3Dataset(mixdir).episodes)

@@ -45,7 +45,7 @@ variant; anything else is an error and nothing is written.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Annotated, Literal
@@ -62,13 +62,13 @@ from pydantic import (
 )
 
 from tread_local.atomic import FolderKind, dump_json
-from tread_local.config import RunConfig
+from tread_local.config import RunConfig, SelectSection
 from tread_local.errors import TreadError, first_problem
 from tread_local.export.datasets import VARIANTS, sub_episodes
 from tread_local.formats.lerobot_v3 import INFO_PATH, EpisodeMeta, LeRobotV3Dataset, SubEpisode, write_subepisodes
 from tread_local.hooks.settings import REMIX_SMOOTHING, REMIX_STEP_SIZE
 from tread_local.labels import EpisodeLabels
-from tread_local.sources import run_episodes
+from tread_local.sources import SUMMARY_FILE, recorded_selection, run_episodes
 from tread_local.sources.base import Source
 
 MIXTURE_FILE = "mixture.json"
@@ -478,6 +478,7 @@ class Mixture(_Model):
 class MixResult:
     path: Path  # the mixture's folder: mixture.json, and the dataset when materialised
     mixture: Mixture  # what mixture.json holds
+    warning: str | None = None  # one line: D's episodes may not be the run's (`run_selection`)
 
     @property
     def mixture_file(self) -> Path:
@@ -487,7 +488,8 @@ class MixResult:
         """What `tread mix` prints: console markup, one line each (print it with soft_wrap=True)."""
         mixture, augmented = self.mixture, self.path.parent / self.mixture.variant  # the run's D_A or D_H
         weights = ", ".join(f"{k} {v:.4f}" for k, v in mixture.weights.items())
-        lines = [f"mixture: {self.mixture_file} (ratio {mixture.ratio} of frames; weights {weights})"]
+        lines = [f"[yellow]warning:[/yellow] {self.warning}"] if self.warning else []
+        lines.append(f"mixture: {self.mixture_file} (ratio {mixture.ratio} of frames; weights {weights})")
         if not (augmented / "meta" / "info.json").is_file():
             lines.append(f"note: {augmented} is not written yet; run `tread export` for the weights' datasets")
         if (m := mixture.materialised) is not None:
@@ -506,6 +508,28 @@ def _d_of(config: RunConfig, source: Source, out: Path):  # -> (LeRobot v3.0 roo
     return source.path, lambda i: i
 
 
+def run_selection(
+    config: RunConfig, source: Source, out: Path, labelled: Collection[int]
+) -> tuple[RunConfig, str | None]:
+    """The config whose episodes are D: `config` where it chooses episodes (`episodes`, `select`), else one choosing
+    them as the run in `out` did, by what its summary.json records (so `tread mix --dataset ... --output ...` mixes
+    what `--config` does); with a one-line warning where nothing records it and the `labelled` episodes (source
+    numbering) are not all of D."""
+    if config.episodes is not None or config.select != SelectSection():
+        return config, None
+    recorded = recorded_selection(out)
+    if recorded is not None:
+        return recorded.applied(config), None
+    unlabelled = [ep.index for ep in run_episodes(config, source) if ep.index not in labelled]
+    if not unlabelled:
+        return config, None
+    return config, (
+        f"{out / SUMMARY_FILE}: no record of the run's episode selection, so D is every episode of {config.dataset}, "
+        f"{len(unlabelled)} of them unlabelled (e.g. {unlabelled[:3]}); give the run's --config (or --set "
+        "episodes=[...]) to mix only the relabelled ones"
+    )
+
+
 def build_mixture(
     config: RunConfig,
     source: Source,
@@ -521,9 +545,9 @@ def build_mixture(
 ) -> MixResult:
     """Write `<out>/mix_<variant>_<ratio>[_remix]/` (mixture.json, and the dataset if `materialise`).
 
-    D is every episode of `source` that the run relabels (`config.episodes`, `config.select`), each with its first
-    task as instruction, recorded in mixture.json (`datasets[D].episode_indices`); D_X is
-    `sub_episodes(records, variant)`. With `losses`, the
+    D is every episode of `source` that the run relabels (`config.episodes`, `config.select`; where `config` chooses
+    none, the run's own choice: `run_selection`), each with its first task as instruction, recorded in
+    mixture.json (`datasets[D].episode_indices`); D_X is `sub_episodes(records, variant)`. With `losses`, the
     weights (and the materialised dataset) are Re-Mix's update of the ratio's weights. Everything
     is checked before anything is written; the dataset and mixture.json are each written atomically.
     """
@@ -551,6 +575,7 @@ def build_mixture(
         raise MixError(
             f"{out / 'labels.jsonl'}: no finished episodes, so no {variant} to mix (run `tread relabel` first)"
         )
+    config, warning = run_selection(config, source, out, {rec.episode_index for rec in records})
     root, index_of = _d_of(config, source, out)
     x_items = [replace(item, source_episode=index_of(item.source_episode)) for item in x_items]
     wanted = set(_indices([ep.index for ep in run_episodes(config, source)], index_of))
@@ -592,7 +617,7 @@ def build_mixture(
     if materialise:
         mixture.materialised = write_materialised(root, folder, plan, config.export.video_mode)
     mixture.write(folder / MIXTURE_FILE)
-    return MixResult(folder, mixture)
+    return MixResult(folder, mixture, warning)
 
 
 def write_materialised(

@@ -3,13 +3,14 @@ and which of a source's episodes a run relabels."""
 
 from __future__ import annotations
 
+import json
 import random
 import re
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from pydantic import ValidationError
+from pydantic import Field, ValidationError
 
 from tread_local.config import RunConfig, SelectSection
 from tread_local.episodes import Episode, EpisodeError
@@ -87,6 +88,45 @@ def run_episodes(config: RunConfig, source: Source) -> list[Episode]:
             raise EpisodeError(f"{config.dataset}: episodes {missing} not in the dataset (field 'episodes')")
         episodes = [by_index[i] for i in config.episodes]
     return select_episodes(episodes, config.select)
+
+
+SUMMARY_FILE = "summary.json"  # a finished run's record, in its output folder (tread_local/finish.py writes it)
+
+
+class RecordedSelection(SelectSection):
+    """How a finished run chose its episodes, as its summary.json records them (`selection_record`)."""
+
+    episodes: list[int] | None = None  # the run's `episodes`; its `select` fields are this model's own
+    selected: int = Field(ge=0)  # how many episodes they kept
+
+    def applied(self, config: RunConfig) -> RunConfig:
+        """`config` choosing its episodes as the run did."""
+        select = SelectSection.model_validate(self.model_dump(exclude={"episodes", "selected"}))
+        return config.model_copy(update={"episodes": self.episodes, "select": select})
+
+
+def selection_record(config: RunConfig, selected: int) -> dict[str, object]:
+    """What summary.json records as `selection`: the run's `episodes` and `select`, and how many they kept."""
+    return {"episodes": config.episodes, **config.select.model_dump(), "selected": selected}
+
+
+def recorded_selection(out: Path) -> RecordedSelection | None:
+    """The selection the summary.json of the run in output folder `out` records; None where there is no such file or
+    no `selection` in it (a run that never finished, or one older than the record). A malformed record is a
+    ConfigError naming the file and the field."""
+    summary = out / SUMMARY_FILE
+    if not summary.is_file():
+        return None
+    try:
+        record = json.loads(summary.read_text())
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"{summary}: not JSON ({e})") from None
+    if not isinstance(record, dict) or record.get("selection") is None:
+        return None
+    try:
+        return RecordedSelection.model_validate(record["selection"])
+    except ValidationError as e:
+        raise ConfigError(validation_lines(e, str(summary), prefix=("selection",))[0]) from None
 
 
 def select_episodes(episodes: Sequence[Episode], select: SelectSection) -> list[Episode]:
