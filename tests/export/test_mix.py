@@ -3,16 +3,20 @@ back by the real lerobot LeRobotDataset with the source's frames, actions and ta
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import random
 import shutil
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import SchemaAnswers
+from conftest import SUBSET, SUBSET_SELECTIONS, SchemaAnswers, one_line_error, relabel_subset
+from typer.testing import CliRunner
 
+from tread_local.cli import app
 from tread_local.config import load_config
 from tread_local.errors import TreadError
 from tread_local.executors import relabel
@@ -21,6 +25,7 @@ from tread_local.export.datasets import sub_episodes
 from tread_local.export.mix import (
     MIXTURE_FILE,
     MixError,
+    Mixture,
     build_mixture,
     mix_spec,
     parse_ratio,
@@ -303,3 +308,102 @@ def test_cli_mix(run, tmp_path):
     assert ok.exit_code == 0, ok.output
     mixture = json.loads((cfg.output_dir / "mix_D_H_1-1.1" / MIXTURE_FILE).read_text())
     assert mixture["weights"] == pytest.approx({"D": 1 / 2.1, "D_H": 1.1 / 2.1})
+
+
+# ------------------------------------------------------------------ a run of some of the episodes
+
+
+@pytest.fixture(scope="module")
+def subset(sample_dataset, tmp_path_factory):
+    """A run that relabelled SUBSET, by `select`, and its D_H mixture's file (weights only)."""
+    out = tmp_path_factory.mktemp("mix-subset") / "out"
+    cfg = relabel_subset(sample_dataset, out, "select")
+    records = list(read_labels(out / "labels.jsonl").values())
+    return cfg, build_mixture(cfg, open_source(cfg.dataset), records, "D_H", "1:2", materialise=False).mixture_file
+
+
+@pytest.mark.parametrize("how", list(SUBSET_SELECTIONS))
+def test_mix_without_config_mixes_the_episodes_the_run_selected(sample_dataset, tmp_path, how):
+    """`tread mix --dataset --output` on a run of some episodes (by `episodes`, or the paper's `select`) writes the
+    mixture.json that `tread mix --config` does: D is the relabelled episodes, recorded by index."""
+    out = tmp_path / "out"
+    relabel_subset(sample_dataset, out, how)
+    config = tmp_path / "run.yaml"
+    config.write_text(json.dumps({"dataset": str(sample_dataset), "output": str(out), **SUBSET_SELECTIONS[how]}))
+    written = {}
+    for args in (["--config", str(config)], ["--dataset", str(sample_dataset), "--output", str(out)]):
+        result = CliRunner().invoke(app, ["mix", *args, "--with", "D_H", "--no-materialise"])
+        assert result.exit_code == 0 and "warning" not in result.output, result.output
+        written[args[0]] = (out / "mix_D_H_1-2" / MIXTURE_FILE).read_text()
+    assert written["--dataset"] == written["--config"]
+    d = Mixture.load(out / "mix_D_H_1-2" / MIXTURE_FILE).dataset("D")
+    source = LeRobotV3Dataset(sample_dataset)
+    assert (d.episodes, d.episode_indices) == (2, SUBSET)
+    assert d.frames == sum(source.episode(i).length for i in SUBSET)
+
+
+def test_mix_warns_where_the_run_recorded_no_selection(subset, tmp_path):
+    """Without summary.json (a run that never finished), D is every episode, with one line saying so; a malformed
+    record is a one-line error naming the file and the field."""
+    cfg, _ = subset
+    out = Path(shutil.copytree(cfg.output_dir, tmp_path / "out"))
+    summary = json.loads((out / "summary.json").read_text())
+    args = ["mix", "--dataset", str(cfg.dataset), "--output", str(out), "--with", "D_A", "--no-materialise"]
+    (out / "summary.json").write_text(json.dumps({**summary, "selection": {**summary["selection"], "per_task": 0}}))
+    assert "summary.json: field 'selection.per_task'" in one_line_error(CliRunner().invoke(app, args))
+    (out / "summary.json").unlink()
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    warnings = [line for line in result.output.splitlines() if line.startswith("warning:")]
+    assert len(warnings) == 1 and "summary.json: no record of the run's episode selection" in warnings[0], warnings
+    assert "2 of them unlabelled (e.g. [0, 2])" in warnings[0]
+    assert Mixture.load(out / "mix_D_A_1-2" / MIXTURE_FILE).dataset("D").episode_indices == [0, 1, 2, 3]
+
+
+def test_a_mixture_file_of_format_1_still_reads(run, subset, tmp_path):
+    """A tread-mixture/1 file (no `episode_indices`) reads: its D is a materialised mixture's D episodes, or every
+    episode of D's dataset; where a weights-only one held only some, which ones is unknown: one line naming the file
+    and the field."""
+    mixtures = {}
+    for name, (cfg, _) in (("all", run), ("subset", subset)):
+        records = list(read_labels(cfg.output_dir / "labels.jsonl").values())
+        mixtures[name] = build_mixture(cfg, open_source(cfg.dataset), records, "D_A", "1:3").mixture
+    for (name, mixture), materialised in itertools.product(mixtures.items(), (True, False)):
+        old = mixture.model_dump(mode="json") | {"format": "tread-mixture/1"}
+        for d in old["datasets"]:
+            del d["episode_indices"]
+        old["materialised"] = old["materialised"] if materialised else None
+        path = tmp_path / f"{name}-{materialised}.json"
+        path.write_text(json.dumps(old))
+        loaded = Mixture.load(path)
+        x = loaded.dataset("D_A")
+        assert [m.index for m in loaded.episodes_in("D_A", path)] == list(range(x.episodes))
+        if name == "subset" and not materialised:
+            with pytest.raises(MixError) as e:
+                loaded.episodes_in("D", path)
+            assert str(e.value).startswith(f"{path}: field 'datasets[D].episode_indices': missing, and the mixture's 2")
+            assert "\n" not in str(e.value)
+        else:
+            assert [m.index for m in loaded.episodes_in("D", path)] == (SUBSET if name == "subset" else [0, 1, 2, 3])
+
+
+def test_bad_episode_indices_are_one_line_naming_the_field(subset, tmp_path):
+    _, mixture_file = subset
+    good = json.loads(mixture_file.read_text())
+    path = tmp_path / MIXTURE_FILE
+    for indices, phrase in (
+        ([1, 1], "field 'datasets.0.episode_indices': Value error, an episode is listed twice"),
+        ([1], "field 'datasets.0.episode_indices': Value error, 1 episodes, but field 'episodes' says 2"),
+        ([1, -3], "field 'datasets.0.episode_indices.1'"),
+    ):
+        path.write_text(
+            json.dumps({**good, "datasets": [{**good["datasets"][0], "episode_indices": indices}, good["datasets"][1]]})
+        )
+        with pytest.raises(MixError) as e:
+            Mixture.load(path)
+        assert str(e.value).startswith(f"{path}: {phrase}") and "\n" not in str(e.value), e.value
+    path.write_text(
+        json.dumps({**good, "datasets": [{**good["datasets"][0], "episode_indices": [1, 7]}, good["datasets"][1]]})
+    )
+    with pytest.raises(MixError, match=r"field 'datasets\[D\]\.episode_indices': episodes \[7\] are not in "):
+        Mixture.load(path).episodes_in("D", path)
