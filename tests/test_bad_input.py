@@ -160,9 +160,9 @@ def damaged(sample_dataset, tmp_path) -> Path:
     return root
 
 
-def test_broken_episodes_fail_alone_and_the_exit_code_says_so(damaged, tiny_model, tmp_path):
+def test_broken_episodes_fail_alone_and_the_exit_code_says_so(damaged, tmp_path):
     out = tmp_path / "out"
-    result = relabel("--dataset", str(damaged), "--output", str(out), "--set", "episodes=[0, 1, 2]")
+    result = relabel("--dataset", str(damaged), "--output", str(out), "--set", "episodes=[0, 1, 2]", *DRY)
     assert result.exit_code == 1, result.output
     labels = read_labels(out / "labels.jsonl")
     assert labels[0].status == "done"
