@@ -194,6 +194,25 @@ def _set_episode_column(root: Path, name: str, values: list) -> None:
     pq.write_table(table.set_column(column, name, pa.array(values, table.schema.field(name).type)), path)
 
 
+def reencode_video(path: Path) -> None:
+    """Re-encode an mp4 in place as another render of the same episode would be: as many frames at the same
+    times, other pixels (inverted), h264 at another quality; its length, fps and task are unchanged."""
+    import av
+
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        rate = stream.average_rate
+        frames = [255 - frame.to_ndarray(format="rgb24") for frame in container.decode(stream)]
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream("libx264", rate=rate, options={"g": "2", "crf": "20"})
+        stream.height, stream.width, stream.pix_fmt = *frames[0].shape[:2], "yuv420p"
+        for i, image in enumerate(frames):
+            frame = av.VideoFrame.from_ndarray(image, format="rgb24")
+            frame.pts, frame.time_base = i, 1 / rate
+            container.mux(stream.encode(frame))
+        container.mux(stream.encode())
+
+
 def one_line_error(result) -> str:
     """The one `error:` line of a command that failed on bad input (exit 2): its last line, no traceback."""
     assert result.exit_code == 2, result.output

@@ -8,7 +8,7 @@ import io
 import json
 import shutil
 
-from conftest import SchemaAnswers
+from conftest import SchemaAnswers, reencode_video
 from rich.console import Console
 from typer.testing import CliRunner
 
@@ -160,6 +160,40 @@ def test_episodes_the_source_changed_under_their_labels_are_relabelled(tmp_path)
     assert f"{again.total.changed} episodes differ from their labels" in printed.getvalue()
     unchanged = _run(backend, dataset=str(data), output=str(out))
     assert unchanged.total.changed == 0 and unchanged.cache_misses == 0
+
+
+def test_episodes_whose_video_was_reencoded_under_their_labels_are_relabelled(tmp_path):
+    """The run camera's mp4 of one episode replaced by another encoding of as many frames (other pixels, another
+    quality; instruction, length and fps unchanged): a rerun relabels that episode alone and says so; the other
+    camera's video changing changes nothing; a rerun after that asks nothing and writes the same labels."""
+    from tread_local.formats.lerobot_v3 import LeRobotV3Dataset
+    from tread_local.sample_data import generate_sample_dataset
+
+    data, out = generate_sample_dataset(tmp_path / "sample", episodes=2, seed=0), tmp_path / "out"
+    dataset = LeRobotV3Dataset(data)
+    camera, other = dataset.camera_keys
+    backend, printed = SchemaAnswers(), io.StringIO()
+    run = {"dataset": str(data), "output": str(out)}
+    assert _run(backend, **run).done == 2
+    before = read_labels(out / "labels.jsonl")
+    assert [dataset.episode(1).length, dataset.fps] == [before[1].length, before[1].fps]
+
+    reencode_video(dataset.video_file(1, camera))
+    assert LeRobotV3Dataset(data).episode(1).length == before[1].length  # what the labels compared until now
+    sent = len(backend.requests)
+    again = relabel(load_config(None, run), make_backend=lend(backend), console=Console(file=printed, width=200))
+    assert again.total.changed == 1 and again.done == 2 and again.failed == 0
+    assert {r.id.split("/")[1] for r in backend.requests[sent:]} == {"1"}  # episode 0 stays done, nothing asked
+    assert "1 episodes differ from their labels (instruction, length, fps or frames' files)" in printed.getvalue()
+    after = read_labels(out / "labels.jsonl")
+    assert after[0] == before[0] and after[1].status == "done"
+    assert after[1].frames_identity[camera] != before[1].frames_identity[camera]
+
+    reencode_video(dataset.video_file(0, other))  # not the camera the stages show
+    labels = (out / "labels.jsonl").read_bytes()
+    unchanged = _run(backend, **run)
+    assert unchanged.total.changed == 0 and unchanged.cache_misses == 0
+    assert (out / "labels.jsonl").read_bytes() == labels
 
 
 def test_a_run_resolves_its_engine_once(sample_dataset, tmp_path, monkeypatch):

@@ -19,6 +19,9 @@ FrameReader = Callable[[str, Sequence[int]], np.ndarray]
 ArrayReader = Callable[[], dict[str, np.ndarray]]
 """() -> per-frame numeric columns of the episode, e.g. {"observation.state": (T, S), "action": (T, A)}."""
 
+IdentityReader = Callable[[str], str]
+"""camera key -> the identity of the files its frames of the episode are read from (Episode.frames_identity)."""
+
 
 class EpisodeError(TreadError, ValueError):
     """Bad input in one episode: the message names the file, the episode and the field."""
@@ -35,6 +38,7 @@ class Episode:
     read_frames: FrameReader = field(repr=False, compare=False)
     read_arrays: ArrayReader = field(repr=False, compare=False)
     unreadable: str = ""  # why the source cannot give it (an RLDS copy's skipped episode): the first stage fails it
+    read_identity: IdentityReader | None = field(default=None, repr=False, compare=False)  # None: the source gives none
 
     @property
     def key(self) -> str:
@@ -64,6 +68,20 @@ class Episode:
 
     def arrays(self) -> dict[str, np.ndarray]:
         return self.read_arrays()
+
+    def frames_identity(self, camera: str) -> str:
+        """A short string that changes when the files `camera`'s frames of this episode are read from change (a
+        re-encoded or re-rendered video of the same length), so that a rerun notices labels made from other frames.
+
+        Each format builds it from what is cheap to read for every episode of a large dataset (a file's path inside
+        the dataset and its size, the episode's span in it, a few stored frames; never a whole video): deterministic,
+        and free of mtimes and absolute paths, so a dataset copied to another folder keeps its identities.
+        "" where the source gives none (unknown). Raises EpisodeError where the files cannot be read."""
+        if camera not in self.cameras:
+            raise self.unknown_camera(camera)
+        if self.unreadable:
+            raise EpisodeError(self.unreadable)
+        return "" if self.read_identity is None else self.read_identity(camera)
 
     def check(self, min_frames: int) -> dict[str, np.ndarray]:
         """What the stages and the exports rely on, checked before an episode's first request:

@@ -88,8 +88,8 @@ class RunSummary:
         if self.total.changed:
             table.add_row(
                 "source changed",
-                f"{self.total.changed} episodes differ from their labels (instruction, length or fps): relabelled, "
-                "unchanged requests answered from the request cache",
+                f"{self.total.changed} episodes differ from their labels (instruction, length, fps or frames' files): "
+                "relabelled, unchanged requests answered from the request cache",
             )
         table.add_row("segments", str(self.segments))
         table.add_row("repairs", ", ".join(f"{k} {v}" for k, v in sorted(self.repairs.items())) or "none")

@@ -76,6 +76,10 @@ class EpisodeLabels(_Record):
     instruction: str
     fps: float
     length: int  # frames
+    # The run camera's Episode.frames_identity when the labels were made, {camera: identity}: a rerun that finds other
+    # files there relabels the episode. Empty, and left out of the JSON, where it is unknown (labels written before
+    # tread recorded it, frames that could not be read): unknown counts as not changed, and a rerun records it.
+    frames_identity: dict[str, str] = Field(default_factory=dict, exclude_if=lambda v: not v)
     status: Literal["pending", "done", "failed"] = "pending"
     failed_stage: Stage | None = None
     error: str | None = None

@@ -81,7 +81,8 @@ class StagesReport:
     # Episodes a requested stage could not run for: an earlier stage it needs has not (stage 1 before
     # stage 2, stage 2 before stage 3), and was not requested.
     waiting: int = 0
-    changed: int = 0  # episodes whose labels describe another episode (instruction, length or fps differ): redone
+    # episodes whose labels describe another episode (instruction, length, fps or the frames' files differ): redone
+    changed: int = 0
     seconds: float = 0.0  # wall time of the streaming, the engine's start excluded
     load_seconds: float = 0.0  # the engine's start, when this call started it
     slots: int = 1  # engine slots the utilisation is over: min(in_flight, the backend's capacity)
@@ -166,6 +167,37 @@ def run_fingerprints(
     """The fingerprint of each stage's settings in a run of `config` (StageSettings)."""
     ctx = StageContext(config, spec.card, run_camera(config, episodes), spec.sampling)
     return {name: s.fingerprint for name, s in run_settings(ctx, stages, spec.identity()).items()}
+
+
+@dataclass(frozen=True)
+class Described:
+    """What an episode's labels describe of it, compared by a rerun: labels of another episode at its index (the
+    source changed since they were made) are redone."""
+
+    instruction: str
+    fps: float
+    length: int
+    frames: str  # the camera's Episode.frames_identity; "": unknown
+
+    @classmethod
+    def of_episode(cls, episode: Episode, camera: str) -> Described:
+        try:
+            frames = episode.frames_identity(camera)
+        except EpisodeError:  # files missing or unreadable: unknown here, and the episode's first stage fails it
+            frames = ""
+        return cls(episode.instruction, episode.fps, episode.length, frames)
+
+    @classmethod
+    def of_labels(cls, record: EpisodeLabels, camera: str) -> Described:
+        return cls(record.instruction, record.fps, record.length, record.frames_identity.get(camera, ""))
+
+    def differs(self, now: Described) -> bool:
+        """Whether labels describing `self` are of another episode than `now`. Unknown frames in the labels (written
+        before tread recorded them, or made with another camera) count as unchanged; known ones that cannot be
+        read now (a video gone) as changed, so the episode is redone and fails naming the file."""
+        return (self.instruction, self.fps, self.length) != (now.instruction, now.fps, now.length) or (
+            self.frames != "" and self.frames != now.frames
+        )
 
 
 def _forkserver() -> multiprocessing.context.BaseContext:
@@ -349,15 +381,13 @@ class _Scheduler:
 
     def _new_episodes(self) -> Iterator[_Open]:
         """The run's episodes that have work, opened in order; the others are counted done."""
+        camera = self.setup.camera
         for episode in self.episodes:
             record = self.store.get(episode.index)
+            now = Described.of_episode(episode, camera)
             # Labels of another episode at this index (the source changed since they were made): redone whole,
             # the requests that did not change answered from the request cache.
-            stale = record is not None and (record.instruction, record.fps, record.length) != (
-                episode.instruction,
-                episode.fps,
-                episode.length,
-            )
+            stale = record is not None and Described.of_labels(record, camera).differs(now)
             self.report.changed += stale
             fresh = record is None or stale or (self.retry_failed and record.status == "failed")
             if fresh:
@@ -365,10 +395,14 @@ class _Scheduler:
                     episode_index=episode.index, instruction=episode.instruction, fps=episode.fps, length=episode.length
                 )
             assert record is not None
+            # Unknown until now (labels written before tread recorded it, or with another camera): what is there now.
+            recorded = bool(now.frames) and record.frames_identity != {camera: now.frames}
+            if recorded:
+                record.frames_identity = {camera: now.frames}
             changed = not fresh and self._reopen_changed(record)
             stage = self._next_stage(record, 0)
             if stage is None:
-                if fresh or changed:
+                if fresh or changed or recorded:
                     self.store.append(record)  # in the labels, even with no stage to run yet
                 if record.status == "pending" and not all(record.finished(s) for s in self.stages):
                     self.report.waiting += 1

@@ -10,6 +10,7 @@ import io
 import json
 import os
 import re
+import shutil
 import signal
 import sys
 import threading
@@ -23,7 +24,7 @@ from types import SimpleNamespace
 import conftest
 import pytest
 import ray
-from conftest import SchemaAnswers
+from conftest import SchemaAnswers, reencode_video
 from rich.console import Console
 from typer.testing import CliRunner
 
@@ -132,6 +133,13 @@ def test_shards_are_consecutive_slices_and_marked_per_stage(tmp_path):
     assert not finished(shard, tmp_path, {"decompose": "c"})  # run with other settings: run again
     assert not finished(shard, tmp_path, {"decompose": "a"}, retry_failed=True)  # a failed episode in it is asked again
     assert not finished(Shard("x", (1, 3)), tmp_path, {"decompose": "a"})  # another plan: not this shard
+    # Its episodes changed since (or the marker is older than the record of them): run again.
+    assert not finished(shard, tmp_path, {"decompose": "a"}, source="digest")
+    (tmp_path / SHARDS_DIR / "x" / DONE_FILE).write_text(
+        '{"episodes": [1, 2], "fingerprints": {"decompose": "a"}, "source": "digest", "failed": 0}'
+    )
+    assert finished(shard, tmp_path, {"decompose": "a"}, source="digest")
+    assert not finished(shard, tmp_path, {"decompose": "a"}, source="other")
 
 
 def test_two_workers_with_the_tiny_model_equal_a_local_run(ray_cluster, sample_dataset, tiny_model, tmp_path):
@@ -233,6 +241,24 @@ def test_ray_after_a_local_run_asks_nothing_again(ray_cluster, sample_dataset, t
     labels = read_labels(out / "labels.jsonl")
     assert all(len(seg.paraphrases) == 2 for rec in labels.values() for seg in rec.segments)
     assert all(rec.provenance["diversify"].settings["diversify.k"] == 2 for rec in labels.values())
+
+
+def test_a_finished_shard_whose_video_was_reencoded_runs_again(ray_cluster, sample_dataset, tmp_path):
+    """A shard's done marker records its episodes as their labels describe them (instruction, length, fps, frames'
+    files): the run camera's video of one episode re-encoded, a rerun runs its shard alone and relabels it."""
+    from tread_local.formats.lerobot_v3 import LeRobotV3Dataset
+
+    data = Path(shutil.copytree(sample_dataset, tmp_path / "sample"))
+    on_ray = _config(data, tmp_path / "out", in_flight=1, executor={"kind": "ray", "workers": 2, "shard_size": 2})
+    assert relabel(on_ray, make_backend=lambda spec: SchemaAnswers()).done == 4
+    dataset = LeRobotV3Dataset(data)
+    reencode_video(dataset.video_file(3, dataset.camera_keys[0]))
+    again = relabel(on_ray, make_backend=lambda spec: SchemaAnswers())
+    assert again.done == 4 and again.total.changed == 1
+    assert [w.episodes for w in again.workers] == [1]  # shard 1 (episodes 2 and 3) ran, episode 2 had nothing to do
+    ran = json.loads((on_ray.output_dir / "summary.json").read_text())["shards"]["run"]
+    assert [r["shard"] for r in ran] == [plan_shards(range(4), 2)[1].id]
+    assert relabel(on_ray, make_backend=lambda spec: Refuse()).workers == []  # and now it is finished
 
 
 def test_relative_paths_of_the_config_reach_the_workers(ray_cluster, sample_dataset, tmp_path, monkeypatch):

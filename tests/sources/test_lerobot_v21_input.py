@@ -15,7 +15,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from conftest import SchemaAnswers, _openpi_stubs, one_line_error, read_v21
+from conftest import SchemaAnswers, _openpi_stubs, one_line_error, read_v21, reencode_video
 from typer.testing import CliRunner
 
 from tread_local.cli import app
@@ -120,6 +120,39 @@ def test_reads_what_lerobot_033_wrote(v21_dataset: Path, tmp_path: Path) -> None
     assert dataset.video_relpath(3, CAMERAS[1]) == f"videos/{CAMERAS[1]}/chunk-000/file-003.mp4"
     assert dataset.video_file(3, CAMERAS[1]) == video_file(v21_dataset, CAMERAS[1], 3)
     assert dataset.info["codebase_version"] == "v3.0" and "total_chunks" not in dataset.info
+
+
+def identities(root: Path, out: Path) -> dict[int, dict[str, str]]:
+    return {ep.index: {c: ep.frames_identity(c) for c in ep.cameras} for ep in open_source(root).episodes(None, out)}
+
+
+def test_frames_identity_is_the_episodes_own_file_wherever_the_dataset_lies(
+    v21_dataset: Path, v21_image_dataset: Path, tmp_path: Path
+) -> None:
+    """An mp4 camera's: the episode's mp4 (path inside the dataset, size); an image feature's: the episode's data
+    parquet, which holds its frames. The same when opened again or copied elsewhere; other when that file changes."""
+    first = identities(v21_dataset, tmp_path)
+    assert first[3][CAMERAS[1]].startswith(f"videos/chunk-000/{CAMERAS[1]}/episode_000003.mp4 ")
+    assert identities(v21_dataset, tmp_path) == first
+    root = copy_of(v21_dataset, tmp_path / "elsewhere" / "v21")
+    assert identities(root, tmp_path) == first
+    reencode_video(video_file(root, CAMERAS[0], 3))  # as many frames, other pixels
+    changed = identities(root, tmp_path)
+    assert [e for e in first if changed[e] != first[e]] == [3] and changed[3][CAMERAS[1]] == first[3][CAMERAS[1]]
+
+    images = identities(v21_image_dataset, tmp_path)
+    assert images[1]["image"] == images[1]["wrist_image"] and images[1]["image"].startswith(
+        "data/chunk-000/episode_000001.parquet "
+    )
+    root = copy_of(v21_image_dataset, tmp_path / "elsewhere" / "img")
+    assert identities(root, tmp_path) == images
+    table = pq.read_table(data_file(root, 1))
+    cells = table["image"].to_pylist()
+    cells[4] = cells[0]  # another frame's PNG
+    column = pa.array(cells, table.schema.field("image").type)
+    pq.write_table(table.set_column(table.column_names.index("image"), "image", column), data_file(root, 1))
+    changed = identities(root, tmp_path)
+    assert [e for e in images if changed[e] != images[e]] == [1]
 
 
 def test_a_v20_dataset_reads_too_without_episode_stats(v21_dataset: Path, tmp_path: Path) -> None:

@@ -112,6 +112,32 @@ def test_a_folder_of_files_continues_the_indices(tmp_path: Path) -> None:
     assert read_codes(episodes[4].frames(AGENT_CAMERA, [2])) == [frame_code(0, 9, 2)]
 
 
+def test_frames_identity_is_the_demos_images_wherever_the_file_lies(tmp_path: Path) -> None:
+    """The file's name, the demo's image dataset (shape, bytes stored) and a digest of three stored frames: the same
+    when the file is opened again or copied elsewhere, other when the demo's pixels are rewritten in place (an
+    uncompressed file keeps every size) or read in the other orientation."""
+    path = write_libero(tmp_path / "put_bowl_demo.hdf5", {0: 12, 1: 18})
+
+    def identities(source: Path, **options: object) -> dict[int, dict[str, str]]:
+        episodes = open_source(source, options).episodes(None, tmp_path)
+        return {ep.index: {c: ep.frames_identity(c) for c in ep.cameras} for ep in episodes}
+
+    first = identities(path)
+    assert first[1][AGENT_CAMERA].startswith("put_bowl_demo.hdf5 data/demo_1/obs/agentview_rgb uint8[18, 64, 64, 3] ")
+    assert identities(path) == first
+    (tmp_path / "elsewhere").mkdir()
+    copied = Path(shutil.copy(path, tmp_path / "elsewhere" / path.name))
+    assert identities(copied) == first and identities(copied.parent) == first  # the file, or its folder
+    assert identities(copied, unflip=False)[0][AGENT_CAMERA] != first[0][AGENT_CAMERA]
+
+    with h5py.File(copied, "r+") as f:
+        ds = f["data/demo_1/obs/agentview_rgb"]
+        ds[9] = 255 - ds[9]  # the middle frame, in place
+    changed = identities(copied)
+    assert [e for e in first if changed[e] != first[e]] == [1] and changed[1][WRIST_CAMERA] == first[1][WRIST_CAMERA]
+    assert os.path.getsize(copied) == os.path.getsize(path)
+
+
 def test_fps_is_the_control_rate_unless_given(tmp_path: Path) -> None:
     assert open_libero_hdf5(write_libero(tmp_path / "a.hdf5", {0: 4}, control_freq=10))[0].fps == 10
     assert open_libero_hdf5(write_libero(tmp_path / "b.hdf5", {0: 4}, control_freq=None))[0].fps == 20

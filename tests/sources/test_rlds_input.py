@@ -13,13 +13,14 @@ import ast
 import importlib.util
 import json
 import os
+import shutil
 import sys
 import textwrap
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import SchemaAnswers, one_line_error
+from conftest import SchemaAnswers, one_line_error, reencode_video
 from typer.testing import CliRunner
 
 from tread_local.cli import app
@@ -150,6 +151,29 @@ def test_the_copy_is_kept_while_the_source_and_settings_are_unchanged(source, tm
     assert not open_source(source["builder"]).d_copy(tmp_path, "hardlink").reused
     (tmp_path / "D" / SOURCE_MAP_PATH).unlink()  # as a conversion killed before its end leaves it
     assert not open_source(source["builder"]).d_copy(tmp_path, "hardlink").reused
+
+
+def test_frames_identity_is_the_copys_mp4_and_stays_when_the_copy_is_made_again(relabelled, tmp_path) -> None:
+    """The stages read an RLDS source's frames from its LeRobot copy: the identity is the copy's mp4 (path, size, span),
+    the same when the copy is opened again or made again of the builder folder copied elsewhere (the conversion writes
+    the same bytes), other when an episode's mp4 changes."""
+    cfg, _, _ = relabelled
+
+    def identities(builder: str | Path, out: Path) -> dict[int, dict[str, str]]:
+        episodes = open_source(builder, cfg.source.options).episodes(None, out)
+        return {ep.index: {c: ep.frames_identity(c) for c in ep.cameras} for ep in episodes}
+
+    first = identities(cfg.dataset, cfg.output_dir)  # the run's copy, kept
+    camera, other = LeRobotV3Dataset(cfg.output_dir / "D").video_keys
+    assert first[2][camera].startswith(f"videos/{camera}/chunk-000/file-002.mp4 ")
+    assert {e: r.frames_identity for e, r in read_labels(cfg.output_dir / "labels.jsonl").items()} == {
+        e: {camera: ids[camera]} for e, ids in first.items()
+    }  # what the run recorded
+    moved = Path(shutil.copytree(cfg.dataset, tmp_path / "elsewhere" / "oxe_toy"))
+    assert identities(moved, tmp_path / "out") == first  # a new copy
+    reencode_video(LeRobotV3Dataset(tmp_path / "out" / "D").video_file(2, camera))
+    changed = identities(moved, tmp_path / "out")
+    assert [e for e in first if changed[e] != first[e]] == [2] and changed[2][other] == first[2][other]
 
 
 def test_rlds_input_is_relabelled_with_the_source_numbering(relabelled) -> None:

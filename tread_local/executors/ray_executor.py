@@ -13,7 +13,8 @@ only when every live worker has), up to `executor.max_retries` times per shard. 
 dead actor (`max_restarts`, never retrying the call in place: `max_task_retries=0`) and it takes
 another shard; an actor whose restarts are used up is dropped. The retried shard resumes from the
 shard's labels and request cache like a local rerun, so nothing stored is asked again, and a
-finished shard (done.json) is never redone. Labels depend only on the answers, so with greedy
+finished shard (done.json) is not redone while its settings and its episodes (what their labels
+describe: instruction, length, fps, frames' files) are unchanged. Labels depend only on the answers, so with greedy
 decoding the merged labels.jsonl is byte-identical to a local run's.
 
 With the openai backend, `backend.options.url` may list several servers: worker n talks to
@@ -23,12 +24,14 @@ url[n % len(url)] (a single URL: every worker the same server).
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import io
+import json
 import os
 import socket
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, astuple, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -51,7 +54,8 @@ from tread_local.executors.shards import (
 )
 from tread_local.labels import LABELS_FILE, LabelStore, Stage
 from tread_local.lock import output_lock
-from tread_local.runner import StagesReport, run_fingerprints, run_stages
+from tread_local.runner import Described, StagesReport, run_fingerprints, run_stages
+from tread_local.sources import run_camera
 from tread_local.sources.base import Source
 
 # Environment a worker needs to find the same weights and stay offline, wherever it runs.
@@ -80,9 +84,11 @@ class ShardWorker:
         self.prepare_workers = max(1, int(config.executor.cpus_per_worker))
         self._episodes: dict[int, Episode] | None = None  # the source's, read at the first shard
 
-    def run_shard(self, shard: Shard, out: str, fingerprints: dict[Stage, str], retry_failed: bool) -> ShardResult:
+    def run_shard(
+        self, shard: Shard, out: str, fingerprints: dict[Stage, str], retry_failed: bool, source: str = ""
+    ) -> ShardResult:
         """Run the stages (fingerprints' keys, in order) over the shard's episodes into its folder
-        under the run's `out`; its done marker records the fingerprints."""
+        under the run's `out`; its done marker records the fingerprints and `source` (shard_sources)."""
         stages, run_out = tuple(fingerprints), Path(out)
         folder = shard.folder(run_out)
         name = f"worker-{self.worker}"  # the same name after Ray restarted the actor
@@ -103,7 +109,7 @@ class ShardWorker:
                 worker=name,
             )  # its progress goes nowhere
             LabelStore(folder / LABELS_FILE).compact()
-        mark_finished(shard, run_out, fingerprints)
+        mark_finished(shard, run_out, fingerprints, source)
         return ShardResult(shard.id, name, os.getpid(), report)
 
     def pid(self) -> int:
@@ -260,8 +266,24 @@ class ShardPool:
         return None
 
 
+def shard_sources(plan: RunPlan, shards: list[Shard]) -> dict[str, str]:
+    """Each shard's digest of what labels describe of its episodes (runner.Described: instruction, fps, length, the
+    run camera's frames identity), which its done marker records: a finished shard whose source changed runs again,
+    and its run relabels the episodes that changed."""
+    camera = run_camera(plan.config, plan.episodes)
+    described = {ep.index: astuple(Described.of_episode(ep, camera)) for ep in plan.episodes}
+    return {
+        shard.id: hashlib.sha256(json.dumps([[i, *described[i]] for i in shard.episodes]).encode()).hexdigest()
+        for shard in shards
+    }
+
+
 def _run_shards(
-    plan: RunPlan, todo: list[Shard], fingerprints: dict[Stage, str], make_backend: BackendFactory | None
+    plan: RunPlan,
+    todo: list[Shard],
+    fingerprints: dict[Stage, str],
+    sources: dict[str, str],
+    make_backend: BackendFactory | None,
 ) -> tuple[list[ShardResult], list[LostShard], float]:
     config, spec, console = plan.config, plan.spec, plan.console
     ray, started = _init_ray(config)
@@ -295,7 +317,7 @@ def _run_shards(
         pool = ShardPool(
             ray,
             actors,
-            lambda actor, shard: actor.run_shard.remote(shard, out, fingerprints, plan.retry_failed),
+            lambda actor, shard: actor.run_shard.remote(shard, out, fingerprints, plan.retry_failed, sources[shard.id]),
             ex.max_retries,
         )
         results, lost = pool.drain(todo)
@@ -337,9 +359,10 @@ class RayExecutor(Executor):
         out, config = plan.out, plan.config
         fingerprints = run_fingerprints(config, plan.spec, plan.episodes, plan.stages)
         shards = plan_shards([ep.index for ep in plan.episodes], config.executor.shard_size)
-        todo = [s for s in shards if not finished(s, out, fingerprints, plan.retry_failed)]
+        sources = shard_sources(plan, shards)
+        todo = [s for s in shards if not finished(s, out, fingerprints, plan.retry_failed, sources[s.id])]
         seed_shards(todo, out)
-        results, lost, wall = _run_shards(plan, todo, fingerprints, make_backend) if todo else ([], [], 0.0)
+        results, lost, wall = _run_shards(plan, todo, fingerprints, sources, make_backend) if todo else ([], [], 0.0)
         merge_labels(shards, out)
         merge_caches(todo, out)
         shards_run = {

@@ -45,9 +45,13 @@ def plan_shards(episodes: Sequence[int], shard_size: int) -> list[Shard]:
     return [Shard(f"{k:05d}-e{s[0]:06d}-e{s[-1]:06d}", s) for k, s in enumerate(slices)]
 
 
-def finished(shard: Shard, out: Path, fingerprints: Mapping[str, str], retry_failed: bool = False) -> bool:
+def finished(
+    shard: Shard, out: Path, fingerprints: Mapping[str, str], retry_failed: bool = False, source: str = ""
+) -> bool:
     """The shard's done marker exists for these episodes and stages, run with these settings (the
-    stages' fingerprints, runner.run_fingerprints), and, with retry_failed, none of its episodes failed."""
+    stages' fingerprints, runner.run_fingerprints) on these episodes (`source`: a digest of what the
+    labels describe of them, their instructions, lengths, fps and frames' files; a marker without one
+    is run again), and, with retry_failed, none of its episodes failed."""
     try:
         done = json.loads((shard.folder(out) / DONE_FILE).read_text())
     except (OSError, ValueError):
@@ -55,15 +59,17 @@ def finished(shard: Shard, out: Path, fingerprints: Mapping[str, str], retry_fai
     ran = done.get("fingerprints", {})
     if tuple(done.get("episodes", ())) != shard.episodes or any(ran.get(s) != f for s, f in fingerprints.items()):
         return False
+    if done.get("source", "") != source:  # the source changed under the shard's labels
+        return False
     return not (retry_failed and done.get("failed", 0))
 
 
-def mark_finished(shard: Shard, out: Path, fingerprints: Mapping[str, str]) -> None:
+def mark_finished(shard: Shard, out: Path, fingerprints: Mapping[str, str], source: str = "") -> None:
     records = read_labels(shard.folder(out) / "labels.jsonl")
     failed = sum(records[i].status == "failed" for i in shard.episodes if i in records)
     dump_json(
         shard.folder(out) / DONE_FILE,
-        {"episodes": list(shard.episodes), "fingerprints": dict(fingerprints), "failed": failed},
+        {"episodes": list(shard.episodes), "fingerprints": dict(fingerprints), "source": source, "failed": failed},
     )
 
 

@@ -46,9 +46,10 @@ class Source(ABC):
 
     @abstractmethod
     def episodes(self, camera: str | None, out: Path) -> list[Episode]:
-        """Every episode, in index order, metadata only (frames and arrays are read when asked for); `camera`
-        (default: the dataset's first) first in Episode.cameras. `out`: the run's output folder, where a
-        format read through its LeRobot copy (RLDS) keeps it (`d_copy`)."""
+        """Every episode, in index order, metadata only (frames, arrays and the frames identity a rerun compares,
+        Episode.frames_identity, are read when asked for); `camera` (default: the dataset's first) first in
+        Episode.cameras. `out`: the run's output folder, where a format read through its LeRobot copy (RLDS) keeps it
+        (`d_copy`)."""
 
     @abstractmethod
     def d_copy(self, out: Path, video_mode: VideoMode) -> Conversion | None:

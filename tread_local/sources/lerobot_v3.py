@@ -67,7 +67,8 @@ def dataset_episodes(
 
     `camera` is the configured camera key (default: the first camera feature, camera_keys). It comes first in
     every Episode.cameras, followed by the dataset's other video keys. The instruction is the
-    episode's first task, or "" when it has none. Frames and arrays are read only when an Episode asks for them.
+    episode's first task, or "" when it has none. Frames, arrays and frames identities (the reader's
+    frames_identity: the mp4's path, size and the episode's span in it) are read only when an Episode asks for them.
     """
     if not dataset.camera_keys:
         raise DatasetError(f"{dataset.root}: no video features, so no camera to read")
@@ -87,6 +88,7 @@ def dataset_episodes(
                 cameras=cameras,
                 read_frames=functools.partial(dataset.decode_frames, meta.index),
                 read_arrays=functools.partial(dataset.read_arrays, meta.index),
+                read_identity=functools.partial(dataset.frames_identity, meta.index),
             )
         )
     return episodes

@@ -25,6 +25,9 @@ What an Episode shows, and why:
   smaller); ``action`` = actions (T, 7).
 * fps: the env's control rate, ``env_args["env_kwargs"]["control_freq"]`` (20 Hz in LIBERO),
   else 20; a given ``fps`` overrides it.
+* Frames identity (what a rerun compares, Episode.frames_identity): the file's name, the demo's image
+  dataset (path, dtype and shape, bytes stored), a digest of its first, middle and last stored frames
+  and the orientation; three frames, not all: an episode's identity reads about 150 KB at 128 x 128.
 
 What fails what: a path that is not an HDF5 file, a file without ``data/demo_*`` groups, or a
 source where no demo has image observations raises DatasetError (the whole source). Each demo's
@@ -48,6 +51,7 @@ of each copy episode, the skipped ones with their errors, the options and the so
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import re
 from collections.abc import Iterator, Sequence
@@ -175,6 +179,7 @@ class LiberoDemos:
                 cameras=self.cameras,
                 read_frames=reader.frames,
                 read_arrays=reader.arrays,
+                read_identity=reader.identity,
             )
             for demo, reader in ((d, _DemoReader(d, unflip)) for d in self.demos)
         ]
@@ -458,6 +463,21 @@ class _DemoReader:
     def arrays(self) -> dict[str, np.ndarray]:
         with self._open() as f:
             return self._arrays(f)
+
+    def identity(self, camera: str) -> str:
+        """Episode.frames_identity: the file's name, the demo's image dataset of `camera` (path, dtype and shape, bytes
+        stored), a digest of three of its frames as stored (first, middle, last: an uncompressed file rewritten with
+        other pixels keeps its sizes) and the orientation they are read in (source.options.unflip)."""
+        path = self.demo.cameras[camera]
+        with self._open() as f:
+            ds = f[self.demo.group][path]
+            try:
+                sampled = ds[sorted({0, self.demo.length // 2, self.demo.length - 1})]
+            except OSError as exc:
+                raise EpisodeError(f"{self.demo.where(path)}: cannot read: {exc}") from exc
+            layout = f"{self.demo.group}/{path} {ds.dtype}{list(ds.shape)} {ds.id.get_storage_size()}"
+        digest = hashlib.sha256(np.ascontiguousarray(sampled).tobytes()).hexdigest()[:16]
+        return f"{self.demo.file.name} {layout} {digest} {'upright' if self.unflip else 'as-stored'}"
 
     @contextlib.contextmanager
     def _open(self) -> Iterator[h5py.File]:

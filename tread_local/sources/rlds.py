@@ -9,7 +9,8 @@ step, each chosen image as the video ``observation.images.<name>`` (``observatio
 ``observation.images.wrist_image``), the state as ``observation.state`` and the action as ``action``
 (their dtypes kept), and as the episode's task the language of its first step (or the episode-level
 key). Episodes are numbered as the source's split holds them, shard by shard and record by record,
-and labels.jsonl uses those numbers; an episode that cannot be read (a truncated shard, a missing
+and labels.jsonl uses those numbers (and the copy's mp4 files for the frames identity a rerun compares:
+a conversion writes the same bytes for the same steps); an episode that cannot be read (a truncated shard, a missing
 field, no language, no steps) is left out of the copy with a one-line error naming the file,
 episode and field, and the others are complete.
 

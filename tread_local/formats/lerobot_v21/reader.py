@@ -49,6 +49,7 @@ from tread_local.formats.lerobot_v3.reader import (
     LeRobotV3Dataset,
     VideoRef,
     check_info,
+    file_identity,
     read_json_object,
 )
 from tread_local.formats.lerobot_v21.layout import (
@@ -144,6 +145,18 @@ class LeRobotV21Dataset(LeRobotV3Dataset):
         shape = tuple(self.features[camera]["shape"])
         return np.stack([_image(column[i].as_py(), shape, f"{path}: episode {index}: field {camera!r}: frame {i}")
                          for i in indices])  # fmt: skip
+
+    def frames_identity(self, index: int, camera: str) -> str:
+        """An mp4 camera's as the v3.0 reader gives it (the episode's own mp4); an image feature's: the episode's data
+        parquet, which holds its frames, by path and size."""
+        if camera not in self.image_keys:
+            return super().frames_identity(index, camera)
+        path = self.data_path(self.episode(index))
+        if not path.is_file():
+            raise EpisodeError(
+                f"{path}: episode {index}: data file missing (field 'data_path' of {self.root / INFO_PATH})"
+            )
+        return file_identity(path, self.root)
 
     def _read_tasks(self) -> tuple[str, ...]:
         path = self.root / TASKS_PATH

@@ -136,6 +136,15 @@ class LeRobotV3Dataset:
             )
         return path
 
+    def frames_identity(self, index: int, camera: str) -> str:
+        """Episode.frames_identity of episode `index` of `camera`: its mp4's path inside the dataset, its size in
+        bytes and the episode's span in it (seconds), e.g. "videos/<key>/chunk-000/file-000.mp4 81234 0.0-5.0"; a
+        re-encoded file differs in size, an episode moved inside a shared file in its span. EpisodeError if the
+        file is not on disk."""
+        path = self.video_file(index, camera)
+        ref = self.episode(index).videos[camera]
+        return f"{file_identity(path, self.root)} {ref.from_timestamp!r}-{ref.to_timestamp!r}"
+
     def data_path(self, meta: EpisodeMeta) -> Path:
         """The data parquet file holding an episode's rows."""
         return self.root / self.info["data_path"].format(
@@ -301,6 +310,12 @@ def _feature_batches(paths: Sequence[Path], shapes: Mapping[str, tuple[int, ...]
                 except (ValueError, pa.ArrowInvalid) as exc:
                     raise DatasetError(f"{path}: field {key!r}: {exc}") from exc
             yield values
+
+
+def file_identity(path: Path, root: Path) -> str:
+    """A file of the dataset at `root` as frames identities name it: its path inside the dataset ("/"-separated, the
+    same wherever the dataset lies) and its size in bytes (no mtime: a copy keeps it)."""
+    return f"{path.relative_to(root).as_posix()} {path.stat().st_size}"
 
 
 def _load_info(root: Path) -> dict[str, Any]:
