@@ -1,7 +1,9 @@
 """openpi norm_stats.json against numpy (sample dataset and a mixture), and the lerobot-train hook
 checked flag by flag against the installed lerobot 0.4.4 source's config dataclasses (read with
 `ast`: lerobot.configs.train does not import in this venv, whose lerobot is installed without its
-dependencies), and each policy's config built from the script's flags by the installed lerobot."""
+dependencies), each policy's config built from the script's flags by the installed lerobot, and every
+generated lerobot-train and lerobot-eval command parsed and checked by lerobot 0.6.1 itself (one side process,
+tests/lerobot_scripts/lerobot_v61_commands.py, with .venv/lerobot-v61 first on the path)."""
 
 from __future__ import annotations
 
@@ -28,16 +30,22 @@ from tread_local.export.mix import build_mixture
 from tread_local.formats.lerobot_v3 import DatasetError, LeRobotV3Dataset
 from tread_local.formats.openpi_norm import NORM_STATS_FILE
 from tread_local.hooks.lerobot import (
+    EVALUATIONS,
+    LIBERO_CAMERAS,
     POLICIES,
     HookError,
     TrainSettings,
+    eval_commands,
+    lerobot_eval_args,
     lerobot_train_args,
     script_args,
+    write_eval_script,
     write_train_script,
 )
 from tread_local.hooks.norm_stats import compute_norm_stats, write_norm_stats
 from tread_local.labels import read_labels
 from tread_local.sources import open_source
+from tread_local.testing.source_writers import REPO
 
 OPENPI_FEATURES = {"state": "observation.state", "actions": "action"}  # the sample data's names
 
@@ -250,11 +258,13 @@ def test_lerobot_builds_each_policys_config_from_the_scripts_flags(mixture, tmp_
     for policy, config in configs.items():
         assert "error" not in config, (policy, config)
         assert config["type"] == POLICIES[policy].type and config["pretrained_path"] == POLICIES[policy].pretrained
-    pi0_fast, pi0, smolvla = configs["pi0_fast"], configs["pi0"], configs["smolvla"]
+    pi0_fast, pi0, smolvla, pi05 = configs["pi0_fast"], configs["pi0"], configs["smolvla"], configs["pi05"]
+    # pi0.5 as lerobot's LIBERO recipe: chunks of 50, 10 executed, a third (empty) camera beside the mixture's two
+    assert (pi05["chunk_size"], pi05["n_action_steps"], pi05["empty_cameras"]) == (50, 10, 1)
     # openpi's pi0_fast_libero horizon; bfloat16 and gradient checkpointing as lerobot's pi0 docs train
     assert (pi0_fast["chunk_size"], pi0_fast["n_action_steps"]) == (10, 10)
     assert (pi0["chunk_size"], pi0["n_action_steps"]) == (50, 50)
-    for config in (pi0_fast, pi0):
+    for config in (pi0_fast, pi0, pi05):
         assert (config["dtype"], config["gradient_checkpointing"], config["optimizer_lr"]) == ("bfloat16", True, 2.5e-5)
     assert (smolvla["optimizer_lr"], smolvla["chunk_size"]) == (1e-4, 50)  # SmolVLA's own defaults
     assert "n_action_steps" in refused["error"]
@@ -330,3 +340,147 @@ def test_the_flag_check_rejects_flags_lerobot_lacks():
             _check_flags([*good, bad], classes, registered)
     with pytest.raises(AssertionError, match="lerobot registers"):
         _check_flags(["--policy.type=pi0fast"], classes, registered)  # lerobot <= 0.3's name
+
+
+# ------------------------------------------------------------------ lerobot 0.6.1 parses every command
+
+V61_DIR = Path(os.environ.get("TREAD_LEROBOT_V61_DIR", REPO / ".venv" / "lerobot-v61"))  # scripts/setup.sh
+V61_COMMANDS = Path(__file__).parents[1] / "lerobot_scripts" / "lerobot_v61_commands.py"
+MEAN_STD = '--policy.normalization_mapping={"ACTION": "MEAN_STD", "STATE": "MEAN_STD", "VISUAL": "IDENTITY"}'
+
+
+def _parse_v61(jobs: list[dict], tmp: Path) -> list[dict]:
+    """What lerobot 0.6.1 makes of each command (one subprocess for all)."""
+    if not (V61_DIR / "lerobot-0.6.1.dist-info").is_dir():
+        pytest.fail(f"{V61_DIR}: no lerobot 0.6.1 (run scripts/setup.sh)")
+    (tmp / "jobs.json").write_text(json.dumps(jobs))
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(V61_DIR), *filter(None, [os.environ.get("PYTHONPATH")])]),
+        "HF_HUB_OFFLINE": "1",
+        "HF_DATASETS_CACHE": str(tmp / "hf_datasets"),
+        "HF_LEROBOT_HOME": str(tmp / "lerobot_home"),
+    }
+    proc = subprocess.run(
+        [sys.executable, str(V61_COMMANDS), str(tmp / "jobs.json")],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    version, *results = [json.loads(line) for line in proc.stdout.splitlines()]
+    assert version == {"version": "0.6.1"} and len(results) == len(jobs)  # lerobot 0.6.1, not the venv's 0.4.4
+    return results
+
+
+def test_lerobot_061_parses_and_checks_every_generated_command(mixture, tmp_path):
+    """Every policy's lerobot-train command and every lerobot-eval command after it, as lerobot 0.6.1's own parser
+    and config classes take them (with validate(), the dataset's features and its meta/stats.json): the trained
+    settings hold, pi0.5's QUANTILES normalisation finds q01/q99 and gives 2 (x - q01) / (q99 - q01) - 1, the
+    evaluation loads the run's checkpoint with its settings and every LIBERO camera lands on one of its images.
+    Flags lerobot refuses are refused here too."""
+    jobs, where = [], []
+    for policy in POLICIES:
+        run = tmp_path / "runs" / policy
+        _, args = write_train_script(mixture, policy, output_dir=run)
+        jobs.append({"program": "lerobot-train", "args": args})
+        where.append((policy, "train"))
+        commands = eval_commands(write_eval_script(mixture, policy, output_dir=run).read_text())
+        assert commands == {e: lerobot_eval_args(mixture, policy, e, output_dir=run) for e in EVALUATIONS}
+        jobs += [{"program": "lerobot-eval", "args": commands[e]} for e in EVALUATIONS]
+        where += [(policy, e) for e in EVALUATIONS]
+    extra = {  # each its own run: lerobot-train refuses an output_dir that exists
+        "mean_std": MEAN_STD,  # lerobot's LIBERO recipe, appended to the script
+        "whole_chunk": "--policy.n_action_steps=50",  # a whole chunk: fine
+        "too_long": "--policy.n_action_steps=51",  # more: PI05Config refuses it
+        "no_field": "--policy.empty_camera=1",  # no such field
+    }
+    for name, flag in extra.items():
+        args = lerobot_train_args(mixture, "pi05", output_dir=tmp_path / "runs" / f"pi05_{name}")
+        jobs.append({"program": "lerobot-train", "args": [*args, flag]})
+    bad_eval = lerobot_eval_args(mixture, "pi05", "libero", output_dir=tmp_path / "runs" / "pi05")
+    jobs.append({"program": "lerobot-eval", "args": [*bad_eval, "--eval.n_episode=3"]})  # no such field
+    *results, mean_std, whole_chunk, too_long, no_field, bad = _parse_v61(jobs, tmp_path)
+    got = dict(zip(where, results, strict=True))
+    assert not [(k, r["error"]) for k, r in got.items() if "error" in r]
+    stats = json.loads((mixture / "meta" / "stats.json").read_text())
+    cameras = LeRobotV3Dataset(mixture).video_keys
+    for policy, hook in POLICIES.items():
+        train = got[policy, "train"]
+        assert train["policy"]["type"] == hook.type and train["policy"]["pretrained_path"] == hook.pretrained
+        flags = dict(hook.flags)
+        for name in ("chunk_size", "n_action_steps", "dtype"):
+            if name in flags:
+                assert str(train["policy"][name]) == flags[name], (policy, name)
+        assert train["optimizer_lr"] == hook.lr and train["scheduler"]["num_decay_steps"] == train["train"]["steps"]
+        assert len(train["image_features"]) == max(len(cameras), hook.camera_slots)
+        modes = {"mean": "MEAN_STD", "q01": "QUANTILES"}[hook.stats[0]]
+        assert train["normalization_mapping"] == {"VISUAL": "IDENTITY", "STATE": modes, "ACTION": modes}
+        for key, feature in (("state", "observation.state"), ("action", "action")):
+            x = np.array(train["raw"][key])
+            lo, hi = (np.array(stats[feature][n]) for n in hook.stats)
+            want = (
+                2 * (x - lo) / np.where(hi > lo, hi - lo, 1e-8) - 1 if modes == "QUANTILES" else (x - lo) / (hi + 1e-8)
+            )
+            np.testing.assert_allclose(train["normalized"][key], want, rtol=1e-4, atol=1e-4)
+        for evaluation, (_, env, tasks) in EVALUATIONS.items():
+            ev = got[policy, evaluation]
+            assert (ev["env"]["type"], ev["env"]["task"], ev["eval"]["n_episodes"]) == (env, tasks, 10)
+            assert ev["pretrained_path"] == train["checkpoint"]  # the run's last checkpoint, its config.json
+            assert ev["policy"]["n_action_steps"] == train["policy"]["n_action_steps"]
+            assert ev["image_features"] == train["image_features"]
+            assert ev["env_cameras"] == sorted(LIBERO_CAMERAS.values())
+            landed = {ev["rename_map"].get(c, c) for c in ev["env_cameras"]}
+            assert landed <= set(ev["image_features"]) and len(landed) == 2, (policy, evaluation, landed)
+    assert "error" not in mean_std and mean_std["normalization_mapping"]["ACTION"] == "MEAN_STD"
+    assert whole_chunk["policy"]["n_action_steps"] == 50 and "PI05Config" in too_long["error"]
+    assert "empty_camera" in no_field["error"] and "n_episode" in bad["error"]
+
+
+def test_pi05_needs_quantiles_in_the_mixtures_stats(mixture, tmp_path):
+    """pi0.5 normalises with q01/q99: a mixture whose meta/stats.json lacks them is refused, naming the field."""
+    copy = Path(shutil.copytree(mixture, tmp_path / mixture.name))
+    stats_path = copy / "meta" / "stats.json"
+    stats = json.loads(stats_path.read_text())
+    assert {"q01", "q99"} <= set(stats["action"]) and {"q01", "q99"} <= set(stats["observation.state"])
+    del stats["action"]["q99"]
+    stats_path.write_text(json.dumps(stats))
+    write_train_script(copy, "pi0", output_dir=tmp_path / "pi0")  # mean/std: still fine
+    with pytest.raises(HookError, match=r"meta/stats.json: field 'action': no q99 \(pi05 normalises"):
+        write_train_script(copy, "pi05", output_dir=tmp_path / "pi05")
+    result = CliRunner().invoke(app, ["hooks", "lerobot", "--mixture", str(copy), "--policy", "pi05"])
+    assert result.exit_code == 2 and "field 'action': no q99" in result.output
+
+
+def test_the_cli_prints_the_evaluation_commands(mixture):
+    result = CliRunner().invoke(app, ["hooks", "lerobot", "--mixture", str(mixture), "--policy", "pi05"])
+    assert result.exit_code == 0, result.output
+    assert "--policy.type=pi05" in result.output and "--policy.empty_cameras=1" in result.output
+    assert result.output.count("lerobot-eval \\") == len(EVALUATIONS) and "--env.task=libero_10 " in result.output
+    assert (mixture / "eval_pi05.sh").is_file() and os.access(mixture / "eval_pi05.sh", os.X_OK)
+    with pytest.raises(HookError, match="not one of"):
+        lerobot_eval_args(mixture, "pi05", "libero_90")
+
+
+def test_the_eval_script_picks_one_evaluation(mixture, tmp_path):
+    """`eval_<policy>.sh [name] [flags]` runs that evaluation's lerobot-eval with the extra flags; exit 2 otherwise."""
+    path = write_eval_script(mixture, "pi05", output_dir=tmp_path / "run")
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    (bin_dir / "lerobot-eval").write_text(f"#!{sys.executable} -S\nimport json, sys\nprint(json.dumps(sys.argv[1:]))\n")
+    (bin_dir / "lerobot-eval").chmod(0o755)
+    env = {"PATH": f"{bin_dir}:/usr/bin:/bin"}
+
+    def run(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run(["bash", str(path), *args], capture_output=True, text=True, check=False, env=env)
+
+    want = lerobot_eval_args(mixture, "pi05", "libero_10", output_dir=tmp_path / "run")
+    assert json.loads(run("libero_10", "--eval.n_episodes=2").stdout) == [*want, "--eval.n_episodes=2"]
+    assert json.loads(run().stdout) == lerobot_eval_args(mixture, "pi05", "libero", output_dir=tmp_path / "run")
+    unknown = run("libero_90")
+    assert unknown.returncode == 2 and "not one of libero, libero_10, libero_plus" in unknown.stderr
+    missing = subprocess.run(
+        ["bash", str(path)], capture_output=True, text=True, check=False, env={"PATH": "/usr/bin:/bin"}
+    )
+    assert missing.returncode == 2 and "lerobot-eval not found" in missing.stderr

@@ -32,9 +32,9 @@ from tread_local.formats.lerobot_v3 import (
     write_subepisodes,
 )
 from tread_local.formats.lerobot_v21 import video_files, write_v21
-from tread_local.hooks.lerobot import HookError, TrainSettings
+from tread_local.hooks.lerobot import HookError, TrainSettings, pick_cameras
 from tread_local.hooks.norm_stats import compute_norm_stats, serialize
-from tread_local.hooks.openpi import OPENPI_NAMES, _pick_cameras, config_block, export_openpi
+from tread_local.hooks.openpi import OPENPI_NAMES, config_block, export_openpi
 from tread_local.labels import read_labels
 from tread_local.sources import open_source
 
@@ -324,9 +324,9 @@ def test_the_config_block_keeps_the_projects_style(lossless, tmp_path):
 )
 def test_cameras_are_found_by_the_names_tread_locals_converters_write(cameras, image, wrist):
     dataset = types.SimpleNamespace(root=Path("/d"), video_keys=cameras)
-    assert _pick_cameras(dataset, None, None) == {"image": image, "wrist_image": wrist}
+    assert pick_cameras(dataset, None, None) == {"image": image, "wrist_image": wrist}
     with pytest.raises(HookError, match="need a main and a wrist camera"):
-        _pick_cameras(types.SimpleNamespace(root=Path("/d"), video_keys=["observation.images.top"]), None, None)
+        pick_cameras(types.SimpleNamespace(root=Path("/d"), video_keys=["observation.images.top"]), None, None)
 
 
 # ------------------------------------------------------------------ the lossy default on sub-episodes

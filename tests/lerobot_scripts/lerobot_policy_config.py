@@ -18,7 +18,7 @@ import types
 from importlib.util import find_spec
 from pathlib import Path
 
-POLICIES = ("pi0_fast", "pi0", "smolvla")
+POLICIES = ("pi0_fast", "pi0", "smolvla", "pi05")
 
 
 def _import_configs() -> None:

@@ -26,7 +26,8 @@ LrOpt = Annotated[float, typer.Option(help="Peak learning rate.")]
 PolicyLrOpt = Annotated[
     float | None,
     typer.Option(
-        "--lr", help="Peak learning rate (default: the policy's own: 2.5e-5 for pi0 and pi0_fast, 1e-4 for smolvla)."
+        "--lr",
+        help="Peak learning rate (default: the policy's own: 2.5e-5 for pi0, pi0_fast and pi05, 1e-4 for smolvla).",
     ),
 ]
 WarmupStepsOpt = Annotated[int, typer.Option(help="Linear warm-up steps.")]
@@ -37,7 +38,7 @@ DecayLrOpt = Annotated[float, typer.Option(help="Learning rate at the end of the
 @_user_errors
 def hooks_lerobot_cmd(
     mixture: MixtureOpt,
-    policy: Annotated[str, typer.Option(help="pi0_fast, pi0 or smolvla (lerobot's --policy.type).")] = "pi0_fast",
+    policy: Annotated[str, typer.Option(help="pi0_fast, pi0, smolvla or pi05 (lerobot's --policy.type).")] = "pi0_fast",
     steps: StepsOpt = TRAIN_DEFAULTS.steps,
     batch_size: BatchSizeOpt = TRAIN_DEFAULTS.batch_size,
     lr: PolicyLrOpt = TRAIN_DEFAULTS.lr,
@@ -52,8 +53,8 @@ def hooks_lerobot_cmd(
         str | None, typer.Option(help="Base weights: hub id or local folder (default: the policy's lerobot base).")
     ] = None,
 ) -> None:
-    """Write <mixture>/train_<policy>.sh: the lerobot-train (lerobot 0.4.4) command for the mixture, and print it."""
-    from tread_local.hooks.lerobot import write_train_script
+    """Write <mixture>/train_<policy>.sh (lerobot-train) and eval_<policy>.sh (lerobot-eval on LIBERO); print both."""
+    from tread_local.hooks.lerobot import write_eval_script, write_train_script
 
     settings = TrainSettings(
         steps=steps,
@@ -65,8 +66,10 @@ def hooks_lerobot_cmd(
         device=device,
     )
     path, _ = write_train_script(mixture, policy, settings, output_dir, pretrained_path)
+    evaluate = write_eval_script(mixture, policy, settings, output_dir)
     print(path.read_text(), end="")
-    _say(f"written: {path}")
+    print(evaluate.read_text(), end="")
+    _say(f"written: {path}, {evaluate}")
 
 
 @hooks_app.command("openpi")

@@ -60,11 +60,10 @@ from tread_local.formats.features import NAMES, either
 from tread_local.formats.lerobot_v3 import LeRobotV3Dataset
 from tread_local.formats.lerobot_v21 import ENCODINGS, V21Report, write_v21
 from tread_local.formats.openpi_norm import NORM_STATS_FILE, OPENPI_ROLES, openpi_features
-from tread_local.hooks.lerobot import check_mixture
+from tread_local.hooks.lerobot import check_mixture, pick_cameras
 from tread_local.hooks.norm_stats import compute_norm_stats, serialize
 from tread_local.hooks.render import render
 from tread_local.hooks.settings import HookError, TrainSettings
-from tread_local.sources.libero_hdf5 import WRIST_CAMERA as LIBERO_WRIST_CAMERA
 
 OPENPI_PEAK_LR = 2.5e-5  # _optimizer.CosineDecaySchedule's default peak_lr, as pi0_libero and pi0_fast_libero train
 OPENPI_DIR = "openpi"  # under the mixture folder; HF_LEROBOT_HOME points here
@@ -134,24 +133,6 @@ class OpenpiExport:
         )
 
 
-def _pick_cameras(dataset: LeRobotV3Dataset, image_key: str | None, wrist_key: str | None) -> dict[str, str]:
-    where = f"{dataset.root / 'meta/info.json'}: field 'features'"
-    cams = list(dataset.video_keys)
-    for given, flag in ((image_key, "--image-key"), (wrist_key, "--wrist-key")):
-        if given is not None and given not in cams:
-            raise HookError(
-                f"{where}: {flag} {given!r} is not a video feature (video features: {', '.join(cams) or 'none'})"
-            )
-    wrist = wrist_key or next((c for c in cams if ("wrist" in c or c == LIBERO_WRIST_CAMERA) and c != image_key), None)
-    image = image_key or next((c for c in cams if c != wrist), None)
-    if image is None or wrist is None:
-        raise HookError(
-            f"{where}: need a main and a wrist camera for openpi's LIBERO inputs (video features: "
-            f"{', '.join(cams) or 'none'}); name them with --image-key and --wrist-key (they may be the same)"
-        )
-    return {"image": image, "wrist_image": wrist}
-
-
 def config_block(
     name: str,
     repo_id: str,
@@ -216,7 +197,7 @@ def export_openpi(
     if not _NAME_RE.match(name):
         raise HookError(f"--config-name {name!r}: use letters, digits, '_', '-', '.'")
     dataset = LeRobotV3Dataset(mixdir)
-    cameras = _pick_cameras(dataset, image_key, wrist_key)
+    cameras = pick_cameras(dataset, image_key, wrist_key)
     written = mixdir / NORM_STATS_FILE  # what `tread mix` wrote with the mixture; computed again only if absent
     stats = (
         written.read_text() if written.is_file() else serialize(compute_norm_stats(mixdir))
