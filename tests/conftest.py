@@ -86,8 +86,7 @@ def free_port() -> int:
 # (cpu_kv_cache_gib), as a user's is: no VLLM_* variable is set.
 VLLM_TEST_ARGS = ["--enforce-eager", "--distributed-executor-backend", "uni"]
 # The pytest-xdist group of every test that starts vLLM (pyproject.toml runs two workers): they run one after
-# another on one worker, which starts the session's server and engine once, and no two vLLM engines (each binds
-# its threads to the first core) share the CPU.
+# another on one worker, and no two vLLM engines (each binds its threads to the first core) share the CPU.
 VLLM_GROUP = "vllm"
 
 
@@ -98,32 +97,6 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         if item.get_closest_marker("xdist_group") is None:
             item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::")[0]))
     items.sort(key=lambda item: item.get_closest_marker("xdist_group").args[0] != VLLM_GROUP)  # stable
-
-
-@pytest.fixture(scope="session")
-def vllm_server(tiny_model: Path, tmp_path_factory: pytest.TempPathFactory):
-    """A real vLLM OpenAI server for the tiny card, started once per session, stopped by PID."""
-    from tread_local.backends.vllm_server import start_server
-    from tread_local.cards import load_card
-
-    log = tmp_path_factory.mktemp("vllm_server") / "server.log"
-    server = start_server(load_card("tiny-qwen2.5-vl"), port=free_port(), extra_args=VLLM_TEST_ARGS, log=log)
-    yield server
-    server.stop()
-    assert server.process.poll() is not None, f"vLLM server PID {server.pid} still running"
-
-
-@pytest.fixture(scope="session")
-def vllm_engine(tiny_model: Path):
-    """The in-process vLLM engine for the tiny card (its engine core in this process too)."""
-    from tread_local.backends.options import VllmOptions
-    from tread_local.backends.vllm_engine import VllmBackend
-    from tread_local.cards import load_card
-
-    options = VllmOptions(separate_engine_process=False, enforce_eager=True, distributed_executor_backend="uni")
-    engine = VllmBackend(load_card("tiny-qwen2.5-vl"), options)
-    yield engine
-    engine.close()
 
 
 class CountingBackend(Backend):

@@ -50,6 +50,34 @@ SAMPLED = {"temperature": 1.0, "seed": 0}
 pytestmark = pytest.mark.xdist_group(VLLM_GROUP)
 
 
+@pytest.fixture(scope="module")
+def vllm_server(tiny_model: Path, tmp_path_factory: pytest.TempPathFactory):
+    """A real vLLM OpenAI server for the tiny card, started once (only this module uses it) and stopped by PID when
+    the module ends: idle, its three processes keep a quarter of a core busy for the rest of the suite."""
+    from tread_local.backends.vllm_server import start_server
+    from tread_local.cards import load_card
+
+    log = tmp_path_factory.mktemp("vllm_server") / "server.log"
+    server = start_server(load_card("tiny-qwen2.5-vl"), port=free_port(), extra_args=VLLM_TEST_ARGS, log=log)
+    yield server
+    server.stop()
+    assert server.process.poll() is not None, f"vLLM server PID {server.pid} still running"
+
+
+@pytest.fixture(scope="module")
+def vllm_engine(tiny_model: Path):
+    """The in-process vLLM engine for the tiny card (its engine core in this process too), closed when the module
+    ends."""
+    from tread_local.backends.options import VllmOptions
+    from tread_local.backends.vllm_engine import VllmBackend
+    from tread_local.cards import load_card
+
+    options = VllmOptions(separate_engine_process=False, enforce_eager=True, distributed_executor_backend="uni")
+    engine = VllmBackend(load_card("tiny-qwen2.5-vl"), options)
+    yield engine
+    engine.close()
+
+
 def run_config(dataset: Path, out: Path, backend: dict, **extra) -> object:
     return load_config(
         None, {"dataset": str(dataset), "output": str(out), "backend": backend, "sampling": SAMPLED} | extra
