@@ -129,6 +129,32 @@ def test_bad_data_row(row, sample_dataset, tmp_path, capsys):
 
 
 def test_retry_failed_retries_only_the_failed_episodes(sample_dataset, tmp_path):
+    """NaN actions, in the data parquet (which an episode's frames identity does not cover): the episode stays
+    failed until --retry-failed, which asks about it alone once the data is fixed."""
+    root = Path(shutil.copytree(sample_dataset, tmp_path / "data"))
+    good = (root / DATA).read_bytes()
+    _set_actions(root, 1, _with_nan)
+    cfg = load_config(None, {"dataset": str(root), "output": str(tmp_path / "out"), "episodes": [0, 1, 2]})
+    backend = SchemaAnswers()
+    first = relabel(cfg, make_backend=lend(backend))
+    assert (first.done, first.failed) == (2, 1)
+    before = read_labels(cfg.output_dir / "labels.jsonl")
+
+    (root / DATA).write_bytes(good)  # the user repairs the file
+    backend.requests.clear()
+    again = relabel(cfg, make_backend=lend(backend))
+    assert (again.done, again.failed) == (2, 1)  # without --retry-failed a failed episode stays failed
+    assert backend.requests == [] and again.total.changed == 0
+    fixed = relabel(cfg, make_backend=lend(backend), retry_failed=True)
+    assert (fixed.done, fixed.failed) == (3, 0)
+    assert {r.id.split("/")[1] for r in backend.requests} == {"1"}  # only the failed episode was asked about
+    after = read_labels(cfg.output_dir / "labels.jsonl")
+    assert after[0] == before[0] and after[2] == before[2]
+
+
+def test_a_failed_episode_whose_video_is_repaired_is_redone_by_any_rerun(sample_dataset, tmp_path):
+    """A truncated mp4 fails its episode; while it stays truncated a rerun keeps the failure, and once the file is
+    replaced the episode's frames are other files: a rerun redoes it alone, counted as a changed source."""
     root = Path(shutil.copytree(sample_dataset, tmp_path / "data"))
     good = _video(root, AGENT, 1).read_bytes()
     _truncate(_video(root, AGENT, 1))
@@ -137,14 +163,13 @@ def test_retry_failed_retries_only_the_failed_episodes(sample_dataset, tmp_path)
     first = relabel(cfg, make_backend=lend(backend))
     assert (first.done, first.failed) == (2, 1)
     before = read_labels(cfg.output_dir / "labels.jsonl")
+    backend.requests.clear()
+    unchanged = relabel(cfg, make_backend=lend(backend))
+    assert (unchanged.done, unchanged.failed, unchanged.total.changed) == (2, 1, 0) and backend.requests == []
 
     _video(root, AGENT, 1).write_bytes(good)  # the user repairs the file
-    backend.requests.clear()
-    again = relabel(cfg, make_backend=lend(backend))
-    assert (again.done, again.failed) == (2, 1)  # without --retry-failed a failed episode stays failed
-    assert backend.requests == []
-    fixed = relabel(cfg, make_backend=lend(backend), retry_failed=True)
-    assert (fixed.done, fixed.failed) == (3, 0)
-    assert {r.id.split("/")[1] for r in backend.requests} == {"1"}  # only the failed episode was asked about
+    repaired = relabel(cfg, make_backend=lend(backend))
+    assert (repaired.done, repaired.failed, repaired.total.changed) == (3, 0, 1)
+    assert {r.id.split("/")[1] for r in backend.requests} == {"1"}
     after = read_labels(cfg.output_dir / "labels.jsonl")
     assert after[0] == before[0] and after[2] == before[2]
